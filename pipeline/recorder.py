@@ -1,0 +1,118 @@
+"""MCAP recorder: every message on a key expression, one channel per key, msgpack with the type's JSON Schema.
+
+Publish time is the message's capture stamp and sequence its seq; log time is the arrival time (it paces
+``replay --rate 1``). Stage configurations (from their status messages) go into MCAP metadata as soon as
+they are seen, and chunks are closed at least every ``flush_s`` seconds so a crash loses about that much.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from pipeline import __version__
+from schemas import MESSAGE_TYPES, DecodeError, StageStatus, decode, json_schema, peek
+
+PROFILE = "flapstitch"
+
+
+class Recorder:
+    """Writes messages to an MCAP file; thread-safe (Zenoh callbacks arrive on several threads)."""
+
+    def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_s: float = 1.0) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "wb")
+        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=f"flapstitch {__version__}")
+        self._lock = threading.Lock()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._configs: set[tuple[str, str, str]] = set()
+        self._flush_s = flush_s
+        self._last_flush = time.monotonic()
+        self.messages = 0
+        self.bytes = 0
+        self.undecodable = 0
+        self._closed = False
+
+    def _schema_id(self, tag: str) -> int:
+        sid = self._schemas.get(tag)
+        if sid is None:
+            t = MESSAGE_TYPES.get(tag)
+            sid = 0 if t is None else self._writer.register_schema(tag, "jsonschema", json_schema(t))
+            self._schemas[tag] = sid
+        return sid
+
+    def _channel_id(self, key: str, tag: str) -> int:
+        cid = self._channels.get(key)
+        if cid is None:
+            cid = self._writer.register_channel(key, "msgpack", self._schema_id(tag), {"type": tag})
+            self._channels[key] = cid
+        return cid
+
+    def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
+        """Record one message; a payload that is not a known message is kept on a schemaless channel."""
+        try:
+            head = peek(payload)
+            tag = head.type if head.type in MESSAGE_TYPES else ""
+        except DecodeError:
+            head, tag = None, ""
+        with self._lock:
+            if self._closed:
+                return
+            if not tag:
+                self.undecodable += 1
+            log_time = time.time_ns() if log_time_ns is None else log_time_ns
+            cid = self._channel_id(key, tag)
+            self._writer.add_message(cid, log_time=log_time, data=payload,
+                                     publish_time=head.stamp_ns if head else log_time,
+                                     sequence=(head.seq if head else 0) & 0xFFFFFFFF)
+            self.messages += 1
+            self.bytes += len(payload)
+            if tag == StageStatus.__struct_config__.tag:
+                self._note_config(payload)
+            now = time.monotonic()
+            if now - self._last_flush >= self._flush_s:
+                self._flush_chunk()
+                self._last_flush = now
+
+    def _note_config(self, payload: bytes) -> None:
+        try:
+            st = decode(payload, StageStatus)
+        except DecodeError:
+            return
+        ident = (st.stage, st.instance, st.config_hash)
+        if ident in self._configs:
+            return
+        self._configs.add(ident)
+        self._writer.add_metadata(f"config/{st.stage}/{st.instance}", {
+            "stage": st.stage, "instance": st.instance, "impl": st.impl, "version": st.version,
+            "config_hash": st.config_hash, "config": st.config})
+
+    def _flush_chunk(self) -> None:
+        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)  # mcap has no public flush
+        if finalize is not None:
+            finalize()
+        self._fh.flush()
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        with self._lock:
+            self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+
+    def attach(self, session: zenoh.Session, key_expr: str) -> zenoh.Subscriber:
+        """Record everything matching ``key_expr`` on ``session`` until the subscriber is undeclared."""
+        return session.declare_subscriber(key_expr, lambda s: self.write(str(s.key_expr), s.payload.to_bytes()))
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._writer.finish()
+            self._fh.close()

@@ -1,0 +1,63 @@
+"""The one place that builds Zenoh sessions: mode, endpoints, and an optional JSON5 config file."""
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import zenoh
+
+from pipeline.errors import UserError
+
+DEFAULT_PORT = 7447
+
+
+def free_tcp_port() -> int:
+    """A TCP port on loopback that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_config(mode: str, *, connect: list[str] | None = None, listen: list[str] | None = None,
+                config_file: str | None = None) -> zenoh.Config:
+    """A Zenoh config: the JSON5 file (if any), then mode and endpoints given explicitly on top."""
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise UserError(f"zenoh config {config_file} does not exist: give the path of a JSON5 file")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise UserError(f"zenoh config {config_file} is not valid: {_first_line(exc)}") from None
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect or listen:
+        # Explicit endpoints: no multicast scouting, so a pipeline never joins a stranger's by accident.
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def open_session(mode: str = "client", *, connect: list[str] | None = None, listen: list[str] | None = None,
+                 config_file: str | None = None) -> zenoh.Session:
+    """Open a session; failures (port in use, bad endpoint, no router) become one-line UserErrors."""
+    conf = make_config(mode, connect=connect, listen=listen, config_file=config_file)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        msg = _first_line(exc)
+        if "Address already in use" in msg:
+            raise UserError(f"cannot listen on {', '.join(listen or ['the configured endpoint'])}: the port is "
+                            "already in use; stop the other router or pick another port with --listen") from None
+        target = ", ".join(connect or listen or ["the configured endpoints"])
+        raise UserError(f"cannot open a Zenoh {mode} session on {target}: {msg}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text.split(" at /")[0]

@@ -1,0 +1,222 @@
+"""``flapstitch stitch``: an embedded router, the five stages as separate processes, a recorder, and the
+outputs of a run (mosaic.png, transforms.jsonl, summary.json, recording.mcap)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import UserError
+from pipeline.keys import Namespace, run_wildcard
+from pipeline.params import parse_sets, resolve
+from pipeline.processes import spawn, stage_command, tail
+from pipeline.progress import Progress
+from pipeline.recorder import Recorder
+from pipeline.session import free_tcp_port, open_session
+from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
+from stages.registry import ORDER, load
+
+
+@dataclass
+class Watch:
+    """What the orchestrator learns from the bus: statuses, mosaic progress, the end of the stream."""
+
+    statuses: dict[str, StageStatus] = field(default_factory=dict)
+    updates: int = 0
+    done: threading.Event = field(default_factory=threading.Event)
+    errors: int = 0
+
+    def on_status(self, sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), StageStatus)
+        except DecodeError:
+            return
+        self.statuses[f"{st.stage}/{st.instance}"] = st
+
+    def on_update(self, sample) -> None:
+        try:
+            decode(sample.payload.to_bytes(), MosaicUpdate)
+        except DecodeError:
+            return
+        self.updates += 1
+
+    def on_eos(self, sample) -> None:
+        try:
+            decode(sample.payload.to_bytes(), EndOfStream)
+        except DecodeError:
+            return
+        self.done.set()
+
+    def on_error(self, sample) -> None:
+        self.errors += 1
+
+
+def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per-stage parameter values from ``--set`` plus the job's own, validated against each stage."""
+    values = parse_sets(sets, ORDER)
+    for stage, vals in overrides.items():
+        values.setdefault(stage, {}).update(vals)
+    for stage in ORDER:
+        resolve(stage, load(stage)[0].Params, values.get(stage, {}))
+    return values
+
+
+def preflight(values: dict[str, dict[str, Any]]) -> int | None:
+    """Every stage's own checks before anything starts; the number of frames the source expects."""
+    expected = None
+    for stage in ORDER:
+        cls = load(stage)[0]
+        try:
+            n = cls.preflight(resolve(stage, cls.Params, values.get(stage, {})))
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        expected = n if stage == ORDER[0] else expected
+    return expected
+
+
+def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace, label: str,
+                 expected: int | None, record: bool = True, instances: dict[str, int] | None = None,
+                 feed=None, timeout_s: float = 600.0) -> dict[str, Any]:
+    """Run the stages listed in ``values`` (in pipeline order) on an embedded router until the mosaic's end
+    of stream; ``feed`` (if given) replaces capture: it is called with the router session once the stages
+    are up and must publish the source messages."""
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    for old in logs.glob("*.log"):
+        old.unlink()
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    t0 = time.monotonic()
+    router = open_session("router", listen=[endpoint])
+    recorder = Recorder(out / "recording.mcap") if record else None
+    watch = Watch()
+    subs = [router.declare_subscriber(f"fs/{ns.run}/{ns.variant}/*/*/status", watch.on_status),
+            router.declare_subscriber(ns.key("mosaic", "update"), watch.on_update),
+            router.declare_subscriber(ns.key("mosaic", "eos"), watch.on_eos),
+            router.declare_subscriber(f"fs/{ns.run}/{ns.variant}/*/*/error", watch.on_error)]
+    if recorder:
+        subs.append(recorder.attach(router, run_wildcard(ns.run)))
+    procs: dict[str, tuple[subprocess.Popen, Path]] = {}
+    handles = []
+    stages = [s for s in ORDER if s in values]
+    downstream = [s for s in stages if s != "capture"]
+    progress = Progress(label, expected)
+    try:
+        for name in downstream:
+            n = (instances or {}).get(name, 1)
+            for i in range(n):
+                log = logs / f"{name}-{i}.log"
+                cmd = stage_command(name, connect=endpoint, ns=ns, instance=str(i), index=i, count=n,
+                                    values=values.get(name, {}))
+                proc, fh = spawn(cmd, log)
+                procs[f"{name}/{i}"] = (proc, log)
+                handles.append(fh)
+        _wait_alive(router, ns, downstream, procs, time.monotonic() + 120)
+        if feed is None:
+            log = logs / "capture-0.log"
+            cmd = stage_command("capture", connect=endpoint, ns=ns, values=values.get("capture", {}),
+                                wait_for=downstream)
+            proc, fh = spawn(cmd, log)
+            procs["capture/0"] = (proc, log)
+            handles.append(fh)
+        else:
+            feed(router)
+        last, last_change = -1, time.monotonic()
+        while not watch.done.is_set():
+            _check_processes(procs)
+            if watch.updates != last:
+                last, last_change = watch.updates, time.monotonic()
+                progress.update(last)
+            elif time.monotonic() - last_change > timeout_s:
+                raise UserError(f"no progress for {timeout_s:.0f} s; stage logs are in {logs}")
+            watch.done.wait(0.1)
+        progress.update(watch.updates)
+        _join(procs, watch, 30.0)
+    finally:
+        progress.close()
+        for proc, _ in procs.values():
+            if proc.poll() is None:
+                proc.terminate()
+        for proc, _ in procs.values():
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        for fh in handles:
+            if fh:
+                fh.close()
+        for s in subs:
+            s.undeclare()
+        if recorder:
+            recorder.close()
+        router.close()
+    wall = time.monotonic() - t0
+    return summarise(watch, wall, procs, recorder)
+
+
+def _wait_alive(router, ns: Namespace, stages: list[str], procs, deadline: float) -> None:
+    missing = set(stages)
+    while missing:
+        _check_processes(procs)
+        replies = router.liveliness().get(ns.liveliness_key("*", "*"), timeout=1.0)
+        missing -= {str(r.ok.key_expr).split("/")[-2] for r in replies if r.ok is not None}
+        if missing and time.monotonic() > deadline:
+            raise UserError(f"stages {', '.join(sorted(missing))} did not start; see their logs")
+        if missing:
+            time.sleep(0.05)
+
+
+def _check_processes(procs) -> None:
+    for name, (proc, log) in procs.items():
+        code = proc.poll()
+        if code not in (None, 0):
+            raise UserError(f"stage {name} exited with code {code}: {tail(log, 3) or 'no output'} (log: {log})")
+
+
+def _join(procs, watch: Watch, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    for name, (proc, log) in procs.items():
+        try:
+            proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    time.sleep(0.05)  # let the last statuses arrive
+
+
+def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> dict[str, Any]:
+    st = watch.statuses
+    cap = next((v for k, v in st.items() if k.startswith("capture/")), None)
+    mos = next((v for k, v in st.items() if k.startswith("mosaic/")), None)
+    frames_in = cap.counters.get("processed", 0) if cap else (mos.counters.get("received", 0) if mos else 0)
+    placed = mos.counters.get("placed", 0) if mos else 0
+    failed = mos.counters.get("failed", 0) if mos else 0
+    return {
+        "frames_in": frames_in,
+        "frames_placed": placed,
+        "frames_failed": failed,
+        "frames_dropped": cap.counters.get("dropped", 0) if cap else 0,
+        "frames_unreadable": cap.counters.get("unreadable", 0) if cap else 0,
+        "errors_reported": watch.errors,
+        "wall_s": round(wall, 3),
+        "fps": round(frames_in / wall, 2) if wall > 0 else 0.0,
+        "recording": {"messages": recorder.messages, "bytes": recorder.bytes} if recorder else None,
+        "stages": {k: {"pid": v.pid, "state": v.state, "ms_p50": v.ms_p50, "ms_p95": v.ms_p95,
+                       "config_hash": v.config_hash, "counters": v.counters}
+                   for k, v in sorted(st.items())},
+    }
+
+
+def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch") -> dict[str, Any]:
+    """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
+    out_dir = Path(out).resolve()
+    values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
+    expected = preflight(values)
+    ns = Namespace(run, "main")
+    summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected)
+    summary["source"] = source
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
