@@ -1,0 +1,1 @@
+"""capture: turns a source (image folder, video file, camera, ...) into numbered, stamped frames."""

@@ -1,0 +1,111 @@
+"""Frame sources. Each yields ``RawFrame``s in input order; an unreadable item is yielded with ``image=None``
+and a reason, so it keeps its seq and is reported instead of silently vanishing."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
+VIDEO_SUFFIXES = {".mjpeg", ".mjpg", ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
+
+
+class SourceError(ValueError):
+    """A source that does not exist or cannot be opened."""
+
+
+@dataclass
+class RawFrame:
+    source: str
+    stamp_ns: int
+    image: np.ndarray | None
+    reason: str = ""
+
+
+def folder_files(path: Path) -> list[Path]:
+    files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise SourceError(f"{path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    return files
+
+
+def read_folder(path: Path, fps: float) -> Iterator[RawFrame]:
+    """Images of a folder sorted by name, stamped at ``fps``."""
+    for i, f in enumerate(folder_files(path)):
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        stamp = int(round(i * 1e9 / fps))
+        if img is None:
+            yield RawFrame(f.name, stamp, None, f"cannot decode image {f.name}")
+        else:
+            yield RawFrame(f.name, stamp, img)
+
+
+def open_video(spec: str) -> cv2.VideoCapture:
+    cap = cv2.VideoCapture(spec)
+    if not cap.isOpened():
+        raise SourceError(f"cannot open video {spec}")
+    return cap
+
+
+def read_video(path: Path, fps: float) -> Iterator[RawFrame]:
+    """Frames of a video file; stamps from the container, or from ``fps`` where it has none."""
+    cap = open_video(str(path))
+    rate = cap.get(cv2.CAP_PROP_FPS) or fps
+    try:
+        i = 0
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            yield RawFrame(f"{path.name}#{i}", int(round(i * 1e9 / rate)), img)
+            i += 1
+    finally:
+        cap.release()
+
+
+def check(spec: str) -> str:
+    """Validate a source spec before anything starts; return its kind. Raises SourceError."""
+    if not spec:
+        raise SourceError("no source given: name an image folder or a video file")
+    path = Path(spec)
+    if not path.exists():
+        raise SourceError(f"source {spec} does not exist: give an image folder or a video file")
+    if path.is_dir():
+        folder_files(path)
+        return "folder"
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        raise SourceError(f"source {spec} is a single image: give the folder that holds the frames")
+    open_video(spec).release()
+    return "video"
+
+
+def count(spec: str) -> int | None:
+    """How many frames a source holds, where that is known up front (raises SourceError if unusable)."""
+    kind = check(spec)
+    if kind == "folder":
+        return len(folder_files(Path(spec)))
+    cap = open_video(spec)
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    return n if n > 0 else None
+
+
+def frames(spec: str, fps: float) -> Iterator[RawFrame]:
+    """All frames of a source spec, in order."""
+    kind = check(spec)
+    path = Path(spec)
+    return read_folder(path, fps) if kind == "folder" else read_video(path, fps)
+
+
+def limited(it: Iterator[RawFrame], max_frames: int) -> Iterator[RawFrame]:
+    for i, f in enumerate(it):
+        if max_frames and i >= max_frames:
+            return
+        yield f
+
+
+def as_uint8(img: np.ndarray) -> np.ndarray:
+    return img if img.dtype == np.uint8 else cv2.convertScaleAbs(img)

@@ -1,0 +1,1 @@
+"""denoise: preprocessing filters and a per-frame sharpness measure."""

@@ -1,0 +1,56 @@
+"""denoise stage adapter: filters each frame and attaches its sharpness."""
+from __future__ import annotations
+
+from typing import Iterable, Literal
+
+import msgspec
+
+from pipeline.stage import Input, Output, Stage
+from schemas import Frame
+from schemas.messages import Message
+from stages.denoise import core
+from stages.imagemsg import ImageError, from_array, to_array
+
+
+class DenoiseParams(msgspec.Struct, forbid_unknown_fields=True):
+    method: Literal["none", "gaussian", "median", "bilateral", "nlmeans"] = "gaussian"
+    sigma: float = 0.8
+    ksize: int = 3
+    d: int = 5
+    sigma_color: float = 30.0
+    sigma_space: float = 5.0
+    h: float = 5.0
+    template: int = 7
+    search: int = 21
+
+
+class DenoiseStage(Stage):
+    name = "denoise"
+    Params = DenoiseParams
+    inputs = (Input("frame", "capture", "frame", Frame),)
+    outputs = {"frame": Frame}
+    stream_output = "frame"
+    shardable = True
+
+    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
+        if not owned:
+            return
+        frame = inputs.get("frame")
+        if not isinstance(frame, Frame):
+            self.count("failed")
+            yield "frame", Frame(stream="?", seq=seq, stamp_ns=0, source="", status="failed",
+                                 reason="input frame never arrived")
+            return
+        if frame.image is None:
+            yield "frame", frame
+            return
+        try:
+            img = to_array(frame.image)
+        except ImageError as exc:
+            self.count("failed")
+            yield "frame", msgspec.structs.replace(frame, status="failed", reason=str(exc), image=None)
+            return
+        p: DenoiseParams = self.params
+        out = core.denoise(img, p.method, sigma=p.sigma, ksize=p.ksize, d=p.d, sigma_color=p.sigma_color,
+                           sigma_space=p.sigma_space, h=p.h, template=p.template, search=p.search)
+        yield "frame", msgspec.structs.replace(frame, image=from_array(out), sharpness=core.sharpness(out))

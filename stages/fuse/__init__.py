@@ -1,0 +1,1 @@
+"""fuse: improves the clarity of each frame from its registered neighbours."""

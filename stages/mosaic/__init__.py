@@ -1,0 +1,1 @@
+"""mosaic: chains the pairwise transforms, composites frames onto a growing canvas, writes the outputs."""

@@ -1,0 +1,1 @@
+"""register: block matching between neighbouring frames and the global transform it implies."""

@@ -1,0 +1,143 @@
+"""Pairwise registration by block matching: textured blocks, a coarse-to-fine search, sub-pixel block
+vectors, and a robust global model, with checks that refuse a confident wrong answer.
+
+After the block-matching stitching method for micro flapping-wing robots (block motion vectors, then a
+global Euclidean transform), extended with the models up to a homography.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from stages.register import globalmotion
+from stages.register.blockmatch import block_motion
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    search: str = "diamond"
+    criterion: str = "sad"
+    block: int = 16
+    range: int = 7
+    model: str = "homography"
+    threshold: float = 1.0
+    iterations: int = 200
+    texture: float = 4.0
+    min_blocks: int = 8
+    min_inlier_ratio: float = 0.35
+    min_overlap: float = 0.15
+    coarse_range: int = 6
+    work_width: int = 480
+
+
+@dataclass(frozen=True)
+class PairResult:
+    """``H`` maps pixels of the current frame into the reference frame (full-resolution pixels)."""
+
+    H: np.ndarray
+    status: str
+    reason: str = ""
+    inliers: int = 0
+    blocks: int = 0
+    residual: float = 0.0
+    confidence: float = 0.0
+    search_points: float = 0.0
+
+
+def textured_blocks(img: np.ndarray, block: int, min_std: float) -> np.ndarray:
+    """Blocks whose grey-level standard deviation reaches ``min_std`` (flat blocks match anywhere)."""
+    rows, cols = img.shape[0] // block, img.shape[1] // block
+    a = img[: rows * block, : cols * block].astype(np.float32).reshape(rows, block, cols, block)
+    return a.std(axis=(1, 3)) >= min_std
+
+
+def coarse_translation(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float) -> np.ndarray:
+    """Translation prior (dy, dx) at full scale from full-search block matching on a 1/4 mean pyramid level.
+
+    Lets the fine search, whose range is small, follow motion well beyond it."""
+    h, w = cur.shape
+    r4 = cv2.resize(ref, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+    c4 = cv2.resize(cur, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+    mask = textured_blocks(c4, 8, min_std / 2)
+    if mask.sum() < 3:
+        return np.zeros(2)
+    m = block_motion(r4, c4, block=8, search_range=search_range, criterion="sad", search="full", mask=mask)
+    v = m.vectors[m.evaluated]
+    return np.median(v, axis=0) * 4 if len(v) else np.zeros(2)
+
+
+def overlap_fraction(H: np.ndarray, shape: tuple[int, int]) -> float:
+    """Fraction of the current frame's area that lands inside the reference frame under ``H``."""
+    h, w = shape
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
+    warped = globalmotion.apply(H, corners.astype(float)).astype(np.float32)
+    area, _ = cv2.intersectConvexConvex(warped, corners)
+    return float(area) / float(w * h)
+
+
+def plausible(H: np.ndarray) -> str:
+    """Empty if ``H`` is a plausible frame-to-frame motion, else why not."""
+    if not np.isfinite(H).all():
+        return "transform is not finite"
+    a = H[:2, :2]
+    det = float(np.linalg.det(a))
+    if not 0.5 < det < 2.0:
+        return f"implausible scale change (area x{det:.2f})"
+    if np.abs(H[2, :2]).max() > 2e-3:
+        return "implausible perspective change"
+    return ""
+
+
+def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
+                  prior: np.ndarray | None = None) -> PairResult:
+    """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess."""
+    s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
+    if s < 1.0:
+        size = (round(cur.shape[1] * s), round(cur.shape[0] * s))
+        ref = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
+        cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
+    b = cfg.block
+    mask = textured_blocks(cur, b, cfg.texture)
+    nblocks = int(mask.sum())
+    if nblocks < cfg.min_blocks:
+        return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "
+                                               f"need {cfg.min_blocks}", blocks=nblocks)
+    guess = np.zeros(2) if prior is None else np.asarray(prior, float) * s
+    if cfg.coarse_range > 0:
+        guess = guess + coarse_translation(ref, cur, cfg.coarse_range, cfg.texture)
+    motion = block_motion(ref, cur, block=b, search_range=cfg.range, criterion=cfg.criterion,
+                          search=cfg.search, mask=mask, prediction=np.rint(guess), subpixel=True)
+    ok = motion.evaluated & (motion.curvature > 0)
+    rr, cc = np.nonzero(ok)
+    src = np.column_stack([cc * b + (b - 1) / 2.0, rr * b + (b - 1) / 2.0])
+    vec = motion.vectors[rr, cc]
+    dst = src + vec[:, ::-1]
+    points = motion.points_per_block
+    if len(src) < cfg.min_blocks:
+        return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=nblocks,
+                          search_points=points)
+    fit = globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
+                              seed=seed)
+    if fit is None:
+        return PairResult(np.eye(3), "failed", "no consistent motion among the blocks", blocks=len(src),
+                          search_points=points)
+    n_in = int(fit.inliers.sum())
+    ratio = n_in / len(src)
+    S = np.diag([s, s, 1.0])
+    H = np.linalg.inv(S) @ fit.H @ S
+    H = H / H[2, 2]
+    conf = float(np.clip(ratio * np.exp(-fit.residual / max(cfg.threshold, 1e-6)), 0.0, 1.0))
+    common = dict(inliers=n_in, blocks=len(src), residual=round(fit.residual / s, 4), confidence=round(conf, 4),
+                  search_points=points)
+    if n_in < cfg.min_blocks or ratio < cfg.min_inlier_ratio:
+        return PairResult(H, "failed", f"ambiguous match: {n_in} of {len(src)} blocks agree "
+                                       f"({ratio:.0%}, need {cfg.min_inlier_ratio:.0%})", **common)
+    why = plausible(H)
+    if why:
+        return PairResult(H, "failed", why, **common)
+    ov = overlap_fraction(H, (ref.shape[0] / s, ref.shape[1] / s))
+    if ov < cfg.min_overlap:
+        return PairResult(H, "failed", f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}", **common)
+    return PairResult(H, "ok", **common)

@@ -1,0 +1,95 @@
+"""register stage adapter: pairs each frame with the previous readable one and registers the pair.
+
+Instances share the work round-robin by seq; each keeps the previous frame so it can compute any pair."""
+from __future__ import annotations
+
+import hashlib
+from typing import Iterable, Literal
+
+import msgspec
+import numpy as np
+
+from pipeline.stage import Input, Output, Stage
+from schemas import Frame, Registration
+from schemas.messages import Message
+from stages.imagemsg import ImageError, grey, to_array
+from stages.register.core import RegisterConfig, register_pair
+
+
+class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
+    search: Literal["full", "tss", "ntss", "4ss", "diamond", "hexagon", "arps", "hierarchical"] = "diamond"
+    criterion: Literal["sad", "mad", "mse", "ncc"] = "sad"
+    block: int = 16
+    range: int = 7
+    model: Literal["translation", "euclidean", "similarity", "affine", "homography"] = "homography"
+    threshold: float = 1.0
+    iterations: int = 200
+    texture: float = 4.0
+    min_blocks: int = 8
+    min_inlier_ratio: float = 0.35
+    min_overlap: float = 0.15
+    coarse_range: int = 6
+    work_width: int = 480
+
+    def __post_init__(self) -> None:
+        if self.block < 4 or self.range < 1:
+            raise ValueError("register.block must be >= 4 and register.range >= 1")
+
+
+def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
+                  model: str, **extra: float) -> Registration:
+    H = np.eye(3) if H is None else H
+    return Registration(seq=frame_seq, stamp_ns=stamp, reference_seq=ref_seq, model=model,
+                        H=[float(v) for v in H.ravel()], status=status, reason=reason, **extra)
+
+
+class RegisterStage(Stage):
+    name = "register"
+    Params = RegisterParams
+    inputs = (Input("frame", "denoise", "frame", Frame),)
+    outputs = {"registration": Registration}
+    stream_output = "registration"
+    shardable = True
+
+    def __init__(self, params: RegisterParams, ctx) -> None:
+        super().__init__(params, ctx)
+        self.cfg = RegisterConfig(**msgspec.to_builtins(params))
+        self.seed0 = int(hashlib.sha256(msgspec.json.encode(params)).hexdigest()[:8], 16)
+        self.ref: tuple[int, np.ndarray] | None = None
+
+    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
+        frame = inputs.get("frame")
+        stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
+        ref_seq = self.ref[0] if self.ref else -1
+        cur = None
+        reason = "input frame never arrived"
+        if isinstance(frame, Frame) and frame.image is not None:
+            try:
+                cur = grey(to_array(frame.image))
+            except ImageError as exc:
+                reason = str(exc)
+        elif isinstance(frame, Frame):
+            reason = f"frame {frame.status}: {frame.reason}"
+        if cur is None:
+            if owned:
+                self.count("failed")
+                yield "registration", _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
+            return
+        ref, self.ref = self.ref, (seq, cur)
+        if not owned:
+            return
+        if ref is None:
+            yield "registration", _registration(seq, stamp, -1, None, "ok", "first frame", "identity",
+                                                confidence=1.0)
+            return
+        if ref[1].shape != cur.shape:
+            self.count("failed")
+            yield "registration", _registration(seq, stamp, ref[0], None, "failed",
+                                                "frame size changed", "identity")
+            return
+        res = register_pair(ref[1], cur, self.cfg, seed=(self.seed0 + seq) & 0xFFFFFFFF)
+        if res.status != "ok":
+            self.count("failed")
+        yield "registration", _registration(seq, stamp, ref[0], res.H, res.status, res.reason, self.cfg.model,
+                                            inliers=res.inliers, blocks=res.blocks, residual=res.residual,
+                                            confidence=res.confidence, search_points=res.search_points)
