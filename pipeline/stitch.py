@@ -58,6 +58,8 @@ class Watch:
 def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per-stage parameter values from ``--set`` plus the job's own, validated against each stage."""
     values = parse_sets(sets, ORDER)
+    for stage in ORDER:
+        values.setdefault(stage, {})
     for stage, vals in overrides.items():
         values.setdefault(stage, {}).update(vals)
     for stage in ORDER:

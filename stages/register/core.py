@@ -54,18 +54,27 @@ def textured_blocks(img: np.ndarray, block: int, min_std: float) -> np.ndarray:
 
 
 def coarse_translation(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float) -> np.ndarray:
-    """Translation prior (dy, dx) at full scale from full-search block matching on a 1/4 mean pyramid level.
+    """Translation prior (dy, dx) at full scale from a two-level mean pyramid: full-search block matching at
+    1/8 scale (``search_range`` there, i.e. 8x that at full scale), refined at 1/4 scale.
 
-    Lets the fine search, whose range is small, follow motion well beyond it."""
+    Lets the fine search, whose range is small, follow motion well beyond it (the wing beat throws the
+    view by tens of pixels between frames)."""
     h, w = cur.shape
-    r4 = cv2.resize(ref, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
-    c4 = cv2.resize(cur, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
-    mask = textured_blocks(c4, 8, min_std / 2)
-    if mask.sum() < 3:
-        return np.zeros(2)
-    m = block_motion(r4, c4, block=8, search_range=search_range, criterion="sad", search="full", mask=mask)
-    v = m.vectors[m.evaluated]
-    return np.median(v, axis=0) * 4 if len(v) else np.zeros(2)
+    guess = np.zeros(2)
+    for factor, rng in ((8, search_range), (4, 2)):
+        size = (w // factor, h // factor)
+        r = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
+        c = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
+        mask = textured_blocks(c, 8, min_std / 2)
+        if mask.sum() < 3:
+            return guess
+        m = block_motion(r, c, block=8, search_range=rng, criterion="sad", search="full", mask=mask,
+                         prediction=np.rint(guess / factor))
+        v = m.vectors[m.evaluated]
+        if not len(v):
+            return guess
+        guess = np.median(v, axis=0) * factor
+    return guess
 
 
 def overlap_fraction(H: np.ndarray, shape: tuple[int, int]) -> float:
@@ -90,43 +99,78 @@ def plausible(H: np.ndarray) -> str:
     return ""
 
 
+def _block_vectors(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, guess: np.ndarray,
+                   valid: np.ndarray | None = None):
+    """Sub-pixel block vectors of the textured blocks of ``cur``: (src, dst, points per block, textured)."""
+    b = cfg.block
+    mask = textured_blocks(cur, b, cfg.texture)
+    if valid is not None:
+        mask &= valid
+    motion = block_motion(ref, cur, block=b, search_range=cfg.range, criterion=cfg.criterion,
+                          search=cfg.search, mask=mask, prediction=np.rint(guess), subpixel=True)
+    ok = motion.evaluated & (motion.curvature > 0)
+    rr, cc = np.nonzero(ok)
+    src = np.column_stack([cc * b + (b - 1) / 2.0, rr * b + (b - 1) / 2.0])
+    dst = src + motion.vectors[rr, cc][:, ::-1]
+    return src, dst, motion.points_per_block, int(mask.sum())
+
+
+def _covered_blocks(H: np.ndarray, shape: tuple[int, int], block: int) -> np.ndarray:
+    """Blocks of ``cur`` warped by ``H`` that lie wholly inside the warped frame (no black border)."""
+    h, w = shape
+    cover = cv2.warpPerspective(np.ones((h, w), np.uint8), H, (w, h), flags=cv2.INTER_NEAREST)
+    rows, cols = h // block, w // block
+    return cover[: rows * block, : cols * block].reshape(rows, block, cols, block).min(axis=(1, 3)) > 0
+
+
 def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
                   prior: np.ndarray | None = None) -> PairResult:
-    """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess."""
+    """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess.
+
+    When the blocks disagree at ``threshold`` but agree at three times it (a zoom or rotation that one
+    block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
+    the second pass must pass every check on its own."""
     s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
     if s < 1.0:
         size = (round(cur.shape[1] * s), round(cur.shape[0] * s))
         ref = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
         cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
-    b = cfg.block
-    mask = textured_blocks(cur, b, cfg.texture)
-    nblocks = int(mask.sum())
+    nblocks = int(textured_blocks(cur, cfg.block, cfg.texture).sum())
     if nblocks < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "
                                                f"need {cfg.min_blocks}", blocks=nblocks)
     guess = np.zeros(2) if prior is None else np.asarray(prior, float) * s
     if cfg.coarse_range > 0:
         guess = guess + coarse_translation(ref, cur, cfg.coarse_range, cfg.texture)
-    motion = block_motion(ref, cur, block=b, search_range=cfg.range, criterion=cfg.criterion,
-                          search=cfg.search, mask=mask, prediction=np.rint(guess), subpixel=True)
-    ok = motion.evaluated & (motion.curvature > 0)
-    rr, cc = np.nonzero(ok)
-    src = np.column_stack([cc * b + (b - 1) / 2.0, rr * b + (b - 1) / 2.0])
-    vec = motion.vectors[rr, cc]
-    dst = src + vec[:, ::-1]
-    points = motion.points_per_block
+    src, dst, points, _ = _block_vectors(ref, cur, cfg, guess)
     if len(src) < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=nblocks,
                           search_points=points)
     fit = globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
                               seed=seed)
+    pre = np.eye(3)
+    if fit is None or fit.inliers.sum() < cfg.min_inlier_ratio * len(src):
+        loose = globalmotion.ransac(cfg.model, src, dst, threshold=3 * cfg.threshold,
+                                    iterations=cfg.iterations, seed=seed)
+        if loose is not None and loose.inliers.sum() >= cfg.min_inlier_ratio * len(src):
+            pre = loose.H
+            warped = cv2.warpPerspective(cur, pre, cur.shape[::-1], flags=cv2.INTER_LINEAR)
+            src2, dst2, points2, _ = _block_vectors(ref, warped, cfg, np.zeros(2),
+                                                    _covered_blocks(pre, cur.shape, cfg.block))
+            fit2 = globalmotion.ransac(cfg.model, src2, dst2, threshold=cfg.threshold,
+                                       iterations=cfg.iterations, seed=seed) if len(src2) >= cfg.min_blocks \
+                else None
+            if fit2 is not None:
+                fit, src, points = fit2, src2, points + points2
+            else:
+                pre = np.eye(3)
     if fit is None:
         return PairResult(np.eye(3), "failed", "no consistent motion among the blocks", blocks=len(src),
                           search_points=points)
     n_in = int(fit.inliers.sum())
     ratio = n_in / len(src)
     S = np.diag([s, s, 1.0])
-    H = np.linalg.inv(S) @ fit.H @ S
+    H = np.linalg.inv(S) @ fit.H @ pre @ S
     H = H / H[2, 2]
     conf = float(np.clip(ratio * np.exp(-fit.residual / max(cfg.threshold, 1e-6)), 0.0, 1.0))
     common = dict(inliers=n_in, blocks=len(src), residual=round(fit.residual / s, 4), confidence=round(conf, 4),

@@ -131,8 +131,10 @@ def _hypotheses(model: str, src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -
 
 
 def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float = 1.5, iterations: int = 256,
-           seed: int = 0, weights: np.ndarray | None = None) -> Fit | None:
-    """Robust fit of ``model``; None when there are too few correspondences or no consensus."""
+           seed: int = 0, weights: np.ndarray | None = None, confidence: float = 0.999) -> Fit | None:
+    """Robust fit of ``model`` (RANSAC, Fischler & Bolles 1981, with the adaptive sample count of Hartley &
+    Zisserman); None when there are too few correspondences or no consensus. Sampling is seeded, so the
+    result is a pure function of the inputs."""
     m = MIN_POINTS[model]
     n = len(src)
     if n < max(m, 2):
@@ -141,18 +143,27 @@ def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float = 1
     rng = np.random.default_rng(seed)
     idx = np.argsort(rng.random((iterations, n)), axis=1)[:, :m] if n <= 64 else \
         rng.integers(0, n, (iterations, m))
-    hyps = _hypotheses(model, src, dst, idx)
-    good = np.isfinite(hyps).all(axis=(1, 2))
-    if not good.any():
-        return None
-    hyps = hyps[good]
-    proj = hyps @ np.vstack([src.T, np.ones(n)])  # k x 3 x n
-    with np.errstate(all="ignore"):
-        err = np.hypot(proj[:, 0] / proj[:, 2] - dst[:, 0], proj[:, 1] / proj[:, 2] - dst[:, 1])
-    inl = err < threshold
-    score = (inl * w).sum(1)
-    best = inl[int(np.argmax(score))]
-    if best.sum() < max(m, 2):
+    pts = np.vstack([src.T, np.ones(n)])
+    best, best_score, done = None, -1.0, 0
+    while done < iterations:  # chunks of hypotheses, stopping once the standard bound says enough
+        chunk = idx[done: done + 32]
+        done += len(chunk)
+        hyps = _hypotheses(model, src, dst, chunk)
+        hyps = hyps[np.isfinite(hyps).all(axis=(1, 2))]
+        if len(hyps):
+            proj = hyps @ pts  # k x 3 x n
+            with np.errstate(all="ignore"):
+                err = np.hypot(proj[:, 0] / proj[:, 2] - dst[:, 0], proj[:, 1] / proj[:, 2] - dst[:, 1])
+            inl = err < threshold
+            score = (inl * w).sum(1)
+            i = int(np.argmax(score))
+            if score[i] > best_score:
+                best, best_score = inl[i], float(score[i])
+        if best is not None and done < iterations:
+            ratio = best.sum() / n
+            if ratio >= 1.0 or done >= np.log(1 - confidence) / np.log(1 - ratio ** m + 1e-12):
+                break
+    if best is None or best.sum() < max(m, 2):
         return None
     H = fit_least_squares(model, src[best], dst[best], w[best])
     for _ in range(2):  # refit on the consensus of the refined model

@@ -1,9 +1,12 @@
-"""register stage adapter: pairs each frame with the previous readable one and registers the pair.
+"""register stage adapter: pairs each frame with the previous readable one and registers the pair; when that
+pair fails it tries up to ``fallback`` earlier frames (a blurred or glitched frame then costs one frame, not
+the rest of the chain).
 
-Instances share the work round-robin by seq; each keeps the previous frame so it can compute any pair."""
+Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
 from __future__ import annotations
 
 import hashlib
+from collections import deque
 from typing import Iterable, Literal
 
 import msgspec
@@ -30,10 +33,13 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     min_overlap: float = 0.15
     coarse_range: int = 6
     work_width: int = 480
+    fallback: int = 3
 
     def __post_init__(self) -> None:
         if self.block < 4 or self.range < 1:
             raise ValueError("register.block must be >= 4 and register.range >= 1")
+        if self.fallback < 0:
+            raise ValueError("register.fallback must be >= 0")
 
 
 def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
@@ -53,14 +59,16 @@ class RegisterStage(Stage):
 
     def __init__(self, params: RegisterParams, ctx) -> None:
         super().__init__(params, ctx)
-        self.cfg = RegisterConfig(**msgspec.to_builtins(params))
+        core = msgspec.to_builtins(params)
+        core.pop("fallback")
+        self.cfg = RegisterConfig(**core)
         self.seed0 = int(hashlib.sha256(msgspec.json.encode(params)).hexdigest()[:8], 16)
-        self.ref: tuple[int, np.ndarray] | None = None
+        self.history: deque[tuple[int, np.ndarray]] = deque(maxlen=1 + params.fallback)
 
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
         frame = inputs.get("frame")
         stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
-        ref_seq = self.ref[0] if self.ref else -1
+        ref_seq = self.history[-1][0] if self.history else -1
         cur = None
         reason = "input frame never arrived"
         if isinstance(frame, Frame) and frame.image is not None:
@@ -75,21 +83,33 @@ class RegisterStage(Stage):
                 self.count("failed")
                 yield "registration", _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
             return
-        ref, self.ref = self.ref, (seq, cur)
+        refs = list(reversed(self.history))
+        self.history.append((seq, cur))
         if not owned:
             return
-        if ref is None:
+        if not refs:
             yield "registration", _registration(seq, stamp, -1, None, "ok", "first frame", "identity",
                                                 confidence=1.0)
             return
-        if ref[1].shape != cur.shape:
-            self.count("failed")
-            yield "registration", _registration(seq, stamp, ref[0], None, "failed",
-                                                "frame size changed", "identity")
-            return
-        res = register_pair(ref[1], cur, self.cfg, seed=(self.seed0 + seq) & 0xFFFFFFFF)
-        if res.status != "ok":
-            self.count("failed")
-        yield "registration", _registration(seq, stamp, ref[0], res.H, res.status, res.reason, self.cfg.model,
-                                            inliers=res.inliers, blocks=res.blocks, residual=res.residual,
-                                            confidence=res.confidence, search_points=res.search_points)
+        tried = []
+        for ref_seq, ref in refs:
+            if ref.shape != cur.shape:
+                tried.append(f"vs {ref_seq}: frame size changed")
+                continue
+            res = register_pair(ref, cur, self.cfg, seed=(self.seed0 + seq) & 0xFFFFFFFF)
+            if res.status == "ok":
+                if tried:
+                    self.count("fallbacks")
+                yield "registration", self._result(seq, stamp, ref_seq, res, "")
+                return
+            tried.append(f"vs {ref_seq}: {res.reason}")
+        self.count("failed")
+        yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].shape == cur.shape else None,
+                                           "; ".join(tried))
+
+    def _result(self, seq: int, stamp: int, ref_seq: int, res, reason: str) -> Registration:
+        if res is None:
+            return _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
+        return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason, self.cfg.model,
+                             inliers=res.inliers, blocks=res.blocks, residual=res.residual,
+                             confidence=res.confidence, search_points=res.search_points)
