@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-
 import signal
 import sys
 from pathlib import Path
@@ -40,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--index", type=int, default=0, help="this instance's index among --instances")
     p.add_argument("--instances", type=int, default=1, help="how many instances share this stage's seqs")
     p.add_argument("--wait-for", default="", help="sources: comma-separated stages to wait for")
+    p.add_argument("--resume", action="store_true",
+                   help="join a stream already under way: start at the first seq received (restarts)")
     _sets(p)
 
     p = sub.add_parser("router", help="run a Zenoh router (what zenohd does)")
@@ -64,8 +64,6 @@ def cmd_stitch(a: argparse.Namespace) -> int:
 
 
 def cmd_stage(a: argparse.Namespace) -> int:
-
-
     import cv2
 
     from pipeline.keys import Namespace
@@ -88,14 +86,13 @@ def cmd_stage(a: argparse.Namespace) -> int:
                        index=a.index, count=a.instances, log_prefix=f"{cls.name}[{instance}]: ")
     session = open_session("client", connect=[a.connect], config_file=a.zenoh_config)
     runner = StageRunner(cls, params, session, ctx, impl=impl,
-                         wait_for=[s for s in a.wait_for.split(",") if s])
+                         wait_for=[s for s in a.wait_for.split(",") if s], resume=a.resume)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: runner.stop.set())
     try:
         return runner.run()
     finally:
         session.close()
-
 
 
 def cmd_router(a: argparse.Namespace) -> int:

@@ -3,8 +3,20 @@ from __future__ import annotations
 
 import signal
 import threading
+from pathlib import Path
+
+import json5
 
 from pipeline.session import DEFAULT_PORT, open_session
+
+
+def config_endpoints(config: str) -> list[str]:
+    """The listen endpoints a JSON5 router config names (for printing; zenoh itself reads the file)."""
+    try:
+        doc = json5.loads(Path(config).read_text())
+    except (OSError, ValueError):
+        return []
+    return list((doc.get("listen") or {}).get("endpoints") or [])
 
 
 def serve(listen: list[str] | None, config: str | None) -> int:
@@ -16,7 +28,7 @@ def serve(listen: list[str] | None, config: str | None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     session = open_session("router", listen=listen, config_file=config)
     try:
-        shown = ", ".join(listen) if listen else f"the endpoints of {config}"
+        shown = ", ".join(listen or config_endpoints(config) or [f"the endpoints of {config}"])
         print(f"flapstitch router {session.zid()} listening on {shown}", flush=True)
         while not stop.wait(0.5):
             pass

@@ -117,7 +117,8 @@ class StageRunner:
 
     def __init__(self, adapter_cls: type[Stage], params: Any, session: zenoh.Session, ctx: StageContext, *,
                  impl: str, wait_for: list[str] | None = None, heartbeat_s: float = 1.0,
-                 queue_size: int = 64, max_pending: int = 512, wait_timeout_s: float = 60.0) -> None:
+                 queue_size: int = 64, max_pending: int = 512, wait_timeout_s: float = 60.0,
+                 resume: bool = False) -> None:
         self.cls = adapter_cls
         self.params = params
         self.session = session
@@ -127,6 +128,7 @@ class StageRunner:
         self.heartbeat_s = heartbeat_s
         self.max_pending = max_pending
         self.wait_timeout_s = wait_timeout_s
+        self.resume = resume
         self.stop = threading.Event()
         self.queue: queue.Queue[tuple[str, Input | None, str, bytes]] = queue.Queue(maxsize=queue_size)
         self.hash = config_hash(adapter_cls.name, impl, params)
@@ -193,8 +195,9 @@ class StageRunner:
             if finished:
                 for out in self.adapter.finish():
                     self.publish(*out)
-                self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance,
-                                                count=self.emitted))
+                # the stream's length (seqs 0..count-1), also when this instance joined late
+                count = self.emitted + self.counters.get("skipped", 0)
+                self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance, count=count))
             self.state = "finished" if finished else "stopped"
         finally:
             self.stop.set()
@@ -299,6 +302,10 @@ class StageRunner:
                 self.report_error(key, str(exc))
                 continue
             seq = msg.seq  # type: ignore[attr-defined]
+            if self.resume and next_seq == 0 and not pending and seq > 0:
+                self.counters["skipped"] = seq  # joined late (a restart): earlier seqs are gone
+                self.ctx.log(f"resuming at seq {seq}")
+                next_seq = seq
             slot = pending.get(seq)
             if seq < next_seq or (slot is not None and inp.name in slot):
                 self.counters["duplicates"] += 1
