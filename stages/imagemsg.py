@@ -11,9 +11,34 @@ class ImageError(ValueError):
     """An image payload that cannot be turned into pixels."""
 
 
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, read without decoding; None if there is none."""
+    i = 2 if data[:2] == b"\xff\xd8" else len(data)
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        length = int.from_bytes(data[i + 2: i + 4], "big")
+        if marker in _SOF:
+            return int.from_bytes(data[i + 7: i + 9], "big"), int.from_bytes(data[i + 5: i + 7], "big")
+        i += 2 + length
+    return None
+
+
 def to_array(img: Image) -> np.ndarray:
-    """Pixels of an Image message: HxW uint8 for mono8, HxWx3 BGR for bgr8 and colour JPEG."""
+    """Pixels of an Image message: HxW uint8 for mono8, HxWx3 BGR for bgr8 and colour JPEG. A JPEG whose
+    header disagrees with the message's size is refused before decoding (no decompression bombs)."""
     if img.encoding == "jpeg":
+        size = jpeg_size(img.data)
+        if size != (img.width, img.height):
+            raise ImageError(f"jpeg header says {size[0]}x{size[1]}, message says {img.width}x{img.height}"
+                             if size else "jpeg payload has no frame header")
         arr = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
         if arr is None:
             raise ImageError("jpeg payload does not decode")

@@ -2,6 +2,7 @@
 and a reason, so it keeps its seq and is reported instead of silently vanishing."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -88,8 +89,14 @@ def count(spec: str) -> int | None:
     if kind == "folder":
         return len(folder_files(Path(spec)))
     cap = open_video(spec)
-    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    cap.release()
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if n <= 0 and os.path.getsize(spec) < 64 << 20:  # raw streams (MJPEG) have no count: grab them
+            n = 0
+            while cap.grab():
+                n += 1
+    finally:
+        cap.release()
     return n if n > 0 else None
 
 

@@ -1,0 +1,48 @@
+"""End-to-end throughput of ``flapstitch stitch``: frames per second on the bundled sample and on
+airplane01.mjpeg (when ../shared/data is present). Prints a table; run it with `make bench`."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("FLAPSTITCH_DATA", ROOT.parent / "shared" / "data"))
+CLIPS = [("sample (120 frames)", ROOT / "recordings" / "airplane01-120.mjpeg"),
+         ("airplane01 (300 frames)", DATA / "video" / "airplane01.mjpeg")]
+
+
+def stitch(source: Path, out: Path, sets: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "pipeline.cli", "stitch", str(source), "-o", str(out)]
+    for s in sets:
+        cmd += ["--set", s]
+    subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True)
+    return json.loads((out / "summary.json").read_text())
+
+
+def main() -> None:
+    sets = sys.argv[1:]
+    print(f"# flapstitch stitch throughput ({platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} cores, Python {platform.python_version()}) {' '.join(sets)}")
+    print(f"{'clip':26} {'frames':>6} {'placed':>6} {'wall s':>7} {'fps':>7}  per-stage ms p50 (capture denoise register fuse mosaic)")
+    for name, clip in CLIPS:
+        if not clip.exists():
+            print(f"{name:26} skipped: {clip} not present")
+            continue
+        runs = []
+        with tempfile.TemporaryDirectory() as tmp:
+            for i in range(3):
+                runs.append(stitch(clip, Path(tmp) / str(i), sets))
+        best = min(runs, key=lambda s: s["wall_s"])
+        ms = " ".join(f"{best['stages'][k]['ms_p50']:.2f}" for k in sorted(best["stages"],
+                      key=lambda k: ["capture", "denoise", "register", "fuse", "mosaic"].index(k.split("/")[0])))
+        print(f"{name:26} {best['frames_in']:6d} {best['frames_placed']:6d} {best['wall_s']:7.2f} "
+              f"{best['fps']:7.1f}  {ms}   (best of 3; wall includes start-up)")
+
+
+if __name__ == "__main__":
+    main()

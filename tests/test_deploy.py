@@ -1,0 +1,57 @@
+"""The shipped deploy/ files: valid Zenoh configs, and the ground + airborne launch files run a real flight
+of the sample across two linked routers (ports moved to free ones so the test never clashes)."""
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import json5
+import pytest
+import zenoh
+
+from conftest import ROOT, flapstitch
+from pipeline.launch import load_plan
+from pipeline.session import free_tcp_port
+
+DEPLOY = ROOT / "deploy"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in DEPLOY.glob("*.json5")))
+def test_zenoh_configs_load(name):
+    doc = json5.loads((DEPLOY / name).read_text())
+    assert doc["mode"] in ("router", "client", "peer")
+    zenoh.Config.from_file(str(DEPLOY / name))  # what zenohd -c reads, with the same parser
+
+
+@pytest.mark.parametrize("name", ["ground.toml", "airborne.toml"])
+def test_launch_files_are_valid(name):
+    plan = load_plan(str(DEPLOY / name), [])
+    assert plan.stages and plan.router
+
+
+def test_ground_and_airborne_launch_files_stitch_the_sample(tmp_path):
+    ground_port, air_port = free_tcp_port(), free_tcp_port()
+    for p in DEPLOY.iterdir():
+        text = p.read_text().replace("7447", str(ground_port)).replace("7448", str(air_port))
+        text = text.replace('"out/ground"', json.dumps(str(tmp_path / "ground")))
+        text = text.replace('"recordings/', '"' + str(ROOT / "recordings") + "/")
+        (tmp_path / p.name).write_text(text)
+    ground = flapstitch("launch", str(tmp_path / "ground.toml"))
+    air = None
+    try:
+        time.sleep(2.0)
+        air = flapstitch("launch", str(tmp_path / "airborne.toml"))
+        _, air_err = air.communicate(timeout=120)
+        assert air.returncode == 0, air_err
+        _, ground_err = ground.communicate(timeout=120)
+        assert ground.returncode == 0, ground_err
+        assert re.search(r"started register/1", ground_err)
+        records = (tmp_path / "ground" / "transforms.jsonl").read_text().splitlines()
+        assert len(records) == 120
+        assert all(json.loads(r)["status"] == "ok" for r in records)
+    finally:
+        for proc in (ground, air):
+            if proc is not None and proc.poll() is None:
+                proc.kill()

@@ -1,0 +1,104 @@
+"""Global motion from block vectors: each model with outliers, and pairwise registration of real frames
+warped by known transforms (sub-pixel shifts, rotations, zoom), including pairs that must fail."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import DATA, need
+from stages.register import globalmotion
+from stages.register.core import RegisterConfig, register_pair
+
+
+def corner_error(H: np.ndarray, G: np.ndarray, shape: tuple[int, int]) -> float:
+    h, w = shape
+    c = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+    return float(np.linalg.norm(globalmotion.apply(H, c) - globalmotion.apply(G, c), axis=1).max())
+
+
+def about_centre(shape, angle_deg=0.0, scale=1.0, tx=0.0, ty=0.0) -> np.ndarray:
+    h, w = shape
+    M = cv2.getRotationMatrix2D((w / 2, h / 2), angle_deg, scale)
+    G = np.vstack([M, [0, 0, 1]])
+    G[0, 2] += tx
+    G[1, 2] += ty
+    return G
+
+
+@pytest.mark.parametrize("model", globalmotion.MODELS)
+def test_ransac_recovers_each_model_despite_outliers(model):
+    rng = np.random.default_rng(1)
+    src = rng.uniform(0, 320, (120, 2))
+    G = {"translation": about_centre((240, 320), 0, 1, 5.5, -3.25),
+         "euclidean": about_centre((240, 320), 4.0, 1, 2, 1),
+         "similarity": about_centre((240, 320), -3.0, 1.05, 1, 2),
+         "affine": np.array([[1.02, 0.03, 4], [-0.02, 0.98, -2], [0, 0, 1]]),
+         "homography": np.array([[1.01, 0.02, 3], [-0.01, 0.99, 1], [1e-5, -2e-5, 1]])}[model]
+    dst = globalmotion.apply(G, src) + rng.normal(0, 0.05, src.shape)
+    bad = rng.choice(len(src), 40, replace=False)  # a third of the blocks on a moving object
+    dst[bad] += rng.uniform(-30, 30, (40, 2))
+    fit = globalmotion.ransac(model, src, dst, threshold=1.0, seed=7)
+    assert fit is not None
+    assert corner_error(fit.H, G, (240, 320)) < 0.2
+    assert not fit.inliers[bad].any() and fit.inliers.sum() >= 75
+
+
+def test_ransac_is_a_pure_function_of_its_seed():
+    rng = np.random.default_rng(3)
+    src = rng.uniform(0, 300, (80, 2))
+    dst = src + rng.normal(0, 2.0, src.shape)
+    a = globalmotion.ransac("homography", src, dst, seed=11)
+    b = globalmotion.ransac("homography", src, dst, seed=11)
+    assert np.array_equal(a.H, b.H) and np.array_equal(a.inliers, b.inliers)
+
+
+CASES = {
+    "subpixel shift": dict(tx=2.6, ty=-1.3),
+    "large shift": dict(tx=-27.4, ty=18.2),
+    "rotation 3 deg": dict(angle_deg=3.0, tx=1.5, ty=0.5),
+    "zoom 8 %": dict(scale=0.92, tx=3.0),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_register_pair_recovers_known_motion_of_a_real_frame(sample_frames, case):
+    img = sample_frames[60]
+    ref = img[20:220, 20:300]
+    G = about_centre(ref.shape, **CASES[case])  # cur pixel -> ref pixel
+    cur = cv2.warpPerspective(ref, G, ref.shape[::-1], flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
+    # cur(x) = ref(G x); its black border blocks are outliers the registration must reject
+    res = register_pair(ref, cur, RegisterConfig(model="homography"), seed=1)
+    assert res.status == "ok", res.reason
+    assert corner_error(res.H, G, ref.shape) < 0.5, res.H
+    assert res.confidence > 0.3
+
+
+def test_real_consecutive_frames_register_with_high_confidence(sample_frames):
+    oks = [register_pair(sample_frames[k - 1], sample_frames[k], RegisterConfig(), seed=k).status
+           for k in range(1, 40)]
+    assert oks.count("ok") == len(oks)
+
+
+def test_unrelated_images_fail_instead_of_giving_a_wrong_transform(sample_frames):
+    rng = np.random.default_rng(5)
+    noise = cv2.GaussianBlur(rng.integers(0, 255, sample_frames[0].shape).astype(np.uint8), (0, 0), 1.5)
+    res = register_pair(sample_frames[0], noise, RegisterConfig(), seed=1)
+    assert res.status == "failed" and res.reason
+
+
+def test_frames_of_different_real_videos_fail(sample_frames):
+    cap = cv2.VideoCapture(str(need(DATA / "video" / "test3.mp4")))
+    ok, other = cap.read()
+    assert ok
+    other = cv2.resize(cv2.cvtColor(other, cv2.COLOR_BGR2GRAY), sample_frames[0].shape[::-1])
+    for k in (0, 50, 100):
+        res = register_pair(sample_frames[k], other, RegisterConfig(), seed=k)
+        assert res.status == "failed", res.H
+
+
+def test_too_small_overlap_fails(sample_frames):
+    img = sample_frames[80]
+    ref, cur = img[:, :170], img[:, 150:320]  # 20 px of 170 in common
+    res = register_pair(np.ascontiguousarray(ref), np.ascontiguousarray(cur), RegisterConfig(), seed=1)
+    assert res.status == "failed"
