@@ -22,7 +22,7 @@ import zenoh
 from pipeline import __version__
 from pipeline.keys import Namespace
 from pipeline.params import config_hash, to_json
-from schemas import DecodeError, EndOfStream, ErrorReport, StageStatus, decode, encode
+from schemas import DecodeError, EndOfStream, ErrorReport, StageStatus, decode, encode, peek
 from schemas.messages import Message
 
 Output = tuple[str, Message]
@@ -118,7 +118,7 @@ class StageRunner:
     def __init__(self, adapter_cls: type[Stage], params: Any, session: zenoh.Session, ctx: StageContext, *,
                  impl: str, wait_for: list[str] | None = None, heartbeat_s: float = 1.0,
                  queue_size: int = 64, max_pending: int = 512, wait_timeout_s: float = 60.0,
-                 resume: bool = False) -> None:
+                 resume: bool = False, window: int = 128) -> None:
         self.cls = adapter_cls
         self.params = params
         self.session = session
@@ -129,6 +129,9 @@ class StageRunner:
         self.max_pending = max_pending
         self.wait_timeout_s = wait_timeout_s
         self.resume = resume
+        self.window = window
+        self._sink_seq = -1
+        self._sink_cv = threading.Condition()
         self.stop = threading.Event()
         self.queue: queue.Queue[tuple[str, Input | None, str, bytes]] = queue.Queue(maxsize=queue_size)
         self.hash = config_hash(adapter_cls.name, impl, params)
@@ -251,7 +254,34 @@ class StageRunner:
                     raise TimeoutError("no subscriber for the stream output appeared")
                 time.sleep(0.02)
 
+    def _on_sink(self, sample: zenoh.Sample) -> None:
+        try:
+            head = peek(sample.payload.to_bytes())
+        except DecodeError:
+            return
+        if head.type != EndOfStream.__struct_config__.tag:
+            with self._sink_cv:
+                self._sink_seq = max(self._sink_seq, head.seq)
+                self._sink_cv.notify_all()
+
+    def _await_credit(self, seq: int) -> None:
+        """Offline sources stay at most ``window`` frames ahead of the last stage they wait for, so no
+        consumer's reorder buffer overflows on a long flight (lossless back-pressure end to end)."""
+        with self._sink_cv:
+            while seq - self._sink_seq > self.window and not self.stop.is_set():
+                self._sink_cv.wait(0.1)
+
     def _run_source(self) -> bool:
+        sink = None
+        if self.wait_for and self.window > 0:
+            sink = self.session.declare_subscriber(self.ctx.ns.key(self.wait_for[-1], "*"), self._on_sink)
+        try:
+            return self._produce_all(sink is not None)
+        finally:
+            if sink is not None:
+                sink.undeclare()
+
+    def _produce_all(self, paced: bool) -> bool:
         self._wait_for_peers()
         assert self.adapter is not None
         produced = self.adapter.produce(self.stop)
@@ -261,6 +291,10 @@ class StageRunner:
                 out = next(produced)
             except StopIteration:
                 return not self.stop.is_set()
+            if paced and out[0] == self.cls.stream_output:
+                waited = time.perf_counter()
+                self._await_credit(getattr(out[1], "seq", 0))
+                t0 += time.perf_counter() - waited  # time spent waiting for credit is not work
             with self._lock:
                 self.publish(*out)
                 if out[0] == self.cls.stream_output:
