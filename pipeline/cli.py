@@ -27,6 +27,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", default="stitch", help="run name in the key space (default: stitch)")
     _sets(p)
 
+    p.add_argument("--record", choices=["full", "lean", "off"], default="full",
+                   help="what goes into OUT/recording.mcap: every message (full), all but the images after "
+                        "capture (lean: replay regenerates them), or nothing")
+    p.add_argument("--instances", action="append", default=[], metavar="STAGE=N",
+                   help="run N instances of a shardable stage (repeatable), e.g. register=2")
+
+    p = sub.add_parser("replay", help="re-run stages on a recording's messages (optionally verify bit for bit)")
+    p.add_argument("file", help="recording.mcap")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    p.add_argument("--from", dest="from_stage", default="denoise",
+                   help="first stage to run again (default denoise: capture's frames are re-published)")
+    p.add_argument("--rate", default="max", help="pace by capture stamps at this factor (1 = real time) or max")
+    p.add_argument("--verify", action="store_true", help="compare every regenerated message with the recording")
+    p.add_argument("--variant", help="which variant of the recording to replay, if it holds several")
+    p.add_argument("--record", choices=["full", "lean", "off"], default="full")
+    _sets(p)
+
+    p = sub.add_parser("inspect", help="topics, counts, rates, gaps and configs of a recording")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    p = sub.add_parser("record", help="record a running pipeline to MCAP until Ctrl-C")
+    p.add_argument("-o", "--out", required=True, help="output .mcap file")
+    p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"router endpoint (default {DEFAULT_CONNECT})")
+    p.add_argument("--key", default="fs/**", help="key expression to record (default fs/**: every run)")
+    p.add_argument("--split-mb", type=float, default=0, help="start a new file after this many MB")
+    p.add_argument("--split-s", type=float, default=0, help="start a new file after this many seconds")
+
     p = sub.add_parser("stage", help="run one stage process connected to a router")
     p.add_argument("name", help="capture, denoise, register, fuse, mosaic, or module:Class")
     p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"router endpoint (default {DEFAULT_CONNECT})")
@@ -52,9 +80,19 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _instances(items: list[str]) -> dict[str, int]:
+    out = {}
+    for item in items:
+        name, _, n = item.partition("=")
+        if not n.isdigit() or int(n) < 1:
+            raise UserError(f"--instances {item!r} is not of the form stage=N (e.g. register=2)")
+        out[name] = int(n)
+    return out
+
+
 def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
-    summary = stitch(a.source, a.out, a.set, run=a.run)
+    summary = stitch(a.source, a.out, a.set, run=a.run, record=a.record, instances=_instances(a.instances))
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
@@ -95,6 +133,36 @@ def cmd_stage(a: argparse.Namespace) -> int:
         session.close()
 
 
+def cmd_replay(a: argparse.Namespace) -> int:
+    from pipeline.params import parse_sets
+    from pipeline.replay import replay
+    from stages.registry import ORDER
+    summary, code = replay(a.file, a.out, from_stage=a.from_stage, rate=a.rate, sets=parse_sets(a.set, ORDER),
+                           verify=a.verify, variant=a.variant, record=a.record)
+    print(f"replayed {summary['frames_in']} frames from {a.file}: placed {summary['frames_placed']} "
+          f"({summary['frames_failed']} failed) in {summary['wall_s']:.1f} s")
+    print(f"mosaic: {Path(a.out) / 'mosaic.png'}")
+    if a.verify:
+        v = summary["verify"]
+        if not v["first_difference"]:
+            print(f"verify: {v['compared']} messages compared, all identical")
+        else:
+            print(f"verify: {v['compared']} messages compared; differing: "
+                  + ", ".join(f"{t} ({c})" for t, c in sorted(v["differing_topics"].items())))
+            print(f"verify: first difference: {v['first_difference']}")
+    return code
+
+
+def cmd_inspect(a: argparse.Namespace) -> int:
+    from pipeline.inspect import inspect
+    return inspect(a.file, a.json)
+
+
+def cmd_record(a: argparse.Namespace) -> int:
+    from pipeline.recorder import record
+    return record(a.out, a.connect, a.key, split_mb=a.split_mb, split_s=a.split_s)
+
+
 def cmd_router(a: argparse.Namespace) -> int:
     from pipeline.router import serve
     return serve(a.listen, a.config)
@@ -105,7 +173,8 @@ def cmd_launch(a: argparse.Namespace) -> int:
     return launch(a.file, a.set)
 
 
-COMMANDS = {"stitch": cmd_stitch, "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
+COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
+            "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
 
 
 def main(argv: list[str] | None = None) -> int:

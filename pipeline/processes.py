@@ -1,8 +1,10 @@
 """Starting stage processes: the command line and environment every launcher uses."""
 from __future__ import annotations
 
+import ctypes
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -45,11 +47,21 @@ def stage_command(name: str, *, connect: str, ns: Namespace, input_variant: str 
     return cmd + set_items(name, values or {})
 
 
+def _die_with_parent() -> None:
+    """In the child (Linux): get SIGTERM when the parent dies, even by SIGKILL, so no stage outlives the
+    orchestrator and its embedded router."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def spawn(cmd: list[str], log: Path | None) -> tuple[subprocess.Popen, IO[bytes] | None]:
-    """Start a child in its own process group, stderr to ``log`` (or inherited)."""
+    """Start a child in its own process group (Ctrl-C reaches only the parent, which stops the children in
+    order), stderr to ``log`` (or inherited)."""
     fh = open(log, "ab") if log else None
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh or None, stderr=fh or None, env=child_env(),
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     return proc, fh
 
 

@@ -15,8 +15,8 @@ from typing import Any
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from pipeline import __version__
-from schemas import MESSAGE_TYPES, DecodeError, StageStatus, decode, json_schema, peek
+from pipeline import __version__, foxglove
+from schemas import MESSAGE_TYPES, DecodeError, MosaicPreview, StageStatus, decode, json_schema, peek
 
 PROFILE = "flapstitch"
 
@@ -24,8 +24,10 @@ PROFILE = "flapstitch"
 class Recorder:
     """Writes messages to an MCAP file; thread-safe (Zenoh callbacks arrive on several threads)."""
 
-    def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_s: float = 1.0) -> None:
+    def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_s: float = 1.0,
+                 skip: tuple[str, ...] = ()) -> None:
         self.path = Path(path)
+        self.skip = skip  # key suffixes not to record
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -58,6 +60,8 @@ class Recorder:
 
     def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
         """Record one message; a payload that is not a known message is kept on a schemaless channel."""
+        if self.skip and key.endswith(self.skip):
+            return
         try:
             head = peek(payload)
             tag = head.type if head.type in MESSAGE_TYPES else ""
@@ -77,10 +81,28 @@ class Recorder:
             self.bytes += len(payload)
             if tag == StageStatus.__struct_config__.tag:
                 self._note_config(payload)
+            elif tag == MosaicPreview.__struct_config__.tag:
+                self._write_foxglove(key, payload, log_time)
             now = time.monotonic()
             if now - self._last_flush >= self._flush_s:
                 self._flush_chunk()
                 self._last_flush = now
+
+    def _write_foxglove(self, key: str, payload: bytes, log_time: int) -> None:
+        try:
+            preview = decode(payload, MosaicPreview)
+        except DecodeError:
+            return
+        if preview.image.encoding != "jpeg":
+            return
+        topic = key + foxglove.TOPIC_SUFFIX
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._writer.register_schema(foxglove.SCHEMA_NAME, "protobuf", foxglove.descriptor_set())
+            cid = self._writer.register_channel(topic, "protobuf", sid)
+            self._channels[topic] = cid
+        self._writer.add_message(cid, log_time=log_time, data=foxglove.compressed_image(preview),
+                                 publish_time=preview.stamp_ns, sequence=preview.seq & 0xFFFFFFFF)
 
     def _note_config(self, payload: bytes) -> None:
         try:
@@ -116,3 +138,49 @@ class Recorder:
             self._closed = True
             self._writer.finish()
             self._fh.close()
+
+
+def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: float = 0) -> int:
+    """``flapstitch record``: record ``key`` from a running router until Ctrl-C/SIGTERM, optionally
+    splitting into numbered files by size or duration."""
+    import signal
+
+    from pipeline.session import open_session
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    base = Path(out)
+    part = 0
+
+    def path() -> Path:
+        return base if not (split_mb or split_s) else base.with_name(f"{base.stem}-{part:03d}{base.suffix}")
+
+    session = open_session("client", connect=[connect])
+    current = Recorder(path())
+    lock = threading.Lock()
+    started = time.monotonic()
+
+    def on_sample(sample) -> None:
+        with lock:
+            current.write(str(sample.key_expr), sample.payload.to_bytes())
+
+    sub = session.declare_subscriber(key, on_sample)
+    print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
+    try:
+        while not stop.wait(0.5):
+            due = (split_mb and current.bytes >= split_mb * 1e6) or (split_s and time.monotonic() - started >= split_s)
+            if due:
+                with lock:
+                    current.close()
+                    part += 1
+                    current = Recorder(path())
+                    started = time.monotonic()
+                print(f"recording continues in {path()}", flush=True)
+    finally:
+        sub.undeclare()
+        with lock:
+            current.close()
+        session.close()
+    print(f"recorded {current.messages} messages to {path()}", flush=True)
+    return 0

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline import __version__
 from pipeline.errors import UserError
 from pipeline.keys import Namespace, run_wildcard
 from pipeline.params import parse_sets, resolve
@@ -19,6 +20,9 @@ from pipeline.recorder import Recorder
 from pipeline.session import free_tcp_port, open_session
 from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
 from stages.registry import ORDER, load
+
+# `--record lean`: the images after capture are left out (replay regenerates them); everything else stays
+LEAN_SKIP = ("/denoise/frame", "/fuse/frame")
 
 
 @dataclass
@@ -81,11 +85,11 @@ def preflight(values: dict[str, dict[str, Any]]) -> int | None:
 
 
 def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace, label: str,
-                 expected: int | None, record: bool = True, instances: dict[str, int] | None = None,
-                 feed=None, timeout_s: float = 600.0) -> dict[str, Any]:
+                 expected: int | None, record: str = "full", instances: dict[str, int] | None = None,
+                 feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the stages listed in ``values`` (in pipeline order) on an embedded router until the mosaic's end
-    of stream; ``feed`` (if given) replaces capture: it is called with the router session once the stages
-    are up and must publish the source messages."""
+    of stream; ``feed`` (if given) replaces capture: it is called (on its own thread) with the router session
+    and the Watch once the stages are up, and must publish the source messages."""
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -94,7 +98,10 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     t0 = time.monotonic()
     router = open_session("router", listen=[endpoint])
-    recorder = Recorder(out / "recording.mcap") if record else None
+    recorder = Recorder(out / "recording.mcap", skip=LEAN_SKIP if record == "lean" else ()) \
+        if record != "off" else None
+    if recorder and meta:
+        recorder.add_metadata("run", meta)
     watch = Watch()
     subs = [router.declare_subscriber(f"fs/{ns.run}/{ns.variant}/*/*/status", watch.on_status),
             router.declare_subscriber(ns.key("mosaic", "update"), watch.on_update),
@@ -104,7 +111,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         subs.append(recorder.attach(router, run_wildcard(ns.run)))
     procs: dict[str, tuple[subprocess.Popen, Path]] = {}
     handles = []
-    stages = [s for s in ORDER if s in values]
+    stages = [s for s in ORDER if s in values and (feed is None or s != "capture")]
     downstream = [s for s in stages if s != "capture"]
     progress = Progress(label, expected)
     try:
@@ -118,6 +125,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 procs[f"{name}/{i}"] = (proc, log)
                 handles.append(fh)
         _wait_alive(router, ns, downstream, procs, time.monotonic() + 120)
+        feeder_error: list[BaseException] = []
         if feed is None:
             log = logs / "capture-0.log"
             cmd = stage_command("capture", connect=endpoint, ns=ns, values=values.get("capture", {}),
@@ -126,10 +134,17 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             procs["capture/0"] = (proc, log)
             handles.append(fh)
         else:
-            feed(router)
+            def run_feed() -> None:
+                try:
+                    feed(router, watch)
+                except BaseException as exc:  # noqa: BLE001 - reported by the main loop
+                    feeder_error.append(exc)
+            threading.Thread(target=run_feed, name="feed", daemon=True).start()
         last, last_change = -1, time.monotonic()
         while not watch.done.is_set():
             _check_processes(procs)
+            if feeder_error:
+                raise feeder_error[0]
             if watch.updates != last:
                 last, last_change = watch.updates, time.monotonic()
                 progress.update(last)
@@ -212,13 +227,16 @@ def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> di
     }
 
 
-def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch") -> dict[str, Any]:
+def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch", record: str = "full",
+           instances: dict[str, int] | None = None) -> dict[str, Any]:
     """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
     out_dir = Path(out).resolve()
     values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
     expected = preflight(values)
     ns = Namespace(run, "main")
-    summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected)
+    summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
+                           instances=instances, meta={"command": "stitch", "source": source, "sets": sets or [],
+                                                      "version": __version__})
     summary["source"] = source
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -1,0 +1,85 @@
+"""Reading a flapstitch MCAP recording, also one cut short by a crash.
+
+A complete file and a truncated one are read the same way: records streamed from the start (the mcap
+stream reader, unsorted, no summary needed), stopping cleanly at the first record that is cut off. What
+was readable is returned together with why reading stopped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from pipeline.errors import UserError
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """One recorded message: its key expression (the channel topic) and payload."""
+
+    topic: str
+    schema: str
+    encoding: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+@dataclass
+class Recording:
+    path: Path
+    messages: list[Recorded] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)  # name -> (encoding, data)
+    complete: bool = False
+    stopped: str = ""
+
+    def topics(self) -> dict[str, list[Recorded]]:
+        out: dict[str, list[Recorded]] = {}
+        for m in self.messages:
+            out.setdefault(m.topic, []).append(m)
+        return out
+
+    def configs(self) -> dict[str, dict[str, str]]:
+        """Recorded stage configurations, by ``stage/instance``."""
+        return {k.split("/", 1)[1]: v for k, v in self.metadata.items() if k.startswith("config/")}
+
+
+def read(path: str | Path) -> Recording:
+    """Everything readable in ``path``; ``complete`` is False for a file cut short (``stopped`` says why)."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"recording {path} does not exist")
+    rec = Recording(p)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(p, "rb") as fh:
+        try:
+            for r in StreamReader(fh, validate_crcs=True).records:
+                if isinstance(r, Schema):
+                    schemas[r.id] = r
+                    rec.schemas[r.name] = (r.encoding, r.data)
+                elif isinstance(r, Channel):
+                    channels[r.id] = r
+                elif isinstance(r, Message):
+                    ch = channels.get(r.channel_id)
+                    if ch is None:
+                        continue
+                    sc = schemas.get(ch.schema_id)
+                    rec.messages.append(Recorded(ch.topic, sc.name if sc else "", ch.message_encoding,
+                                                 r.log_time, r.publish_time, r.sequence, r.data))
+                elif isinstance(r, Metadata):
+                    rec.metadata[r.name] = dict(r.metadata)
+                elif isinstance(r, (DataEnd, Footer)):
+                    rec.complete = True
+        except Exception as exc:  # noqa: BLE001 - a record cut off mid-way raises whatever the parser meets
+            if not rec.messages and not channels and "magic" in str(exc).lower():
+                raise UserError(f"{path} is not an MCAP file") from None
+            rec.stopped = f"{type(exc).__name__}: {exc}"
+            rec.complete = False
+    if not rec.complete and not rec.stopped:
+        rec.stopped = "file ends without a footer (the recorder did not close it)"
+    return rec

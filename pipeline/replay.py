@@ -1,0 +1,194 @@
+"""``flapstitch replay FILE -o OUT``: re-publish a recording's upstream messages into fresh downstream
+stages, write the outputs of a run, and (``--verify``) compare every regenerated message with the recorded one.
+
+``--from STAGE`` names the first stage that runs again (default ``denoise``): the recorded outputs of the
+stages before it (for the default, capture's frames and attitude) are re-published, in recorded order, paced
+by their capture stamps (``--rate R``) or as fast as the pipeline takes them (``--rate max``), never more
+than a window of frames ahead of the mosaic, so nothing is lost either way.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import zenoh
+
+from pipeline import __version__
+from pipeline.errors import UserError
+from pipeline.keys import Namespace
+from pipeline.params import resolve
+from pipeline.recording import Recorded, Recording, read
+from pipeline.stitch import Watch, run_pipeline
+from schemas import DecodeError, EndOfStream, decode_any, encode
+from stages.registry import ORDER, load
+
+WINDOW = 128
+
+
+def _parse_topic(topic: str) -> tuple[str, str, str, str] | None:
+    """(run, variant, stage, output) of a stream key ``fs/run/variant/stage/output``; None otherwise."""
+    parts = topic.split("/")
+    if len(parts) != 5 or parts[0] != "fs" or parts[3] not in ORDER:
+        return None
+    return parts[1], parts[2], parts[3], parts[4]
+
+
+def namespace_of(rec: Recording, variant: str | None) -> Namespace:
+    found = {(p[0], p[1]) for m in rec.messages if (p := _parse_topic(m.topic)) and p[2] == "capture"}
+    if variant:
+        found = {f for f in found if f[1] == variant}
+    if not found:
+        raise UserError(f"{rec.path} holds no capture messages" + (f" of variant {variant}" if variant else ""))
+    if len(found) > 1:
+        raise UserError(f"{rec.path} holds several pipelines ({', '.join(sorted('/'.join(f) for f in found))}); "
+                        "pick one with --variant")
+    return Namespace(*found.pop())
+
+
+def stage_values(rec: Recording, stages: list[str], sets: dict[str, dict[str, Any]], out: Path
+                 ) -> dict[str, dict[str, Any]]:
+    """The recorded configuration of each stage to re-run, with ``--set`` on top, validated."""
+    configs = rec.configs()
+    values: dict[str, dict[str, Any]] = {}
+    for stage in stages:
+        recorded = configs.get(f"{stage}/0", {}).get("config")
+        vals = json.loads(recorded) if recorded else {}
+        vals.update(sets.get(stage, {}))
+        if stage == "mosaic":
+            vals["output_dir"] = str(out)
+        resolve(stage, load(stage)[0].Params, vals)
+        values[stage] = vals
+    return values
+
+
+def upstream_messages(rec: Recording, ns: Namespace, upstream: list[str]) -> tuple[list[Recorded], int]:
+    """The recorded stream messages of ``upstream`` stages, cut to the seqs every stream holds (a file cut
+    short by a crash replays its complete prefix), and that prefix's length."""
+    chosen, streams = [], {}
+    for m in rec.messages:
+        p = _parse_topic(m.topic)
+        if p is None or (p[0], p[1]) != (ns.run, ns.variant) or p[2] not in upstream or p[3] == "eos":
+            continue
+        chosen.append(m)
+        if p[3] == load(p[2])[0].stream_output:
+            streams.setdefault(m.topic, set()).add(m.sequence)
+    if not streams:
+        raise UserError(f"{rec.path} holds no recorded output of {', '.join(upstream)} to replay")
+    n = min(next(i for i in range(len(s) + 1) if i not in s) for s in streams.values())
+    return sorted((m for m in chosen if m.sequence < n), key=lambda m: m.log_time), n
+
+
+def make_feed(msgs: list[Recorded], n: int, upstream: list[str], ns: Namespace, rate: float | None):
+    def feed(session: zenoh.Session, watch: Watch) -> None:
+        pubs: dict[str, zenoh.Publisher] = {}
+        t0, s0 = time.monotonic(), msgs[0].publish_time if msgs else 0
+        for m in msgs:
+            while m.sequence - watch.updates > WINDOW and not watch.done.is_set():
+                time.sleep(0.002)
+            if rate:
+                delay = (m.publish_time - s0) / 1e9 / rate - (time.monotonic() - t0)
+                if delay > 0:
+                    time.sleep(delay)
+            pub = pubs.get(m.topic)
+            if pub is None:
+                pub = pubs[m.topic] = session.declare_publisher(
+                    m.topic, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            pub.put(m.data)
+        for stage in upstream:
+            session.put(ns.key(stage, "eos"), encode(EndOfStream(stage=stage, instance="replay", count=n)),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+    return feed
+
+
+def _first_difference(a: Any, b: Any, path: str = "") -> str:
+    if type(a) is not type(b):
+        return f"{path or '.'}: {a!r} vs {b!r}"
+    if isinstance(a, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{path}.{k}")
+    if isinstance(a, list):
+        if len(a) != len(b):
+            return f"{path}: {len(a)} items vs {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            if x != y:
+                return _first_difference(x, y, f"{path}[{i}]")
+    if isinstance(a, bytes):
+        i = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+        return f"{path}: bytes differ from offset {i}"
+    return f"{path or '.'}: {a!r} vs {b!r}"
+
+
+def compare(old: Recording, new: Recording, stages: list[str], n: int) -> dict[str, Any]:
+    """Compare the regenerated stream messages of ``stages`` (seq < n) with the recorded ones, on the topics
+    the recording holds: how many were compared, which topics differ (and in how many messages), and the
+    first difference (topic, seq, field)."""
+    def index(rec: Recording) -> dict[tuple[str, int, str], bytes]:
+        out = {}
+        for m in rec.messages:
+            p = _parse_topic(m.topic)
+            if p and p[2] in stages and (m.sequence < n or p[3] == "eos"):
+                inst = decode_any(m.data).instance if p[3] == "eos" else ""  # type: ignore[attr-defined]
+                out[(m.topic, 0 if inst else m.sequence, inst)] = m.data
+        return out
+    a, b = index(old), index(new)
+    topics = {k[0] for k in a}
+    differing: dict[str, int] = {}
+    first = ""
+    for key in sorted(a, key=lambda k: (k[1], ORDER.index(k[0].split("/")[3]), k[0], k[2])):
+        topic, seq, inst = key
+        where = f"{topic} seq {seq}" + (f" instance {inst}" if inst else "")
+        if a[key] == b.get(key):
+            continue
+        differing[topic] = differing.get(topic, 0) + 1
+        if first:
+            continue
+        if key not in b:
+            first = f"{where}: recorded but not regenerated"
+            continue
+        try:
+            diff = _first_difference(msgspec.to_builtins(decode_any(a[key])), msgspec.to_builtins(decode_any(b[key])))
+        except DecodeError as exc:
+            diff = str(exc)
+        first = f"{where}: field {diff}"
+    if old.complete:
+        for key in sorted(set(b) - set(a)):
+            if key[0] in topics:
+                differing[key[0]] = differing.get(key[0], 0) + 1
+                first = first or f"{key[0]} seq {key[1]}: regenerated but not in the recording"
+    return {"compared": len(a), "differing_topics": differing, "first_difference": first or None}
+
+
+def replay(file: str, out: str, *, from_stage: str = "denoise", rate: str = "max",
+           sets: dict[str, dict[str, Any]] | None = None, verify: bool = False, variant: str | None = None,
+           record: str = "full") -> tuple[dict[str, Any], int]:
+    if from_stage not in ORDER[1:]:
+        raise UserError(f"--from {from_stage}: the first stage to run again is one of {', '.join(ORDER[1:])}")
+    try:
+        speed = None if rate == "max" else float(rate)
+    except ValueError:
+        speed = -1.0
+    if speed is not None and not speed > 0:
+        raise UserError(f"--rate {rate}: give a positive factor (1 = recorded speed) or max")
+    rec = read(file)
+    ns = namespace_of(rec, variant)
+    i = ORDER.index(from_stage)
+    upstream, downstream = ORDER[:i], ORDER[i:]
+    out_dir = Path(out).resolve()
+    values = stage_values(rec, downstream, sets or {}, out_dir)
+    msgs, n = upstream_messages(rec, ns, upstream)
+    summary = run_pipeline(values, out_dir, ns=ns, label="replay", expected=n, record=record,
+                           feed=make_feed(msgs, n, upstream, ns, speed),
+                           meta={"command": "replay", "source": str(file), "from": from_stage, "rate": rate,
+                                 "sets": json.dumps(sets or {}), "version": __version__})
+    summary.update(source=str(file), replayed_from=from_stage, rate=rate, frames_in=n,
+                   recording_complete=rec.complete)
+    code = 0
+    if verify:
+        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), downstream, n)
+        code = 1 if summary["verify"]["first_difference"] else 0
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary, code

@@ -1,0 +1,159 @@
+"""MCAP recording and replay: bit-identical outputs whatever the rate, the scheduling and the instance
+count; a changed parameter changes only what depends on it; a recording cut by SIGKILL is readable and
+replays; previews decode with the published Foxglove schema."""
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
+from mcap.reader import make_reader
+
+from conftest import AIRPLANE, ROOT, SAMPLE, flapstitch, need, run_cli
+from pipeline.recording import read
+
+SHIPPED = ROOT / "recordings" / "airplane01-120.mcap"
+
+
+def stitch(out: Path, *args: str, source: Path = SAMPLE) -> Path:
+    r = run_cli("stitch", str(source), "-o", str(out), *args)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def replay(rec: Path, out: Path, *args: str) -> tuple[int, str, dict]:
+    r = run_cli("replay", str(rec), "-o", str(out), *args)
+    assert "Traceback" not in r.stderr, r.stderr
+    return r.returncode, r.stdout, json.loads((out / "summary.json").read_text()) if r.returncode in (0, 1) else {}
+
+
+def same_outputs(a: Path, b: Path) -> None:
+    assert (a / "transforms.jsonl").read_bytes() == (b / "transforms.jsonl").read_bytes()
+    ma, mb = cv2.imread(str(a / "mosaic.png")), cv2.imread(str(b / "mosaic.png"))
+    assert ma.shape == mb.shape and np.array_equal(ma, mb)
+
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory) -> Path:
+    return stitch(tmp_path_factory.mktemp("stitch") / "run")
+
+
+def test_replay_verify_reproduces_the_stitch_bit_for_bit(sample_run, tmp_path):
+    code, out, summary = replay(sample_run / "recording.mcap", tmp_path / "max", "--verify")
+    assert code == 0, out
+    assert "all identical" in out and summary["verify"]["compared"] > 400
+    same_outputs(sample_run, tmp_path / "max")
+
+
+def test_paced_and_unpaced_replays_give_identical_outputs(sample_run, tmp_path):
+    code, _, paced = replay(sample_run / "recording.mcap", tmp_path / "paced", "--rate", "1", "--verify")
+    assert code == 0
+    assert paced["wall_s"] >= 119 / 25  # really paced by the capture stamps (120 frames at 25 fps)
+    same_outputs(sample_run, tmp_path / "paced")
+
+
+def test_replay_from_register_reuses_the_recorded_denoised_frames(sample_run, tmp_path):
+    code, out, summary = replay(sample_run / "recording.mcap", tmp_path / "reg", "--from", "register", "--verify")
+    assert code == 0, out
+    assert "denoise/0" not in summary["stages"] and "register/0" in summary["stages"]
+    same_outputs(sample_run, tmp_path / "reg")
+
+
+def test_a_changed_parameter_changes_only_what_depends_on_it(sample_run, tmp_path):
+    code, out, summary = replay(sample_run / "recording.mcap", tmp_path / "full", "--verify",
+                                "--set", "register.search=full")
+    assert code == 1
+    differing = summary["verify"]["differing_topics"]
+    assert any(t.endswith("register/registration") for t in differing)
+    assert not any("/denoise/" in t for t in differing)
+    assert "register/registration seq 1: field .H" in summary["verify"]["first_difference"]
+
+
+def test_two_register_instances_give_the_same_outputs_as_one(sample_run, tmp_path):
+    two = stitch(tmp_path / "two", "--instances", "register=2")
+    summary = json.loads((two / "summary.json").read_text())
+    assert {"register/0", "register/1"} <= set(summary["stages"])
+    assert summary["stages"]["register/0"]["counters"]["processed"] == 60
+    same_outputs(sample_run, two)
+
+
+def test_airplane01_stitch_then_replay_verify(tmp_path):
+    run = stitch(tmp_path / "run", "--record", "lean", source=need(AIRPLANE))
+    code, out, _ = replay(run / "recording.mcap", tmp_path / "replay", "--verify")
+    assert code == 0, out
+    same_outputs(run, tmp_path / "replay")
+
+
+def test_a_recording_cut_by_sigkill_is_inspected_and_replayed(tmp_path):
+    out = tmp_path / "killed"
+    proc = flapstitch("stitch", str(SAMPLE), "-o", str(out))
+    mcap = out / "recording.mcap"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not mcap.exists() or mcap.stat().st_size < 12_000_000):
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)  # the recorder lives in the stitch process
+    proc.wait(10)
+    r = run_cli("inspect", str(mcap), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["complete"] is False and info["messages"] > 20
+    frames = info["topics"]["fs/stitch/main/capture/frame"]["messages"]
+    assert 10 < frames < 120
+    human = run_cli("inspect", str(mcap))
+    assert "INCOMPLETE" in human.stdout and "recovered" in human.stdout
+    code, text, summary = replay(mcap, tmp_path / "replay", "--verify")
+    assert code == 0, text
+    assert 0 < summary["frames_in"] <= frames and summary["frames_placed"] == summary["frames_in"]
+    assert summary["recording_complete"] is False
+
+
+def test_previews_decode_with_the_published_foxglove_schema(sample_run):
+    with open(sample_run / "recording.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        images = [(schema, channel, msg) for schema, channel, msg in reader.iter_messages()
+                  if schema is not None and schema.name == "foxglove.CompressedImage"]
+    assert len(images) >= 4
+    schema, channel, msg = images[-1]
+    assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+    fds = FileDescriptorSet.FromString(schema.data)
+    assert "foxglove/CompressedImage.proto" in [f.name for f in fds.file]
+    img = CompressedImage.FromString(msg.data)
+    assert img.format == "jpeg" and img.timestamp.ToNanoseconds() == msg.publish_time
+    pixels = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR)
+    assert pixels is not None and pixels.shape[1] > 320
+
+
+def test_the_shipped_sample_recording_replays(tmp_path):
+    info = read(SHIPPED)
+    assert info.complete and SHIPPED.stat().st_size < 5_000_000
+    code, out, summary = replay(SHIPPED, tmp_path / "replay", "--verify")
+    assert code in (0, 1), out  # 1 would mean another CPU computed different floats: reported, not hidden
+    assert summary["frames_placed"] == 120 and "verify: " in out
+
+
+def test_record_command_records_a_running_pipeline_until_ctrl_c(router, tmp_path):
+    from pipeline.session import open_session
+    from schemas import EndOfStream, encode
+    target = tmp_path / "live.mcap"
+    rec = flapstitch("record", "-o", str(target), "--connect", router, "--key", "fs/t-record/**")
+    try:
+        assert "recording fs/t-record/**" in rec.stdout.readline()
+        time.sleep(1.0)
+        s = open_session("client", connect=[router])
+        for i in range(5):
+            s.put("fs/t-record/main/capture/eos", encode(EndOfStream(stage="capture", instance="0", count=i)))
+            s.put("fs/other/main/capture/eos", encode(EndOfStream(stage="capture", instance="0", count=i)))
+        time.sleep(1.0)
+        s.close()
+    finally:
+        rec.send_signal(signal.SIGINT)
+        rec.wait(20)
+    assert rec.returncode == 0
+    got = read(target)
+    assert got.complete and [m.topic for m in got.messages] == ["fs/t-record/main/capture/eos"] * 5
