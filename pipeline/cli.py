@@ -2,11 +2,15 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import signal
 import sys
 from pathlib import Path
 
 from pipeline.errors import UserError
+
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # our own messages say what is wrong, in one line
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
@@ -54,6 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", default="fs/**", help="key expression to record (default fs/**: every run)")
     p.add_argument("--split-mb", type=float, default=0, help="start a new file after this many MB")
     p.add_argument("--split-s", type=float, default=0, help="start a new file after this many seconds")
+
+    p = sub.add_parser("motion", help="block motion of image B against image A: points per block, PSNR")
+    p.add_argument("a", help="reference image")
+    p.add_argument("b", help="current image")
+    p.add_argument("--vectors", action="store_true", help="include the vector field (dy, dx per block)")
+    _sets(p)
+
+    p = sub.add_parser("register", help="the register stage's transform of image B against image A")
+    p.add_argument("a", help="reference image")
+    p.add_argument("b", help="current image")
+    _sets(p)
 
     p = sub.add_parser("stage", help="run one stage process connected to a router")
     p.add_argument("name", help="capture, denoise, register, fuse, mosaic, or module:Class")
@@ -163,6 +178,23 @@ def cmd_record(a: argparse.Namespace) -> int:
     return record(a.out, a.connect, a.key, split_mb=a.split_mb, split_s=a.split_s)
 
 
+def _register_values(items: list[str]) -> dict:
+    from pipeline.params import parse_sets
+    return parse_sets(items, ["register"]).get("register", {})
+
+
+def cmd_motion(a: argparse.Namespace) -> int:
+    from stages.register.tools import motion
+    print(json.dumps(motion(a.a, a.b, _register_values(a.set), a.vectors)))
+    return 0
+
+
+def cmd_register(a: argparse.Namespace) -> int:
+    from stages.register.tools import register
+    print(json.dumps(register(a.a, a.b, _register_values(a.set))))
+    return 0
+
+
 def cmd_router(a: argparse.Namespace) -> int:
     from pipeline.router import serve
     return serve(a.listen, a.config)
@@ -174,6 +206,7 @@ def cmd_launch(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
+            "motion": cmd_motion, "register": cmd_register,
             "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
 
 

@@ -82,3 +82,14 @@ def test_bad_arguments_are_named():
         block_motion(a, a, criterion="sed")
     with pytest.raises(ValueError, match="search"):
         block_motion(a, a, search="spiral")
+
+
+@pytest.mark.parametrize("search, points", [("full", 225), ("tss", 25), ("ntss", 17), ("4ss", 17),
+                                            ("diamond", 13), ("hexagon", 11), ("arps", 5)])
+def test_zero_motion_costs_the_textbook_number_of_points(sample_frames, search, points):
+    """On a still frame an interior block stops where the papers say: TSS 9+8+8, NTSS's first-step stop
+    9+8, 4SS 9+8, diamond LDSP+SDSP 9+4, hexagon 7+4, ARPS rood centre+4."""
+    img = sample_frames[5]
+    m = block_motion(img, img, search=search, criterion="mad")
+    assert set(np.unique(m.points[1:-1, 1:-1])) == {points}
+    assert np.all(m.vectors[m.evaluated] == 0)

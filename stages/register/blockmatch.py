@@ -57,45 +57,63 @@ class BlockMotion:
         return float(self.points[m].mean()) if m.any() else 0.0
 
 
-@njit(cache=True, nogil=True)
-def _cost(cur, ref, y, x, ry, rx, b, crit):
+@njit(cache=True, nogil=True, fastmath=True)
+def _ncc_cost(cf, rf, w, y, x, ry, rx, b):
+    """1 - zero-mean normalised cross-correlation of two blocks (1 for a flat block)."""
     n = b * b
-    if crit == 3:
-        sa = 0.0
-        sb = 0.0
-        saa = 0.0
-        sbb = 0.0
-        sab = 0.0
-        for i in range(b):
-            for j in range(b):
-                a = float(cur[y + i, x + j])
-                c = float(ref[ry + i, rx + j])
-                sa += a
-                sb += c
-                saa += a * a
-                sbb += c * c
-                sab += a * c
-        va = saa - sa * sa / n
-        vb = sbb - sb * sb / n
-        if va <= 1e-9 or vb <= 1e-9:
-            return 1.0
-        return 1.0 - (sab - sa * sb / n) / np.sqrt(va * vb)
-    acc = 0
-    if crit == 2:
-        for i in range(b):
-            for j in range(b):
-                d = np.int32(cur[y + i, x + j]) - np.int32(ref[ry + i, rx + j])
-                acc += d * d
-        return acc / n
+    sa = 0.0
+    sb = 0.0
+    saa = 0.0
+    sbb = 0.0
+    sab = 0.0
     for i in range(b):
-        for j in range(b):
-            d = np.int32(cur[y + i, x + j]) - np.int32(ref[ry + i, rx + j])
-            acc += d if d >= 0 else -d
-    return float(acc) if crit == 0 else acc / n
+        o1 = np.uint64((y + i) * w + x)
+        o2 = np.uint64((ry + i) * w + rx)
+        for j in range(np.uint64(b)):
+            a = np.float64(cf[o1 + j])
+            c = np.float64(rf[o2 + j])
+            sa += a
+            sb += c
+            saa += a * a
+            sbb += c * c
+            sab += a * c
+    va = saa - sa * sa / n
+    vb = sbb - sb * sb / n
+    if va <= 1e-9 or vb <= 1e-9:
+        return 1.0
+    return 1.0 - (sab - sa * sb / n) / np.sqrt(va * vb)
 
 
-@njit(cache=True, nogil=True)
-def _eval(cur, ref, y, x, py, px, dy, dx, b, p, crit, memo, cnt):
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _cost(cf, rf, w, h, y, x, ry, rx, b, crit):
+    """Cost of matching the ``b`` x ``b`` block of ``cur`` at (y, x) with ``ref`` at (ry, rx).
+
+    ``cf``, ``rf`` are the frames flattened (``h`` x ``w``): rows are addressed with unsigned offsets, so
+    without negative-index handling LLVM vectorises the inner loop (SIMD absolute differences), several
+    times faster than 2-D indexing. The difference criteria are inlined into the searches."""
+    if crit == 3:
+        return _ncc_cost(cf, rf, w, y, x, ry, rx, b)
+    acc = np.int64(0)
+    ub = np.uint64(b)
+    for i in range(b):
+        o1 = np.uint64((y + i) * w + x)
+        o2 = np.uint64((ry + i) * w + rx)
+        row = np.int32(0)
+        if crit == 2:
+            for j in range(ub):
+                d = np.int32(cf[o1 + j]) - np.int32(rf[o2 + j])
+                row += d * d
+        else:
+            for j in range(ub):
+                row += np.int32(abs(np.int16(cf[o1 + j]) - np.int16(rf[o2 + j])))
+        acc += row
+    if crit == 0:
+        return float(acc)
+    return acc / (b * b)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _eval(cur, ref, w, h, y, x, py, px, dy, dx, b, p, crit, memo, cnt):
     """Cost of displacement (py+dy, px+dx) for the block at (y, x); memoised, inf when not allowed."""
     if dy < -p or dy > p or dx < -p or dx > p:
         return np.inf
@@ -104,37 +122,37 @@ def _eval(cur, ref, y, x, py, px, dy, dx, b, p, crit, memo, cnt):
         return memo[k]
     ry = y + py + dy
     rx = x + px + dx
-    if ry < 0 or rx < 0 or ry + b > ref.shape[0] or rx + b > ref.shape[1]:
+    if ry < 0 or rx < 0 or ry + b > h or rx + b > w:
         memo[k] = np.inf
         return np.inf
-    c = _cost(cur, ref, y, x, ry, rx, b, crit)
+    c = _cost(cur, ref, w, h, y, x, ry, rx, b, crit)
     memo[k] = c
     cnt[0] += 1
     return c
 
 
 @njit(cache=True, nogil=True)
-def _pattern(cur, ref, y, x, py, px, cy, cx, pat, step, b, p, crit, memo, cnt, best):
+def _pattern(cur, ref, w, h, y, x, py, px, cy, cx, pat, step, b, p, crit, memo, cnt, best):
     """Evaluate ``pat * step`` around (cy, cx); return the best (cost, dy, dx) including ``best``."""
     bc, by, bx = best
     for k in range(pat.shape[0]):
         dy = cy + pat[k, 0] * step
         dx = cx + pat[k, 1] * step
-        c = _eval(cur, ref, y, x, py, px, dy, dx, b, p, crit, memo, cnt)
+        c = _eval(cur, ref, w, h, y, x, py, px, dy, dx, b, p, crit, memo, cnt)
         if c < bc:
             bc, by, bx = c, dy, dx
     return bc, by, bx
 
 
 @njit(cache=True, nogil=True)
-def _search_block(cur, ref, y, x, py, px, b, p, crit, search, memo, cnt, left_dy, left_dx, has_left):
+def _search_block(cur, ref, w, h, y, x, py, px, b, p, crit, search, memo, cnt, left_dy, left_dx, has_left):
     """One block's search; returns (cost, dy, dx) relative to the prediction (py, px)."""
-    c0 = _eval(cur, ref, y, x, py, px, 0, 0, b, p, crit, memo, cnt)
+    c0 = _eval(cur, ref, w, h, y, x, py, px, 0, 0, b, p, crit, memo, cnt)
     best = (c0, 0, 0)
     if search == 0:  # full
         for dy in range(-p, p + 1):
             for dx in range(-p, p + 1):
-                c = _eval(cur, ref, y, x, py, px, dy, dx, b, p, crit, memo, cnt)
+                c = _eval(cur, ref, w, h, y, x, py, px, dy, dx, b, p, crit, memo, cnt)
                 if c < best[0]:
                     best = (c, dy, dx)
         return best
@@ -144,52 +162,52 @@ def _search_block(cur, ref, y, x, py, px, b, p, crit, search, memo, cnt, left_dy
     if search == 1:  # three-step
         step = step0
         while step >= 1:
-            best = _pattern(cur, ref, y, x, py, px, best[1], best[2], _RING, step, b, p, crit, memo, cnt, best)
+            best = _pattern(cur, ref, w, h, y, x, py, px, best[1], best[2], _RING, step, b, p, crit, memo, cnt, best)
             step //= 2
         return best
     if search == 2:  # new three-step
-        best = _pattern(cur, ref, y, x, py, px, 0, 0, _RING, step0, b, p, crit, memo, cnt, best)
-        best = _pattern(cur, ref, y, x, py, px, 0, 0, _RING, 1, b, p, crit, memo, cnt, best)
+        best = _pattern(cur, ref, w, h, y, x, py, px, 0, 0, _RING, step0, b, p, crit, memo, cnt, best)
+        best = _pattern(cur, ref, w, h, y, x, py, px, 0, 0, _RING, 1, b, p, crit, memo, cnt, best)
         if best[1] == 0 and best[2] == 0:
             return best
         if abs(best[1]) <= 1 and abs(best[2]) <= 1:
-            return _pattern(cur, ref, y, x, py, px, best[1], best[2], _RING, 1, b, p, crit, memo, cnt, best)
+            return _pattern(cur, ref, w, h, y, x, py, px, best[1], best[2], _RING, 1, b, p, crit, memo, cnt, best)
         step = step0 // 2
         while step >= 1:
-            best = _pattern(cur, ref, y, x, py, px, best[1], best[2], _RING, step, b, p, crit, memo, cnt, best)
+            best = _pattern(cur, ref, w, h, y, x, py, px, best[1], best[2], _RING, step, b, p, crit, memo, cnt, best)
             step //= 2
         return best
     if search == 3:  # four-step
         cy, cx = 0, 0
-        best = _pattern(cur, ref, y, x, py, px, cy, cx, _RING, 2, b, p, crit, memo, cnt, best)
+        best = _pattern(cur, ref, w, h, y, x, py, px, cy, cx, _RING, 2, b, p, crit, memo, cnt, best)
         for _ in range(2):
             if best[1] == cy and best[2] == cx:
                 break
             cy, cx = best[1], best[2]
-            best = _pattern(cur, ref, y, x, py, px, cy, cx, _RING, 2, b, p, crit, memo, cnt, best)
-        return _pattern(cur, ref, y, x, py, px, best[1], best[2], _RING, 1, b, p, crit, memo, cnt, best)
+            best = _pattern(cur, ref, w, h, y, x, py, px, cy, cx, _RING, 2, b, p, crit, memo, cnt, best)
+        return _pattern(cur, ref, w, h, y, x, py, px, best[1], best[2], _RING, 1, b, p, crit, memo, cnt, best)
     if search == 4 or search == 5:  # diamond, hexagon
         large = _LDSP if search == 4 else _HEX
         cy, cx = 0, 0
         for _ in range(4 * p + 4):
-            best = _pattern(cur, ref, y, x, py, px, cy, cx, large, 1, b, p, crit, memo, cnt, best)
+            best = _pattern(cur, ref, w, h, y, x, py, px, cy, cx, large, 1, b, p, crit, memo, cnt, best)
             if best[1] == cy and best[2] == cx:
                 break
             cy, cx = best[1], best[2]
-        return _pattern(cur, ref, y, x, py, px, best[1], best[2], _SDSP, 1, b, p, crit, memo, cnt, best)
+        return _pattern(cur, ref, w, h, y, x, py, px, best[1], best[2], _SDSP, 1, b, p, crit, memo, cnt, best)
     if search == 6:  # adaptive rood pattern
         arm = 2
         if has_left:
             arm = max(abs(left_dy), abs(left_dx))
         if arm > 0:
-            best = _pattern(cur, ref, y, x, py, px, 0, 0, _SDSP, arm, b, p, crit, memo, cnt, best)
+            best = _pattern(cur, ref, w, h, y, x, py, px, 0, 0, _SDSP, arm, b, p, crit, memo, cnt, best)
         if has_left:
-            c = _eval(cur, ref, y, x, py, px, left_dy, left_dx, b, p, crit, memo, cnt)
+            c = _eval(cur, ref, w, h, y, x, py, px, left_dy, left_dx, b, p, crit, memo, cnt)
             if c < best[0]:
                 best = (c, left_dy, left_dx)
         for _ in range(4 * p + 4):
             cy, cx = best[1], best[2]
-            best = _pattern(cur, ref, y, x, py, px, cy, cx, _SDSP, 1, b, p, crit, memo, cnt, best)
+            best = _pattern(cur, ref, w, h, y, x, py, px, cy, cx, _SDSP, 1, b, p, crit, memo, cnt, best)
             if best[1] == cy and best[2] == cx:
                 break
         return best
@@ -207,6 +225,9 @@ def _subpixel(cm, c0, cp):
 
 @njit(cache=True, nogil=True)
 def _match(cur, ref, b, p, crit, search, mask, py, px, refine, vec, cost, pts, curv):
+    h, w = cur.shape
+    cf = cur.reshape(-1)
+    rf = ref.reshape(-1)
     rows, cols = mask.shape
     memo = np.empty((2 * p + 1) * (2 * p + 1), np.float64)
     cnt = np.zeros(1, np.int64)
@@ -220,7 +241,7 @@ def _match(cur, ref, b, p, crit, search, mask, py, px, refine, vec, cost, pts, c
             y, x = r * b, c * b
             memo[:] = -1.0
             cnt[0] = 0
-            bc, dy, dx = _search_block(cur, ref, y, x, py[r, c], px[r, c], b, p, crit, search, memo, cnt,
+            bc, dy, dx = _search_block(cf, rf, w, h, y, x, py[r, c], px[r, c], b, p, crit, search, memo, cnt,
                                        ldy, ldx, has_left)
             pts[r, c] = cnt[0]
             has_left, ldy, ldx = True, dy, dx
@@ -229,12 +250,12 @@ def _match(cur, ref, b, p, crit, search, mask, py, px, refine, vec, cost, pts, c
             cost[r, c] = bc
             fy, fx, ky, kx = 0.0, 0.0, 0.0, 0.0
             if refine:
-                fy, ky = _subpixel(_eval(cur, ref, y, x, py[r, c], px[r, c], dy - 1, dx, b, p, crit, memo, cnt),
+                fy, ky = _subpixel(_eval(cf, rf, w, h, y, x, py[r, c], px[r, c], dy - 1, dx, b, p, crit, memo, cnt),
                                    bc,
-                                   _eval(cur, ref, y, x, py[r, c], px[r, c], dy + 1, dx, b, p, crit, memo, cnt))
-                fx, kx = _subpixel(_eval(cur, ref, y, x, py[r, c], px[r, c], dy, dx - 1, b, p, crit, memo, cnt),
+                                   _eval(cf, rf, w, h, y, x, py[r, c], px[r, c], dy + 1, dx, b, p, crit, memo, cnt))
+                fx, kx = _subpixel(_eval(cf, rf, w, h, y, x, py[r, c], px[r, c], dy, dx - 1, b, p, crit, memo, cnt),
                                    bc,
-                                   _eval(cur, ref, y, x, py[r, c], px[r, c], dy, dx + 1, b, p, crit, memo, cnt))
+                                   _eval(cf, rf, w, h, y, x, py[r, c], px[r, c], dy, dx + 1, b, p, crit, memo, cnt))
             vec[r, c, 0] = py[r, c] + dy + fy
             vec[r, c, 1] = px[r, c] + dx + fx
             curv[r, c] = min(ky, kx)

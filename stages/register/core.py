@@ -30,6 +30,7 @@ class RegisterConfig:
     min_overlap: float = 0.15
     coarse_range: int = 6
     work_width: int = 480
+    max_blocks: int = 128
 
 
 @dataclass(frozen=True)
@@ -46,11 +47,31 @@ class PairResult:
     search_points: float = 0.0
 
 
-def textured_blocks(img: np.ndarray, block: int, min_std: float) -> np.ndarray:
-    """Blocks whose grey-level standard deviation reaches ``min_std`` (flat blocks match anywhere)."""
+def block_std(img: np.ndarray, block: int) -> np.ndarray:
+    """Grey-level standard deviation of each ``block`` x ``block`` block (rows x cols)."""
     rows, cols = img.shape[0] // block, img.shape[1] // block
     a = img[: rows * block, : cols * block].astype(np.float32).reshape(rows, block, cols, block)
-    return a.std(axis=(1, 3)) >= min_std
+    return a.std(axis=(1, 3))
+
+
+def textured_blocks(img: np.ndarray, block: int, min_std: float) -> np.ndarray:
+    """Blocks whose grey-level standard deviation reaches ``min_std`` (flat blocks match anywhere)."""
+    return block_std(img, block) >= min_std
+
+
+def select_blocks(std: np.ndarray, min_std: float, max_blocks: int) -> np.ndarray:
+    """Textured blocks, thinned to at most ``max_blocks`` while staying spread over the frame: first a
+    checkerboard, then the most textured. A homography needs tens of good vectors, not hundreds."""
+    mask = std >= min_std
+    if max_blocks and mask.sum() > max_blocks:
+        rr, cc = np.indices(std.shape)
+        thinned = mask & ((rr + cc) % 2 == 0)
+        mask = thinned if thinned.sum() >= max_blocks else mask
+        if mask.sum() > max_blocks:
+            order = np.argsort(-np.where(mask, std, -1.0), axis=None, kind="stable")[:max_blocks]
+            mask = np.zeros_like(mask)
+            mask.flat[order] = True
+    return mask
 
 
 def coarse_translation(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float) -> np.ndarray:
@@ -103,9 +124,8 @@ def _block_vectors(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, guess:
                    valid: np.ndarray | None = None):
     """Sub-pixel block vectors of the textured blocks of ``cur``: (src, dst, points per block, textured)."""
     b = cfg.block
-    mask = textured_blocks(cur, b, cfg.texture)
-    if valid is not None:
-        mask &= valid
+    mask = select_blocks(block_std(cur, b) if valid is None else np.where(valid, block_std(cur, b), 0.0),
+                         cfg.texture, cfg.max_blocks)
     motion = block_motion(ref, cur, block=b, search_range=cfg.range, criterion=cfg.criterion,
                           search=cfg.search, mask=mask, prediction=np.rint(guess), subpixel=True)
     ok = motion.evaluated & (motion.curvature > 0)

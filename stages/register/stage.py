@@ -33,6 +33,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     min_overlap: float = 0.15
     coarse_range: int = 6
     work_width: int = 480
+    max_blocks: int = 128
     fallback: int = 3
 
     def __post_init__(self) -> None:
@@ -40,6 +41,19 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("register.block must be >= 4 and register.range >= 1")
         if self.fallback < 0:
             raise ValueError("register.fallback must be >= 0")
+
+
+def core_config(params: RegisterParams) -> RegisterConfig:
+    """The pure core's configuration from the stage parameters."""
+    values = msgspec.to_builtins(params)
+    values.pop("fallback")
+    return RegisterConfig(**values)
+
+
+def seed_of(params: RegisterParams, seq: int) -> int:
+    """RANSAC seed of a pair: from the configuration and the seq only (replay gets the same draws)."""
+    base = int(hashlib.sha256(msgspec.json.encode(params)).hexdigest()[:8], 16)
+    return (base + seq) & 0xFFFFFFFF
 
 
 def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
@@ -59,10 +73,7 @@ class RegisterStage(Stage):
 
     def __init__(self, params: RegisterParams, ctx) -> None:
         super().__init__(params, ctx)
-        core = msgspec.to_builtins(params)
-        core.pop("fallback")
-        self.cfg = RegisterConfig(**core)
-        self.seed0 = int(hashlib.sha256(msgspec.json.encode(params)).hexdigest()[:8], 16)
+        self.cfg = core_config(params)
         self.history: deque[tuple[int, np.ndarray]] = deque(maxlen=1 + params.fallback)
 
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
@@ -96,7 +107,7 @@ class RegisterStage(Stage):
             if ref.shape != cur.shape:
                 tried.append(f"vs {ref_seq}: frame size changed")
                 continue
-            res = register_pair(ref, cur, self.cfg, seed=(self.seed0 + seq) & 0xFFFFFFFF)
+            res = register_pair(ref, cur, self.cfg, seed=seed_of(self.params, seq))
             if res.status == "ok":
                 if tried:
                     self.count("fallbacks")

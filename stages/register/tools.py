@@ -1,0 +1,56 @@
+"""``flapstitch motion A B`` and ``flapstitch register A B``: the register stage's core on two image files."""
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.errors import UserError
+from pipeline.params import resolve
+from stages.register.blockmatch import block_motion, compensate, psnr
+from stages.register.core import register_pair, textured_blocks
+from stages.register.stage import RegisterParams, core_config, seed_of
+
+
+def load_grey(path: str) -> np.ndarray:
+    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise UserError(f"cannot read image {path}: give a PNG/JPEG/TIFF file that exists")
+    return img
+
+
+def _pair(a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+    ref, cur = load_grey(a), load_grey(b)
+    if ref.shape != cur.shape:
+        raise UserError(f"{a} is {ref.shape[1]}x{ref.shape[0]} but {b} is {cur.shape[1]}x{cur.shape[0]}; "
+                        "the images must have the same size")
+    return ref, cur
+
+
+def motion(a: str, b: str, values: dict[str, Any], vectors: bool = False) -> dict[str, Any]:
+    """Block motion of B against A with the classic conventions (every block, no texture selection, no
+    prediction): distinct points per block, and the PSNR of B predicted from A by motion compensation."""
+    p: RegisterParams = resolve("register", RegisterParams, values)  # type: ignore[assignment]
+    ref, cur = _pair(a, b)
+    m = block_motion(ref, cur, block=p.block, search_range=p.range, criterion=p.criterion, search=p.search)
+    pred, covered = compensate(ref, m)
+    out: dict[str, Any] = {"search": p.search, "criterion": p.criterion, "block": p.block, "range": p.range,
+                           "blocks": int(m.evaluated.sum()), "points_per_block": round(m.points_per_block, 3),
+                           "psnr_db": round(psnr(pred, cur, covered), 3),
+                           "textured_blocks": int(textured_blocks(cur, p.block, p.texture).sum())}
+    if vectors:
+        out["vectors"] = [[None if np.isnan(v) else int(v) for v in row] for row in
+                          m.vectors.reshape(m.vectors.shape[0], -1).tolist()]
+    return out
+
+
+def register(a: str, b: str, values: dict[str, Any]) -> dict[str, Any]:
+    """The register stage's transform of B against A: ``H`` maps B's pixels into A's (row-major 3x3)."""
+    p: RegisterParams = resolve("register", RegisterParams, values)  # type: ignore[assignment]
+    ref, cur = _pair(a, b)
+    res = register_pair(ref, cur, core_config(p), seed=seed_of(p, 1))
+    return {"status": res.status, "reason": res.reason, "model": p.model,
+            "H": [round(float(v), 9) for v in res.H.ravel()], "inliers": res.inliers, "blocks": res.blocks,
+            "residual_px": res.residual, "confidence": res.confidence,
+            "points_per_block": round(res.search_points, 3)}
