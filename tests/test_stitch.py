@@ -64,14 +64,35 @@ def test_stitch_of_the_bundled_sample(tmp_path):
     assert "stitch [" in r.stderr  # progress was shown
 
 
-def test_stitch_places_all_300_frames_of_airplane01(tmp_path):
-    out = tmp_path / "run"
-    r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--set", "register.search=diamond")
-    assert r.returncode == 0, r.stderr
-    summary, records, mosaic = read_run(out)
-    assert summary["frames_placed"] == 300, [x for x in records if x["status"] != "ok"][:3]
-    assert len({v["pid"] for v in summary["stages"].values()}) == 5
-    check_placement(frames_of(AIRPLANE), records, mosaic, every=25)
+def pair_errors(a: list[dict], b: list[dict], shape=(240, 320)) -> np.ndarray:
+    """Per pair of consecutive frames, the largest corner distance between two runs' frame-to-frame
+    transforms (H_{k-1}^-1 H_k), in pixels."""
+    h, w = shape
+    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
+    out = []
+    for k in range(1, len(a)):
+        rel = [np.linalg.inv(np.reshape(x[k - 1]["H"], (3, 3))) @ np.reshape(x[k]["H"], (3, 3)) for x in (a, b)]
+        pa, pb = (r @ c for r in rel)
+        out.append(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max())
+    return np.array(out)
+
+
+def test_airplane01_places_all_300_frames_and_diamond_agrees_with_full_search(tmp_path):
+    runs = {}
+    for search in ("diamond", "full"):
+        out = tmp_path / search
+        r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--set", f"register.search={search}",
+                    "--record", "off")
+        assert r.returncode == 0, r.stderr
+        summary, records, mosaic = read_run(out)
+        assert summary["frames_placed"] == 300, [x for x in records if x["status"] != "ok"][:3]
+        assert len({v["pid"] for v in summary["stages"].values()}) == 5
+        runs[search] = records
+        if search == "diamond":
+            check_placement(frames_of(AIRPLANE), records, mosaic, every=25)
+    err = pair_errors(runs["diamond"], runs["full"])
+    assert np.median(err) < 0.5, np.median(err)
+    assert np.percentile(err, 95) < 2.0
 
 
 def test_a_frame_that_fails_is_reported_not_pasted(tmp_path, sample_frames):

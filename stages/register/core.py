@@ -74,28 +74,50 @@ def select_blocks(std: np.ndarray, min_std: float, max_blocks: int) -> np.ndarra
     return mask
 
 
-def coarse_translation(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float) -> np.ndarray:
-    """Translation prior (dy, dx) at full scale from a two-level mean pyramid: full-search block matching at
-    1/8 scale (``search_range`` there, i.e. 8x that at full scale), refined at 1/4 scale.
+def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float, seed: int,
+                  prior: np.ndarray | None = None) -> np.ndarray:
+    """Coarse motion (3x3, cur -> ref pixels at full scale) from a two-level mean pyramid: a full-search
+    translation at 1/8 scale (``search_range`` there, 8x that at full scale), then block vectors at 1/4
+    scale fitted by a similarity (zoom and roll of the wing beat), or their median where that fails.
 
-    Lets the fine search, whose range is small, follow motion well beyond it (the wing beat throws the
-    view by tens of pixels between frames)."""
+    It predicts each full-scale block's displacement, so the fine search, whose range is small, follows
+    motion well beyond it."""
     h, w = cur.shape
-    guess = np.zeros(2)
-    for factor, rng in ((8, search_range), (4, 2)):
+    guess = np.zeros(2) if prior is None else np.asarray(prior, float)  # (dy, dx) at full scale
+    H = np.eye(3)
+    for factor, rng in ((8, search_range), (4, 4)):
         size = (w // factor, h // factor)
         r = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
         c = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
         mask = textured_blocks(c, 8, min_std / 2)
         if mask.sum() < 3:
-            return guess
+            break
         m = block_motion(r, c, block=8, search_range=rng, criterion="sad", search="full", mask=mask,
                          prediction=np.rint(guess / factor))
-        v = m.vectors[m.evaluated]
+        ok = m.evaluated
+        v = m.vectors[ok]
         if not len(v):
-            return guess
+            break
         guess = np.median(v, axis=0) * factor
-    return guess
+        H = np.array([[1.0, 0, guess[1]], [0, 1.0, guess[0]], [0, 0, 1.0]])
+        if factor == 4 and len(v) >= 6:
+            rr, cc = np.nonzero(ok)
+            src = np.column_stack([cc * 8 + 3.5, rr * 8 + 3.5])
+            fit = globalmotion.ransac("similarity", src, src + v[:, ::-1], threshold=1.0, iterations=64,
+                                      seed=seed)
+            if fit is not None and fit.inliers.mean() >= 0.5:
+                S = np.diag([size[0] / w, size[1] / h, 1.0])
+                H = np.linalg.inv(S) @ fit.H @ S
+    return H
+
+
+def block_predictions(H: np.ndarray, shape: tuple[int, int], block: int) -> np.ndarray:
+    """Integer (dy, dx) that ``H`` predicts for each block centre (rows x cols x 2)."""
+    rows, cols = shape[0] // block, shape[1] // block
+    rr, cc = np.indices((rows, cols))
+    centres = np.column_stack([cc.ravel() * block + (block - 1) / 2.0, rr.ravel() * block + (block - 1) / 2.0])
+    d = globalmotion.apply(H, centres) - centres
+    return np.rint(d[:, ::-1]).reshape(rows, cols, 2)
 
 
 def overlap_fraction(H: np.ndarray, shape: tuple[int, int]) -> float:
@@ -143,6 +165,12 @@ def _covered_blocks(H: np.ndarray, shape: tuple[int, int], block: int) -> np.nda
     return cover[: rows * block, : cols * block].reshape(rows, block, cols, block).min(axis=(1, 3)) > 0
 
 
+def _loose_model(model: str) -> str:
+    """The model of the loose first estimate: at most a similarity, which a 3x threshold cannot bend
+    into a wrong perspective."""
+    return model if model in ("translation", "euclidean", "similarity") else "similarity"
+
+
 def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
                   prior: np.ndarray | None = None) -> PairResult:
     """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess.
@@ -159,9 +187,12 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
     if nblocks < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "
                                                f"need {cfg.min_blocks}", blocks=nblocks)
-    guess = np.zeros(2) if prior is None else np.asarray(prior, float) * s
+    prior_s = None if prior is None else np.asarray(prior, float) * s
     if cfg.coarse_range > 0:
-        guess = guess + coarse_translation(ref, cur, cfg.coarse_range, cfg.texture)
+        guess = block_predictions(coarse_motion(ref, cur, cfg.coarse_range, cfg.texture, seed, prior_s),
+                                  cur.shape, cfg.block)
+    else:
+        guess = np.zeros(2) if prior_s is None else prior_s
     src, dst, points, _ = _block_vectors(ref, cur, cfg, guess)
     if len(src) < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=nblocks,
@@ -170,7 +201,7 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
                               seed=seed)
     pre = np.eye(3)
     if fit is None or fit.inliers.sum() < cfg.min_inlier_ratio * len(src):
-        loose = globalmotion.ransac(cfg.model, src, dst, threshold=3 * cfg.threshold,
+        loose = globalmotion.ransac(_loose_model(cfg.model), src, dst, threshold=3 * cfg.threshold,
                                     iterations=cfg.iterations, seed=seed)
         if loose is not None and loose.inliers.sum() >= cfg.min_inlier_ratio * len(src):
             pre = loose.H
