@@ -31,6 +31,7 @@ class RegisterConfig:
     coarse_range: int = 6
     work_width: int = 480
     max_blocks: int = 128
+    normalise: bool = True
 
 
 @dataclass(frozen=True)
@@ -50,8 +51,10 @@ class PairResult:
 def block_std(img: np.ndarray, block: int) -> np.ndarray:
     """Grey-level standard deviation of each ``block`` x ``block`` block (rows x cols)."""
     rows, cols = img.shape[0] // block, img.shape[1] // block
-    a = img[: rows * block, : cols * block].astype(np.float32).reshape(rows, block, cols, block)
-    return a.std(axis=(1, 3))
+    a = img[: rows * block, : cols * block].astype(np.float32)
+    mean = cv2.resize(a, (cols, rows), interpolation=cv2.INTER_AREA)  # exact block means (whole blocks)
+    sq = cv2.resize(a * a, (cols, rows), interpolation=cv2.INTER_AREA)
+    return np.sqrt(np.maximum(sq - mean * mean, 0.0))
 
 
 def textured_blocks(img: np.ndarray, block: int, min_std: float) -> np.ndarray:
@@ -74,41 +77,79 @@ def select_blocks(std: np.ndarray, min_std: float, max_blocks: int) -> np.ndarra
     return mask
 
 
+def _level(img: np.ndarray, factor: int, band_pass: bool = False) -> np.ndarray:
+    """A mean-pyramid level (area average); ``band_pass`` removes the shading below ~8 pixels of that
+    level, so vignetting and exposure flicker, identical in both frames, cannot pull matches to zero."""
+    small = cv2.resize(img, (img.shape[1] // factor, img.shape[0] // factor), interpolation=cv2.INTER_AREA)
+    if not band_pass:
+        return small
+    f = small.astype(np.float32)
+    return np.clip(f - cv2.GaussianBlur(f, (0, 0), 4.0) + 128.0, 0, 255).astype(np.uint8)
+
+
+def _phase_translation(ref: np.ndarray, cur: np.ndarray) -> tuple[np.ndarray, float]:
+    """(dy, dx) of ``cur`` in ``ref`` by phase correlation at 1/2 scale (Kuglin & Hines 1975), and its peak
+    response (near 0 when there is no clear single translation)."""
+    r, c = _level(ref, 2).astype(np.float32), _level(cur, 2).astype(np.float32)
+    window = cv2.createHanningWindow(r.shape[::-1], cv2.CV_32F)
+    (dx, dy), response = cv2.phaseCorrelate(c, r, window)
+    return np.array([dy, dx]) * 2.0, float(response)
+
+
+def _quarter_fit(r4: np.ndarray, c4: np.ndarray, guess: np.ndarray, min_std: float, seed: int
+                 ) -> tuple[int, np.ndarray]:
+    """Block vectors at 1/4 scale around ``guess`` (full-scale dy, dx) fitted by a similarity: (inliers,
+    cur -> ref at 1/4 scale); a translation by the median vector where no similarity holds."""
+    mask = textured_blocks(c4, 8, min_std / 2)
+    if mask.sum() < 3:
+        return 0, np.array([[1.0, 0, guess[1] / 4], [0, 1.0, guess[0] / 4], [0, 0, 1.0]])
+    m = block_motion(r4, c4, block=8, search_range=4, criterion="sad", search="full", mask=mask,
+                     prediction=np.rint(guess / 4))
+    ok = m.evaluated
+    v = m.vectors[ok]
+    med = np.median(v, axis=0)
+    H = np.array([[1.0, 0, med[1]], [0, 1.0, med[0]], [0, 0, 1.0]])
+    if len(v) < 6:
+        return 0, H
+    rr, cc = np.nonzero(ok)
+    src = np.column_stack([cc * 8 + 3.5, rr * 8 + 3.5])
+    fit = globalmotion.ransac("similarity", src, src + v[:, ::-1], threshold=1.0, iterations=64, seed=seed)
+    if fit is None:
+        return 0, H
+    n = int(fit.inliers.sum())
+    return n, (fit.H if n >= 0.5 * len(v) else H)
+
+
 def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float, seed: int,
                   prior: np.ndarray | None = None) -> np.ndarray:
-    """Coarse motion (3x3, cur -> ref pixels at full scale) from a two-level mean pyramid: a full-search
-    translation at 1/8 scale (``search_range`` there, 8x that at full scale), then block vectors at 1/4
-    scale fitted by a similarity (zoom and roll of the wing beat), or their median where that fails.
+    """Coarse motion (3x3, cur -> ref pixels at full scale) of a pair, for motion well beyond the fine
+    search range (the wing beat throws the view by tens of pixels between frames).
 
-    It predicts each full-scale block's displacement, so the fine search, whose range is small, follows
-    motion well beyond it."""
+    Translation hypotheses come from full-search block matching on a 1/8 mean-pyramid level
+    (``search_range`` there, 8x that at full scale), from phase correlation, and from ``prior``; each is
+    refined by block vectors at 1/4 scale fitted with a similarity (zoom and roll), and the one most blocks
+    agree with wins. It predicts each full-scale block's displacement for the fine search."""
     h, w = cur.shape
-    guess = np.zeros(2) if prior is None else np.asarray(prior, float)  # (dy, dx) at full scale
-    H = np.eye(3)
-    for factor, rng in ((8, search_range), (4, 4)):
-        size = (w // factor, h // factor)
-        r = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
-        c = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
-        mask = textured_blocks(c, 8, min_std / 2)
-        if mask.sum() < 3:
-            break
-        m = block_motion(r, c, block=8, search_range=rng, criterion="sad", search="full", mask=mask,
-                         prediction=np.rint(guess / factor))
-        ok = m.evaluated
-        v = m.vectors[ok]
-        if not len(v):
-            break
-        guess = np.median(v, axis=0) * factor
-        H = np.array([[1.0, 0, guess[1]], [0, 1.0, guess[0]], [0, 0, 1.0]])
-        if factor == 4 and len(v) >= 6:
-            rr, cc = np.nonzero(ok)
-            src = np.column_stack([cc * 8 + 3.5, rr * 8 + 3.5])
-            fit = globalmotion.ransac("similarity", src, src + v[:, ::-1], threshold=1.0, iterations=64,
-                                      seed=seed)
-            if fit is not None and fit.inliers.mean() >= 0.5:
-                S = np.diag([size[0] / w, size[1] / h, 1.0])
-                H = np.linalg.inv(S) @ fit.H @ S
-    return H
+    base = np.zeros(2) if prior is None else np.asarray(prior, float)
+    hypotheses = [base]
+    r8, c8 = _level(ref, 8, True), _level(cur, 8, True)
+    mask = textured_blocks(c8, 8, min_std / 2)
+    if mask.sum() >= 3:
+        m = block_motion(r8, c8, block=8, search_range=search_range, criterion="sad", search="full", mask=mask,
+                         prediction=np.rint(base / 8))
+        if m.evaluated.any():
+            hypotheses[0] = np.median(m.vectors[m.evaluated], axis=0) * 8
+    t_pc, response = _phase_translation(ref, cur)
+    if response > 0.05 and np.abs(t_pc - hypotheses[0]).max() > 4.0:  # a second opinion worth testing
+        hypotheses.append(t_pc)
+    r4, c4 = _level(ref, 4, True), _level(cur, 4, True)
+    best_n, best_H = -1, np.eye(3)
+    for guess in hypotheses:
+        n, H4 = _quarter_fit(r4, c4, guess, min_std, seed)
+        if n > best_n:
+            best_n, best_H = n, H4
+    S = np.diag([r4.shape[1] / w, r4.shape[0] / h, 1.0])
+    return np.linalg.inv(S) @ best_H @ S
 
 
 def block_predictions(H: np.ndarray, shape: tuple[int, int], block: int) -> np.ndarray:
@@ -165,6 +206,22 @@ def _covered_blocks(H: np.ndarray, shape: tuple[int, int], block: int) -> np.nda
     return cover[: rows * block, : cols * block].reshape(rows, block, cols, block).min(axis=(1, 3)) > 0
 
 
+def normalise_pair(ref: np.ndarray, cur: np.ndarray, scale: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Remove what differs photometrically between two frames but is not motion: shading slower than
+    ``scale`` pixels (vignetting, uneven light; the low-pass is an area-average pyramid level, upsampled)
+    is subtracted, and ``cur``'s contrast is scaled to ``ref``'s (exposure flicker). Both come back as
+    uint8 around 128."""
+    out = []
+    for img in (ref, cur):
+        f = img.astype(np.float32)
+        low = cv2.resize(cv2.resize(f, (max(1, f.shape[1] // scale), max(1, f.shape[0] // scale)),
+                                    interpolation=cv2.INTER_AREA), f.shape[::-1], interpolation=cv2.INTER_LINEAR)
+        out.append(f - low)
+    gain = float(out[0].std()) / max(float(out[1].std()), 1e-6)
+    out[1] *= gain
+    return tuple(np.clip(o * 2.0 + 128.0, 0, 255).astype(np.uint8) for o in out)  # type: ignore[return-value]
+
+
 def _loose_model(model: str) -> str:
     """The model of the loose first estimate: at most a similarity, which a 3x threshold cannot bend
     into a wrong perspective."""
@@ -183,6 +240,8 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         size = (round(cur.shape[1] * s), round(cur.shape[0] * s))
         ref = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
         cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
+    if cfg.normalise:
+        ref, cur = normalise_pair(ref, cur)
     nblocks = int(textured_blocks(cur, cfg.block, cfg.texture).sum())
     if nblocks < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "

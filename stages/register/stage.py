@@ -34,6 +34,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     coarse_range: int = 6
     work_width: int = 480
     max_blocks: int = 128
+    normalise: bool = True
     fallback: int = 3
 
     def __post_init__(self) -> None:
