@@ -26,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("stitch", help="stitch an image folder or video into a mosaic (embedded router)")
-    p.add_argument("source", help="image folder (sorted by name) or video file")
+    p.add_argument("source", help="image folder (sorted by name), video file, camera:N, synthetic:[k=v,...] "
+                                  "or an MCAP recording")
     p.add_argument("-o", "--out", required=True, help="output folder")
     p.add_argument("--run", default="stitch", help="run name in the key space (default: stitch)")
     _sets(p)
@@ -69,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("a", help="reference image")
     p.add_argument("b", help="current image")
     _sets(p)
+
+    p = sub.add_parser("simulate", help="fly the simulated flapping-wing camera and write frames + ground truth")
+    p.add_argument("spec", nargs="?", default="synthetic:",
+                   help="synthetic:key=value,... (e.g. synthetic:frames=300,map=ortho.tif,seed=2)")
+    p.add_argument("-o", "--out", required=True, help="output folder")
 
     p = sub.add_parser("stage", help="run one stage process connected to a router")
     p.add_argument("name", help="capture, denoise, register, fuse, mosaic, or module:Class")
@@ -195,6 +201,13 @@ def cmd_register(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(a: argparse.Namespace) -> int:
+    from stages.capture.tools import write_flight
+    info = write_flight(a.spec, a.out)
+    print(f"wrote {info['config']['frames']} frames, gt.jsonl, attitude.csv and map.png to {a.out}")
+    return 0
+
+
 def cmd_router(a: argparse.Namespace) -> int:
     from pipeline.router import serve
     return serve(a.listen, a.config)
@@ -206,7 +219,7 @@ def cmd_launch(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
-            "motion": cmd_motion, "register": cmd_register,
+            "motion": cmd_motion, "register": cmd_register, "simulate": cmd_simulate,
             "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
 
 

@@ -292,9 +292,14 @@ class StageRunner:
             except StopIteration:
                 return not self.stop.is_set()
             if paced and out[0] == self.cls.stream_output:
-                waited = time.perf_counter()
-                self._await_credit(getattr(out[1], "seq", 0))
-                t0 += time.perf_counter() - waited  # time spent waiting for credit is not work
+                seq = getattr(out[1], "seq", 0)
+                if getattr(self.adapter, "live", False):  # a live source never waits: it drops, once
+                    if seq - self._sink_seq > self.window:
+                        out = (out[0], self.adapter.dropped(out[1]))  # type: ignore[attr-defined]
+                else:
+                    waited = time.perf_counter()
+                    self._await_credit(seq)
+                    t0 += time.perf_counter() - waited  # time spent waiting for credit is not work
             with self._lock:
                 self.publish(*out)
                 if out[0] == self.cls.stream_output:

@@ -1,5 +1,9 @@
 """Frame sources. Each yields ``RawFrame``s in input order; an unreadable item is yielded with ``image=None``
-and a reason, so it keeps its seq and is reported instead of silently vanishing."""
+and a reason, so it keeps its seq and is reported instead of silently vanishing.
+
+Source specs: an image folder (sorted by name), a video file, ``camera:N`` (an OpenCV device, live),
+``synthetic:key=value,...`` (the flight simulator; attitude included) and an MCAP recording (handled by the
+capture stage, which re-publishes its recorded capture messages)."""
 from __future__ import annotations
 
 import os
@@ -24,6 +28,7 @@ class RawFrame:
     stamp_ns: int
     image: np.ndarray | None
     reason: str = ""
+    attitude: np.ndarray | None = None  # (w, x, y, z), when the source knows it
 
 
 def folder_files(path: Path) -> list[Path]:
@@ -67,10 +72,62 @@ def read_video(path: Path, fps: float) -> Iterator[RawFrame]:
         cap.release()
 
 
+def read_camera(spec: str, stop) -> Iterator[RawFrame]:
+    """Frames of a live camera (``camera:N``), stamped by the monotonic clock at capture."""
+    import time
+    cap = cv2.VideoCapture(int(spec.split(":", 1)[1]))
+    if not cap.isOpened():
+        raise SourceError(f"cannot open {spec}: no such camera, or it is in use")
+    try:
+        i, t0 = 0, time.monotonic_ns()
+        while not stop.is_set():
+            ok, img = cap.read()
+            if not ok:
+                break
+            yield RawFrame(f"{spec}#{i}", time.monotonic_ns() - t0, img)
+            i += 1
+    finally:
+        cap.release()
+
+
+def synthetic(spec: str) -> tuple["simulate.FlightConfig", np.ndarray | None]:
+    from stages.capture import simulate
+    try:
+        cfg, map_path = simulate.parse_spec(spec)
+    except ValueError as exc:
+        raise SourceError(str(exc)) from None
+    if not map_path:
+        return cfg, None
+    img = cv2.imread(map_path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise SourceError(f"synthetic source: cannot read map image {map_path}")
+    return cfg, img
+
+
+def read_synthetic(spec: str) -> Iterator[RawFrame]:
+    from stages.capture import simulate
+    cfg, map_img = synthetic(spec)
+    for f in simulate.Flight(cfg, map_img).frames():
+        yield RawFrame(f"synthetic#{f.seq}", f.stamp_ns, f.image, attitude=f.q)
+
+
 def check(spec: str) -> str:
     """Validate a source spec before anything starts; return its kind. Raises SourceError."""
     if not spec:
-        raise SourceError("no source given: name an image folder or a video file")
+        raise SourceError("no source given: name an image folder, a video file, camera:N, synthetic: "
+                          "or an MCAP recording")
+    if spec.startswith("synthetic:"):
+        synthetic(spec)
+        return "synthetic"
+    if spec.startswith("camera:"):
+        if not spec.split(":", 1)[1].isdigit():
+            raise SourceError(f"{spec}: give the camera's device number, e.g. camera:0")
+        cap = cv2.VideoCapture(int(spec.split(":", 1)[1]))
+        opened = cap.isOpened()
+        cap.release()
+        if not opened:
+            raise SourceError(f"cannot open {spec}: no such camera, or it is in use")
+        return "camera"
     path = Path(spec)
     if not path.exists():
         raise SourceError(f"source {spec} does not exist: give an image folder or a video file")
@@ -79,6 +136,8 @@ def check(spec: str) -> str:
         return "folder"
     if path.suffix.lower() in IMAGE_SUFFIXES:
         raise SourceError(f"source {spec} is a single image: give the folder that holds the frames")
+    if path.suffix.lower() == ".mcap":
+        return "mcap"
     open_video(spec).release()
     return "video"
 
@@ -88,6 +147,10 @@ def count(spec: str) -> int | None:
     kind = check(spec)
     if kind == "folder":
         return len(folder_files(Path(spec)))
+    if kind == "synthetic":
+        return synthetic(spec)[0].frames
+    if kind in ("camera", "mcap"):
+        return None
     cap = open_video(spec)
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -100,9 +163,13 @@ def count(spec: str) -> int | None:
     return n if n > 0 else None
 
 
-def frames(spec: str, fps: float) -> Iterator[RawFrame]:
-    """All frames of a source spec, in order."""
+def frames(spec: str, fps: float, stop=None) -> Iterator[RawFrame]:
+    """All frames of a source spec, in order (a camera until ``stop`` is set)."""
     kind = check(spec)
+    if kind == "synthetic":
+        return read_synthetic(spec)
+    if kind == "camera":
+        return read_camera(spec, stop)
     path = Path(spec)
     return read_folder(path, fps) if kind == "folder" else read_video(path, fps)
 

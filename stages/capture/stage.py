@@ -1,47 +1,107 @@
-"""capture stage adapter: publishes the frames of ``capture.source`` in order, then end of stream."""
+"""capture stage adapter: publishes the frames of ``capture.source`` in order (with their attitude, and the
+attitude stream), then end of stream. A live camera never waits for the pipeline: a frame it cannot take
+is dropped here, once, counted and published as ``dropped`` so the recording shows exactly what happened."""
 from __future__ import annotations
 
 import threading
 from typing import Iterator, Literal
 
 import msgspec
+import numpy as np
 
+from pipeline.recording import read
 from pipeline.stage import Output, Stage
-from schemas import Frame
-from stages.capture import sources
+from schemas import Attitude, DecodeError, Frame, decode
+from stages.capture import attitude, sources
 from stages.imagemsg import from_array
 
 
 class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
     source: str = ""
-    fps: float = 25.0
+    fps: float = 25.0                # frame rate of folders (videos carry their own)
     encoding: Literal["bgr8", "mono8", "jpeg"] = "bgr8"
     jpeg_quality: int = 90
     max_frames: int = 0
     stream: str = "cam0"
+    attitude: str = ""               # CSV: t_ns,qw,qx,qy,qz or Time (ms), q_i, q_j, q_k, q_s
+    attitude_offset_ms: float = 0.0  # added to the log's times to put them on the frames' clock
+
+    def __post_init__(self) -> None:
+        if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100 or self.max_frames < 0:
+            raise ValueError("capture.fps must be > 0, capture.jpeg_quality in 1..100, capture.max_frames >= 0")
 
 
 class CaptureStage(Stage):
     name = "capture"
     Params = CaptureParams
-    outputs = {"frame": Frame}
+    outputs = {"frame": Frame, "attitude": Attitude}
     stream_output = "frame"
+
+    def __init__(self, params: CaptureParams, ctx) -> None:
+        super().__init__(params, ctx)
+        self.live = params.source.startswith("camera:")
+        self.log = attitude.read_csv(params.attitude) if params.attitude else None
 
     @classmethod
     def preflight(cls, params: CaptureParams) -> int | None:
+        if params.attitude:
+            try:
+                attitude.read_csv(params.attitude)
+            except attitude.AttitudeError as exc:
+                raise ValueError(str(exc)) from None
         n = sources.count(params.source)
+        if sources.check(params.source) == "mcap":
+            n = sum(1 for m in read(params.source).messages if m.topic.endswith("/capture/frame"))
         return min(n, params.max_frames) if (n is not None and params.max_frames) else n
+
+    def dropped(self, frame: Frame) -> Frame:
+        """What a live source publishes instead of a frame the pipeline had no room for."""
+        self.count("dropped")
+        return msgspec.structs.replace(frame, status="dropped", reason="pipeline busy (live source)", image=None)
+
+    def _attitude(self, stamp_ns: int, given: np.ndarray | None) -> list[float] | None:
+        if self.log is not None:
+            q, inside = attitude.at(self.log[0], self.log[1],
+                                    stamp_ns - int(round(self.params.attitude_offset_ms * 1e6)))
+            if not inside:
+                self.count("attitude_outside_log")
+            return [float(v) for v in q]
+        return None if given is None else [float(v) for v in given]
 
     def produce(self, stop: threading.Event) -> Iterator[Output]:
         p: CaptureParams = self.params
-        for seq, raw in enumerate(sources.limited(sources.frames(p.source, p.fps), p.max_frames)):
+        if sources.check(p.source) == "mcap":
+            yield from self._replay_recording(stop)
+            return
+        for seq, raw in enumerate(sources.limited(sources.frames(p.source, p.fps, stop), p.max_frames)):
             if stop.is_set():
                 return
+            q = self._attitude(raw.stamp_ns, raw.attitude)
+            if q is not None:
+                yield "attitude", Attitude(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, q=q)
             if raw.image is None:
                 self.count("unreadable")
                 self.ctx.log(f"seq {seq}: {raw.reason}; reported as unreadable")
                 yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source,
-                                     status="unreadable", reason=raw.reason)
+                                     status="unreadable", reason=raw.reason, attitude=q)
                 continue
             img = from_array(sources.as_uint8(raw.image), p.encoding, p.jpeg_quality)
-            yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source, image=img)
+            yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source, image=img,
+                                 attitude=q)
+
+    def _replay_recording(self, stop: threading.Event) -> Iterator[Output]:
+        """An MCAP source: its recorded capture frames and attitude, in recorded order, as they were."""
+        n = 0
+        for m in read(self.params.source).messages:
+            if stop.is_set() or (self.params.max_frames and n >= self.params.max_frames):
+                return
+            kind = m.topic.rsplit("/", 2)
+            if kind[-2:] == ["capture", "frame"] or kind[-2:] == ["capture", "attitude"]:
+                try:
+                    msg = decode(m.data, Frame if kind[-1] == "frame" else Attitude)
+                except DecodeError as exc:
+                    self.count("undecodable")
+                    self.ctx.log(f"{m.topic}: {exc}; skipped")
+                    continue
+                n += kind[-1] == "frame"
+                yield kind[-1], msg
