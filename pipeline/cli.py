@@ -71,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("b", help="current image")
     _sets(p)
 
+    p = sub.add_parser("fuse", help="register image B onto A and fuse the pair (clarity fusion)")
+    p.add_argument("a", help="reference image (the fused result is in its pixels)")
+    p.add_argument("b", help="neighbouring image")
+    p.add_argument("-o", "--out", required=True, help="fused image file")
+    _sets(p)
+
     p = sub.add_parser("simulate", help="fly the simulated flapping-wing camera and write frames + ground truth")
     p.add_argument("spec", nargs="?", default="synthetic:",
                    help="synthetic:key=value,... (e.g. synthetic:frames=300,map=ortho.tif,seed=2)")
@@ -201,6 +207,14 @@ def cmd_register(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fuse(a: argparse.Namespace) -> int:
+    from pipeline.params import parse_sets
+    from stages.fuse.tools import fuse_pair
+    values = parse_sets(a.set, ["fuse", "register"])
+    print(json.dumps(fuse_pair(a.a, a.b, a.out, values.get("fuse", {}), values.get("register", {}))))
+    return 0
+
+
 def cmd_simulate(a: argparse.Namespace) -> int:
     from stages.capture.tools import write_flight
     info = write_flight(a.spec, a.out)
@@ -219,7 +233,7 @@ def cmd_launch(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
-            "motion": cmd_motion, "register": cmd_register, "simulate": cmd_simulate,
+            "motion": cmd_motion, "register": cmd_register, "simulate": cmd_simulate, "fuse": cmd_fuse,
             "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
 
 

@@ -1,22 +1,57 @@
-"""fuse stage adapter: joins each denoised frame with its registration and fuses it with its neighbours."""
+"""fuse stage adapter: joins each denoised frame with its registration and fuses it with its registered
+predecessors (``fuse.window`` of them, following the registration chain), weighted by sharpness.
+
+Causal on purpose: a live mosaic should not wait for future frames. Instances share the work by seq;
+each keeps the recent frames so it can fuse any of them."""
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Iterable, Literal
 
+import cv2
 import msgspec
+import numpy as np
 
 from pipeline.stage import Input, Output, Stage
 from schemas import Frame, FusedFrame, Registration
 from schemas.messages import Message
+from stages.fuse import core
+from stages.imagemsg import ImageError, from_array, to_array
 
 
 class FuseParams(msgspec.Struct, forbid_unknown_fields=True):
-    method: Literal["none"] = "none"
+    method: Literal["none", "average", "wavelet"] = "none"
+    window: int = 1                 # earlier frames fused into each frame
+    wavelet: str = "db2"
+    level: int = 2
+    min_overlap: float = 0.5        # a neighbour must cover this fraction of the frame
+
+    def __post_init__(self) -> None:
+        import pywt
+        if self.window < 0 or self.level < 1:
+            raise ValueError("fuse.window must be >= 0 and fuse.level >= 1")
+        if self.wavelet not in pywt.wavelist(kind="discrete"):
+            raise ValueError(f"fuse.wavelet {self.wavelet!r} is not a discrete PyWavelets wavelet (e.g. db2, haar, sym4)")
 
 
 def _missing_registration(seq: int, stamp: int) -> Registration:
     return Registration(seq=seq, stamp_ns=stamp, reference_seq=-1, model="identity",
                         H=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], status="failed", reason="registration never arrived")
+
+
+def neighbours_into(seq: int, regs: dict[int, Registration], window: int) -> list[tuple[int, np.ndarray]]:
+    """Up to ``window`` earlier frames reachable from ``seq`` along ok registrations, each with the
+    homography from its pixels into frame ``seq``'s pixels."""
+    out, s, to_seq = [], seq, np.eye(3)
+    while len(out) < window:
+        reg = regs.get(s)
+        if reg is None or reg.status != "ok" or reg.reference_seq < 0 or reg.reference_seq not in regs:
+            break
+        R = np.asarray(reg.H, np.float64).reshape(3, 3)  # s pixels -> reference pixels
+        to_seq = to_seq @ np.linalg.inv(R)
+        s = reg.reference_seq
+        out.append((s, to_seq / to_seq[2, 2]))
+    return out
 
 
 class FuseStage(Stage):
@@ -26,6 +61,21 @@ class FuseStage(Stage):
                                                               Registration))
     outputs = {"frame": FusedFrame}
     stream_output = "frame"
+    shardable = True
+
+    def __init__(self, params: FuseParams, ctx) -> None:
+        super().__init__(params, ctx)
+        self.frames: OrderedDict[int, tuple[np.ndarray, float]] = OrderedDict()
+        self.regs: OrderedDict[int, Registration] = OrderedDict()
+
+    def _remember(self, seq: int, img: np.ndarray | None, sharp: float, reg: Registration) -> None:
+        keep = self.params.window + 1
+        self.regs[seq] = reg
+        if img is not None:
+            self.frames[seq] = (img, sharp)
+        for d in (self.frames, self.regs):
+            while len(d) > 4 * keep:
+                d.popitem(last=False)
 
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
         frame = inputs.get("frame")
@@ -33,11 +83,46 @@ class FuseStage(Stage):
         stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
         if not isinstance(reg, Registration):
             reg = _missing_registration(seq, stamp)
+        img = None
+        if isinstance(frame, Frame) and frame.image is not None and self.params.method != "none":
+            try:
+                img = to_array(frame.image)
+            except ImageError:
+                img = None
+        self._remember(seq, img, (frame.sharpness or 0.0) if isinstance(frame, Frame) else 0.0, reg)
+        if not owned:
+            return
         if not isinstance(frame, Frame) or frame.image is None:
             reason = frame.reason if isinstance(frame, Frame) else "input frame never arrived"
             self.count("failed")
             yield "frame", FusedFrame(seq=seq, stamp_ns=stamp, source=getattr(frame, "source", ""),
                                       status="failed", reason=reason, registration=reg)
             return
+        if self.params.method == "none" or img is None:
+            yield "frame", FusedFrame(seq=seq, stamp_ns=stamp, source=frame.source, status="ok", registration=reg,
+                                      image=frame.image, sharpness=frame.sharpness, fused_with=[seq])
+            return
+        fused, used = self._fuse(seq, img, frame.sharpness or 0.0)
+        self.count("fused" if len(used) > 1 else "alone")
         yield "frame", FusedFrame(seq=seq, stamp_ns=stamp, source=frame.source, status="ok", registration=reg,
-                                  image=frame.image, sharpness=frame.sharpness, fused_with=[seq])
+                                  image=from_array(fused), sharpness=frame.sharpness, fused_with=used)
+
+    def _fuse(self, seq: int, img: np.ndarray, sharp: float) -> tuple[np.ndarray, list[int]]:
+        p: FuseParams = self.params
+        h, w = img.shape[:2]
+        images, masks, weights, used = [img], [np.ones((h, w), bool)], [max(sharp, 1e-6)], [seq]
+        for s, M in neighbours_into(seq, self.regs, p.window):
+            if s not in self.frames:
+                continue
+            other, s_sharp = self.frames[s]
+            if other.shape != img.shape:
+                continue
+            warped = cv2.warpPerspective(other, M, (w, h), flags=cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(np.full((h, w), 255, np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
+            if mask.mean() < p.min_overlap:
+                continue
+            images.append(warped)
+            masks.append(mask)
+            weights.append(max(s_sharp, 1e-6))
+            used.append(s)
+        return core.fuse(images, masks, p.method, weights, wavelet_name=p.wavelet, level=p.level), used

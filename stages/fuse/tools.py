@@ -1,0 +1,51 @@
+"""``flapstitch fuse A B -o OUT.png``: register B onto A, fuse the pair, report fusion quality."""
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.errors import UserError
+from pipeline.params import resolve
+from stages.denoise.core import sharpness
+from stages.fuse import core
+from stages.fuse.stage import FuseParams
+from stages.register.core import register_pair
+from stages.register.stage import RegisterParams, core_config, seed_of
+
+
+def _read(path: str) -> np.ndarray:
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise UserError(f"cannot read image {path}: give a PNG/JPEG/TIFF file that exists")
+    return img
+
+
+def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_values: dict[str, Any]) -> dict:
+    p: FuseParams = resolve("fuse", FuseParams, fuse_values)  # type: ignore[assignment]
+    rp: RegisterParams = resolve("register", RegisterParams, register_values)  # type: ignore[assignment]
+    A, B = _read(a), _read(b)
+    if A.shape != B.shape:
+        raise UserError(f"{a} and {b} differ in size; fuse needs two frames of one camera")
+    ga, gb = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (A, B))
+    reg = register_pair(ga, gb, core_config(rp), seed=seed_of(rp, 1))
+    if reg.status != "ok":
+        raise UserError(f"{b} does not register onto {a}: {reg.reason}")
+    h, w = A.shape[:2]
+    Bw = cv2.warpPerspective(B, reg.H, (w, h), flags=cv2.INTER_LINEAR)  # B in A's pixels
+    mask = cv2.warpPerspective(np.full((h, w), 255, np.uint8), reg.H, (w, h), flags=cv2.INTER_NEAREST) > 0
+    m = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    crop = np.ix_(m.any(1), m.any(0))  # the common area, without B's warped border
+    weights = [sharpness(A[crop]), sharpness(Bw[crop])]
+    method = p.method if p.method != "none" else "wavelet"
+    fused = core.fuse([A, Bw], [np.ones((h, w), bool), mask], method, weights, wavelet_name=p.wavelet, level=p.level)
+    avg = core.average([A, Bw], [np.ones((h, w), bool), mask], weights)
+    if not cv2.imwrite(out, fused):
+        raise UserError(f"cannot write {out}: does its folder exist?")
+    score = lambda f: {"qabf": round(core.qabf(A[crop], Bw[crop], f[crop]), 4),  # noqa: E731
+                       "spatial_frequency": round(core.spatial_frequency(f[crop]), 3),
+                       "entropy": round(core.entropy(f[crop]), 4)}
+    return {"method": method, "H": [round(float(v), 9) for v in reg.H.ravel()], "overlap": round(float(m.mean()), 4),
+            "sharpness": [round(float(s), 2) for s in weights], "fused": score(fused), "average": score(avg),
+            "out": out}
