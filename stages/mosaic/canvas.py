@@ -69,21 +69,51 @@ class TiledCanvas:
         b = self.box
         self.box = (x0, y0, x1, y1) if b is None else (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1))
 
+    def _spans(self, x0: int, y0: int, x1: int, y1: int, create: bool):
+        """(tile key, tile slice, region slice) of every tile overlapping the box."""
+        t = self.tile
+        for ty in range(math.floor(y0 / t), math.floor((y1 - 1) / t) + 1):
+            for tx in range(math.floor(x0 / t), math.floor((x1 - 1) / t) + 1):
+                if not create and (ty, tx) not in self.acc:
+                    continue
+                ys, xs = max(ty * t, y0), max(tx * t, x0)
+                ye, xe = min((ty + 1) * t, y1), min((tx + 1) * t, x1)
+                yield (ty, tx), (slice(ys - ty * t, ye - ty * t), slice(xs - tx * t, xe - tx * t)), \
+                    (slice(ys - y0, ye - y0), slice(xs - x0, xe - x0))
+
+    def read(self, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """The blended canvas (float32 H x W x C) and its weight (H x W) inside ``box``; zero where unpainted."""
+        x0, y0, x1, y1 = box
+        img = np.zeros((y1 - y0, x1 - x0, self.channels), np.float32)
+        wgt = np.zeros((y1 - y0, x1 - x0), np.float32)
+        for key, ts, rs in self._spans(x0, y0, x1, y1, create=False):
+            ws = self.wsum[key][ts]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                img[rs] = np.where(ws[..., None] > 0, self.acc[key][ts] / ws[..., None], 0.0)
+            wgt[rs] = ws
+        return img, wgt
+
+    def write(self, x0: int, y0: int, img: np.ndarray, wgt: np.ndarray, where: np.ndarray) -> None:
+        """Replace the canvas by ``img`` with weight ``wgt`` where ``where`` (a region at (x0, y0))."""
+        h, w = where.shape
+        if img.ndim == 2:
+            img = img[..., None]
+        for key, ts, rs in self._spans(x0, y0, x0 + w, y0 + h, create=True):
+            m = where[rs]
+            if not m.any():
+                continue
+            acc, ws = self._tile(key)
+            acc[ts][m] = img[rs][m] * wgt[rs][m][:, None]
+            ws[ts][m] = wgt[rs][m]
+        ys, xs = np.nonzero(where)
+        if len(ys):
+            self._grow(x0 + int(xs.min()), y0 + int(ys.min()), x0 + int(xs.max()) + 1, y0 + int(ys.max()) + 1)
+
+    def tiles(self) -> int:
+        return len(self.acc)
+
     def render(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """The canvas inside ``box`` (default: everything painted) as uint8; unpainted pixels are black."""
-        box = box or self.box or (0, 0, 1, 1)
-        x0, y0, x1, y1 = box
-        out = np.zeros((y1 - y0, x1 - x0, self.channels), np.float32)
-        t = self.tile
-        for (ty, tx), acc in self.acc.items():
-            ys, xs = max(ty * t, y0), max(tx * t, x0)
-            ye, xe = min((ty + 1) * t, y1), min((tx + 1) * t, x1)
-            if ys >= ye or xs >= xe:
-                continue
-            ws = self.wsum[(ty, tx)][ys - ty * t:ye - ty * t, xs - tx * t:xe - tx * t]
-            a = acc[ys - ty * t:ye - ty * t, xs - tx * t:xe - tx * t]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                v = np.where(ws[..., None] > 0, a / ws[..., None], 0.0)
-            out[ys - y0:ye - y0, xs - x0:xe - x0] = v
-        img = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        img, _ = self.read(box or self.box or (0, 0, 1, 1))
+        img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
         return img[..., 0] if self.channels == 1 else img

@@ -1,5 +1,12 @@
-"""mosaic stage adapter: places each fused frame by chaining its registration, blends it onto the canvas,
-publishes where it went (and periodic previews), and writes mosaic.png and transforms.jsonl at the end."""
+"""mosaic stage adapter: places each fused frame by chaining its registration, refines the placement
+against the canvas (bounded drift), blends it in, publishes where it went (and periodic previews), and
+writes mosaic.png and transforms.jsonl at the end.
+
+Drift: chained pairwise transforms accumulate error. Every ``refine_every`` frames (and always after a
+failure) the frame is registered against the canvas as seen through its predicted placement; the canvas
+holds every earlier frame, so errors stop compounding and revisited ground pulls the chain back. The
+correction is reported per frame. A frame whose registration failed is not pasted; the next good frame is
+re-anchored against the canvas from the last placement."""
 from __future__ import annotations
 
 import json
@@ -13,22 +20,37 @@ import numpy as np
 from pipeline.stage import Input, Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message
-from stages.imagemsg import ImageError, from_array, to_array
-from stages.mosaic.blend import weight_map
+from stages.imagemsg import ImageError, from_array, grey, to_array
+from stages.mosaic import blend
 from stages.mosaic.canvas import TiledCanvas
+from stages.register.core import RegisterConfig, register_pair
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
-    blend: Literal["overwrite", "average", "hat", "feather"] = "feather"
-    scale: float = 1.0
+    blend: Literal["overwrite", "average", "hat", "feather", "contrast", "multiband"] = "feather"
+    scale: float = 0.0              # output pixels per frame pixel; 0: 1, or less so a frame is <= 1024 wide
     output_dir: str = ""
     preview_every: int = 25
     preview_width: int = 640
     tile: int = 256
+    refine: Literal["canvas", "none"] = "canvas"
+    refine_every: int = 4
+    max_correction: float = 25.0    # px; a larger correction is not trusted
+    bands: int = 5                  # multiband levels
 
     def __post_init__(self) -> None:
-        if not 0 < self.scale <= 4:
-            raise ValueError("mosaic.scale must be in (0, 4]")
+        if not 0 <= self.scale <= 4:
+            raise ValueError("mosaic.scale must be in [0, 4] (0 = automatic)")
+        if self.refine_every < 1 or self.tile < 32:
+            raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
+
+
+def corner_shift(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> float:
+    """Largest distance between the frame corners mapped by ``A`` and by ``B``."""
+    h, w = shape
+    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
+    a, b = A @ c, B @ c
+    return float(np.linalg.norm(a[:2] / a[2] - b[:2] / b[2], axis=0).max())
 
 
 class MosaicStage(Stage):
@@ -41,10 +63,14 @@ class MosaicStage(Stage):
     def __init__(self, params: MosaicParams, ctx) -> None:
         super().__init__(params, ctx)
         self.canvas: TiledCanvas | None = None
-        self.placed: dict[int, np.ndarray] = {}      # seq -> H, frame pixels to reference-frame pixels
+        self.placed: dict[int, np.ndarray] = {}      # seq -> H, frame pixels to first-frame pixels
+        self.last: np.ndarray | None = None           # the latest placement
         self.records: list[dict] = []
-        self.S = np.diag([params.scale, params.scale, 1.0])
+        self.S: np.ndarray | None = None              # first-frame pixels -> canvas pixels
         self.weights: dict[tuple[int, int], np.ndarray] = {}
+        self.since_refine = 0
+        self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
+        self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
 
     def _failed(self, seq: int, stamp: int, source: str, reason: str) -> MosaicUpdate:
         self.count("failed")
@@ -60,41 +86,95 @@ class MosaicStage(Stage):
         if f.image is None:
             yield "update", self._failed(seq, f.stamp_ns, f.source, f.reason or f"frame {f.status}")
             return
-        if reg.status != "ok":
-            yield "update", self._failed(seq, f.stamp_ns, f.source, f"registration failed: {reg.reason}")
-            return
-        if reg.reference_seq < 0:
-            H = np.eye(3) if not self.placed else None
-        else:
-            ref = self.placed.get(reg.reference_seq)
-            H = None if ref is None else ref @ np.asarray(reg.H, np.float64).reshape(3, 3)
-        if H is None:
-            yield "update", self._failed(seq, f.stamp_ns, f.source,
-                                         f"reference frame {reg.reference_seq} was not placed")
-            return
         try:
             img = to_array(f.image)
         except ImageError as exc:
             yield "update", self._failed(seq, f.stamp_ns, f.source, str(exc))
             return
+        if self.S is None:
+            s = self.params.scale or min(1.0, 1024.0 / img.shape[1])
+            self.S = np.diag([s, s, 1.0])
+        H, anchored = None, False
+        if reg.status == "ok" and reg.reference_seq < 0 and not self.placed:
+            H = np.eye(3)
+        elif reg.status == "ok" and reg.reference_seq in self.placed:
+            H = self.placed[reg.reference_seq] @ np.asarray(reg.H, np.float64).reshape(3, 3)
+        if H is None and self.last is not None:  # re-anchor on the canvas from the last placement
+            H, anchored = self.last, True
+        if H is None:
+            why = reg.reason if reg.status != "ok" else f"reference frame {reg.reference_seq} was not placed"
+            yield "update", self._failed(seq, f.stamp_ns, f.source, f"registration failed: {why}")
+            return
         H = H / H[2, 2]
+        correction = 0.0
+        self.since_refine += 1
+        if anchored or (self.params.refine == "canvas" and self.since_refine >= self.params.refine_every):
+            refined = self._refine(img, H, seq, anchored)
+            if refined is not None:
+                correction = corner_shift(self.S @ H, self.S @ refined, img.shape[:2])
+                H = refined
+                self.since_refine = 0
+                self.count("reanchored" if anchored else "refined")
+            elif anchored:
+                why = reg.reason if reg.status != "ok" else f"reference frame {reg.reference_seq} was not placed"
+                yield "update", self._failed(seq, f.stamp_ns, f.source,
+                                             f"registration failed ({why}) and the frame does not match the canvas")
+                return
         self._paste(img, H)
         self.placed[seq] = H
+        self.last = H
         self.count("placed")
-        self.records.append({"seq": seq, "source": f.source, "H": H, "status": "ok", "reason": ""})
+        self.records.append({"seq": seq, "source": f.source, "H": H, "status": "ok",
+                             "reason": "re-anchored on the canvas" if anchored else ""})
         assert self.canvas is not None and self.canvas.box is not None
         yield "update", MosaicUpdate(seq=seq, stamp_ns=f.stamp_ns, source=f.source, status="ok",
-                                     H=[float(v) for v in H.ravel()], canvas=list(self.canvas.box))
+                                     H=[float(v) for v in H.ravel()], correction_px=round(correction, 4),
+                                     canvas=list(self.canvas.box))
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
 
+    # ---- canvas -----------------------------------------------------------------------------------
+    def _refine(self, img: np.ndarray, H: np.ndarray, seq: int, anchored: bool) -> np.ndarray | None:
+        """``H`` corrected by registering the frame against the canvas seen through it; None if that fails
+        or asks for an implausible correction."""
+        if self.canvas is None or self.canvas.box is None:
+            return None
+        assert self.S is not None
+        h, w = img.shape[:2]
+        Hc = self.S @ H
+        x0, y0, x1, y1 = self.canvas.footprint(Hc, (h, w))
+        m = 8
+        box = (x0 - m, y0 - m, x1 + m, y1 + m)
+        region, wgt = self.canvas.read(box)
+        T = np.array([[1, 0, -box[0]], [0, 1, -box[1]], [0, 0, 1]], np.float64) @ Hc
+        view = cv2.warpPerspective(region, T, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        valid = cv2.warpPerspective((wgt > 0).astype(np.uint8), T, (w, h),
+                                    flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        if valid.mean() < 0.2:
+            return None
+        view = np.clip(np.rint(view), 0, 255).astype(np.uint8)
+        if view.ndim == 3 and view.shape[2] == 1:
+            view = view[..., 0]
+        cfg = self.anchor_cfg if anchored else self.refine_cfg
+        res = register_pair(grey(view), grey(img), cfg, seed=seq, ref_valid=valid)
+        if res.status != "ok":
+            return None
+        refined = H @ res.H
+        refined /= refined[2, 2]
+        limit = self.params.max_correction * (4.0 if anchored else 1.0)
+        if not anchored and corner_shift(H, refined, (h, w)) > limit:
+            return None
+        return refined
+
     def _paste(self, img: np.ndarray, H: np.ndarray) -> None:
         p: MosaicParams = self.params
+        assert self.S is not None
         if self.canvas is None:
             self.canvas = TiledCanvas(channels=1 if img.ndim == 2 else 3, tile=p.tile)
         Hc = self.S @ H
-        if p.scale < 1.0:  # shrink first (area filter) so the warp does not alias
-            small = cv2.resize(img, (max(1, round(img.shape[1] * p.scale)), max(1, round(img.shape[0] * p.scale))),
+        s = self.S[0, 0]
+        if s < 1.0:  # shrink first (area filter) so the warp does not alias
+            small = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                                interpolation=cv2.INTER_AREA)
             Hc = Hc @ np.diag([img.shape[1] / small.shape[1], img.shape[0] / small.shape[0], 1.0])
             img = small
@@ -104,18 +184,34 @@ class MosaicStage(Stage):
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         key = img.shape[:2]
         if key not in self.weights:
-            self.weights[key] = weight_map(key, p.blend)
+            self.weights[key] = blend.weight_map(key, p.blend)
         x0, y0, patch, wpatch = self.canvas.warp(img, self.weights[key], Hc)
-        self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite")
+        if p.blend in ("overwrite", "average", "hat", "feather"):
+            self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite")
+            return
+        box = (x0, y0, x0 + wpatch.shape[1], y0 + wpatch.shape[0])
+        base, wbase = self.canvas.read(box)
+        top = patch.astype(np.float32).reshape(base.shape)
+        inside = wpatch > 0
+        if p.blend == "contrast":
+            top *= blend.gain(top, base, inside & (wbase > 0))
+            self.canvas.add(x0, y0, top, wpatch)
+            return
+        painted = wbase > 0
+        mask = np.where(inside, np.where(painted, wpatch / np.maximum(wpatch + wbase, 1e-6), 1.0), 0.0)
+        base = np.where(painted[..., None], base, top)    # no black from unpainted canvas in the bands
+        top = np.where(inside[..., None], top, base)
+        out = blend.multiband(base, top, mask.astype(np.float32), p.bands)
+        self.canvas.write(x0, y0, np.clip(out, 0, 255), np.maximum(wbase, wpatch), inside)
 
     def _preview(self, seq: int, stamp: int) -> MosaicPreview:
-        assert self.canvas is not None
+        assert self.canvas is not None and self.S is not None
         img = self.canvas.render()
         s = min(1.0, self.params.preview_width / img.shape[1])
         if s < 1.0:
             img = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                              interpolation=cv2.INTER_AREA)
-        return MosaicPreview(seq=seq, stamp_ns=stamp, image=from_array(img, "jpeg", 80), scale=s * self.params.scale)
+        return MosaicPreview(seq=seq, stamp_ns=stamp, image=from_array(img, "jpeg", 80), scale=float(s * self.S[0, 0]))
 
     def finish(self) -> Iterable[Output]:
         if self.params.output_dir:
@@ -126,7 +222,8 @@ class MosaicStage(Stage):
         """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major)."""
         out.mkdir(parents=True, exist_ok=True)
         box = self.canvas.box if self.canvas and self.canvas.box else (0, 0, 1, 1)
-        T = np.array([[1, 0, -box[0]], [0, 1, -box[1]], [0, 0, 1]], np.float64) @ self.S
+        S = self.S if self.S is not None else np.eye(3)
+        T = np.array([[1, 0, -box[0]], [0, 1, -box[1]], [0, 0, 1]], np.float64) @ S
         with open(out / "transforms.jsonl", "w") as fh:
             for r in self.records:
                 H = None if r["H"] is None else [round(float(v), 9) for v in (T @ r["H"]).ravel()]

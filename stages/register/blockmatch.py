@@ -369,3 +369,49 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, peak: flo
     d = a.astype(np.float64) - b.astype(np.float64)
     mse = float(np.mean(d[mask] ** 2 if mask is not None else d ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _global_ncc(ref, cur, max_dy, max_dx, min_overlap):
+    h, w = cur.shape
+    best, by, bx = -2.0, 0, 0
+    for dy in range(-max_dy, max_dy + 1):
+        for dx in range(-max_dx, max_dx + 1):
+            y0, y1 = max(0, -dy), min(h, h - dy)
+            x0, x1 = max(0, -dx), min(w, w - dx)
+            n = (y1 - y0) * (x1 - x0)
+            if n < min_overlap * h * w:
+                continue
+            sa = 0.0
+            sb = 0.0
+            saa = 0.0
+            sbb = 0.0
+            sab = 0.0
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    a = np.float64(cur[y, x])
+                    b = np.float64(ref[y + dy, x + dx])
+                    sa += a
+                    sb += b
+                    saa += a * a
+                    sbb += b * b
+                    sab += a * b
+            va = saa - sa * sa / n
+            vb = sbb - sb * sb / n
+            if va <= 1e-9 or vb <= 1e-9:
+                continue
+            c = (sab - sa * sb / n) / np.sqrt(va * vb)
+            if c > best:
+                best, by, bx = c, dy, dx
+    return best, by, bx
+
+
+def global_shift(ref: np.ndarray, cur: np.ndarray, max_fraction: float = 0.6, min_overlap: float = 0.3
+                 ) -> tuple[int, int, float]:
+    """Exhaustive search of the single translation (dy, dx) of the whole of ``cur`` in ``ref`` (grey, same
+    size, meant for a small pyramid level), scored by zero-mean NCC over the overlap, which must cover
+    ``min_overlap`` of the frame: full search with one frame-sized block. Returns (dy, dx, ncc)."""
+    h, w = cur.shape
+    c, dy, dx = _global_ncc(np.ascontiguousarray(ref, np.uint8), np.ascontiguousarray(cur, np.uint8),
+                            int(h * max_fraction), int(w * max_fraction), min_overlap)
+    return int(dy), int(dx), float(c)

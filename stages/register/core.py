@@ -6,13 +6,13 @@ global Euclidean transform), extended with the models up to a homography.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from stages.register import globalmotion
-from stages.register.blockmatch import block_motion
+from stages.register.blockmatch import block_motion, global_shift
 
 
 @dataclass(frozen=True)
@@ -96,14 +96,14 @@ def _phase_translation(ref: np.ndarray, cur: np.ndarray) -> tuple[np.ndarray, fl
     return np.array([dy, dx]) * 2.0, float(response)
 
 
-def _quarter_fit(r4: np.ndarray, c4: np.ndarray, guess: np.ndarray, min_std: float, seed: int
-                 ) -> tuple[int, np.ndarray]:
+def _quarter_fit(r4: np.ndarray, c4: np.ndarray, guess: np.ndarray, min_std: float, seed: int,
+                 search_range: int = 4) -> tuple[int, np.ndarray]:
     """Block vectors at 1/4 scale around ``guess`` (full-scale dy, dx) fitted by a similarity: (inliers,
     cur -> ref at 1/4 scale); a translation by the median vector where no similarity holds."""
     mask = textured_blocks(c4, 8, min_std / 2)
     if mask.sum() < 3:
         return 0, np.array([[1.0, 0, guess[1] / 4], [0, 1.0, guess[0] / 4], [0, 0, 1.0]])
-    m = block_motion(r4, c4, block=8, search_range=4, criterion="sad", search="full", mask=mask,
+    m = block_motion(r4, c4, block=8, search_range=search_range, criterion="sad", search="full", mask=mask,
                      prediction=np.rint(guess / 4))
     ok = m.evaluated
     v = m.vectors[ok]
@@ -117,7 +117,7 @@ def _quarter_fit(r4: np.ndarray, c4: np.ndarray, guess: np.ndarray, min_std: flo
     if fit is None:
         return 0, H
     n = int(fit.inliers.sum())
-    return n, (fit.H if n >= 0.5 * len(v) else H)
+    return n, (fit.H if n >= 0.35 * len(v) else H)
 
 
 def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float, seed: int,
@@ -131,7 +131,7 @@ def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: 
     agree with wins. It predicts each full-scale block's displacement for the fine search."""
     h, w = cur.shape
     base = np.zeros(2) if prior is None else np.asarray(prior, float)
-    hypotheses = [base]
+    hypotheses = [base] + ([base] if prior is not None else [])
     r8, c8 = _level(ref, 8, True), _level(cur, 8, True)
     mask = textured_blocks(c8, 8, min_std / 2)
     if mask.sum() >= 3:
@@ -144,12 +144,31 @@ def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: 
         hypotheses.append(t_pc)
     r4, c4 = _level(ref, 4, True), _level(cur, 4, True)
     best_n, best_H = -1, np.eye(3)
-    for guess in hypotheses:
-        n, H4 = _quarter_fit(r4, c4, guess, min_std, seed)
+    for i, guess in enumerate(hypotheses):  # a given prior may be rough (rotation, scale): search wider
+        n, H4 = _quarter_fit(r4, c4, guess, min_std, seed, 8 if prior is not None and i == 1 else 4)
         if n > best_n:
             best_n, best_H = n, H4
     S = np.diag([r4.shape[1] / w, r4.shape[0] / h, 1.0])
     return np.linalg.inv(S) @ best_H @ S
+
+
+def global_motion_search(ref: np.ndarray, cur: np.ndarray, angles: np.ndarray) -> tuple[np.ndarray, float]:
+    """Exhaustive rotation x translation search of the whole frame at 1/8 scale (each rotation of ``cur``
+    about its centre, then :func:`global_shift`), refined at 1/4 scale: (H cur -> ref at full scale, NCC)."""
+    h, w = cur.shape
+    best = (-2.0, 0.0, 0, 0)
+    r8, c8 = _level(ref, 8), _level(cur, 8)
+    centre8 = (c8.shape[1] / 2, c8.shape[0] / 2)
+    for a in angles:
+        rot = cv2.warpAffine(c8, cv2.getRotationMatrix2D(centre8, float(a), 1.0), c8.shape[::-1],
+                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        dy, dx, score = global_shift(r8, rot)
+        if score > best[0]:
+            best = (score, float(a), dy, dx)
+    score, angle, dy, dx = best
+    M = cv2.getRotationMatrix2D((w / 2, h / 2), angle, 1.0)  # rotate cur about its centre, then shift
+    M[:, 2] += (dx * w / c8.shape[1], dy * h / c8.shape[0])
+    return np.vstack([M, [0, 0, 1]]), score
 
 
 def block_predictions(H: np.ndarray, shape: tuple[int, int], block: int) -> np.ndarray:
@@ -228,33 +247,67 @@ def _loose_model(model: str) -> str:
     return model if model in ("translation", "euclidean", "similarity") else "similarity"
 
 
+def valid_blocks(valid: np.ndarray, block: int, margin: int) -> np.ndarray:
+    """Blocks whose pixels, and ``margin`` pixels around them, are all valid (rows x cols bool)."""
+    k = 2 * margin + 1
+    inner = cv2.erode(valid.astype(np.uint8), np.ones((k, k), np.uint8), borderValue=0)
+    rows, cols = valid.shape[0] // block, valid.shape[1] // block
+    return inner[: rows * block, : cols * block].reshape(rows, block, cols, block).min(axis=(1, 3)) > 0
+
+
 def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
-                  prior: np.ndarray | None = None) -> PairResult:
-    """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess.
+                  prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None) -> PairResult:
+    """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess and
+    ``ref_valid`` marks the pixels of ``ref`` that hold image (a view of a partly painted canvas): blocks
+    near anything else are not used.
 
     When the blocks disagree at ``threshold`` but agree at three times it (a zoom or rotation that one
     block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
-    the second pass must pass every check on its own."""
+    the second pass must pass every check on its own. When the usual coarse motion finds no consensus at
+    all, the whole-frame translation is searched exhaustively at 1/8 scale (survey photos with half-frame
+    steps; repetitive texture where phase correlation has no single peak) and the pair is matched again."""
     s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
     if s < 1.0:
         size = (round(cur.shape[1] * s), round(cur.shape[0] * s))
         ref = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
         cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
+        if ref_valid is not None:
+            ref_valid = cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    usable = None if ref_valid is None else valid_blocks(ref_valid, cfg.block, cfg.range + 16)
+    raw = (ref, cur)
     if cfg.normalise:
         ref, cur = normalise_pair(ref, cur)
-    nblocks = int(textured_blocks(cur, cfg.block, cfg.texture).sum())
+    textured = textured_blocks(cur, cfg.block, cfg.texture)
+    nblocks = int((textured if usable is None else textured & usable).sum())
     if nblocks < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "
                                                f"need {cfg.min_blocks}", blocks=nblocks)
     prior_s = None if prior is None else np.asarray(prior, float) * s
+    res = _register_prepared(ref, cur, cfg, seed, s, prior_s, usable)
+    if res.status == "failed" and prior is None and cfg.coarse_range > 0 and res.reason.startswith(
+            ("ambiguous", "no consistent", "only")):
+        G, score = global_motion_search(raw[0], raw[1], np.arange(-10.0, 10.5, 2.5))  # shading is signal here
+        if score > 0.5:
+            # a rough whole-frame estimate: a wider fine search around what it predicts, no coarse step
+            wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
+            wide = _register_prepared(ref, cur, wide_cfg, seed, s, block_predictions(G, cur.shape, cfg.block),
+                                      usable)
+            if wide.status == "ok":
+                return wide
+    return res
+
+
+def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int, s: float,
+                       prior_s: np.ndarray | None, usable: np.ndarray | None) -> PairResult:
+    """register_pair on frames already at working scale ``s`` and normalised."""
     if cfg.coarse_range > 0:
         guess = block_predictions(coarse_motion(ref, cur, cfg.coarse_range, cfg.texture, seed, prior_s),
                                   cur.shape, cfg.block)
-    else:
+    else:  # a translation, or per-block predictions (rows x cols x 2)
         guess = np.zeros(2) if prior_s is None else prior_s
-    src, dst, points, _ = _block_vectors(ref, cur, cfg, guess)
+    src, dst, points, _ = _block_vectors(ref, cur, cfg, guess, usable)
     if len(src) < cfg.min_blocks:
-        return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=nblocks,
+        return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=len(src),
                           search_points=points)
     fit = globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
                               seed=seed)
@@ -265,8 +318,9 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         if loose is not None and loose.inliers.sum() >= cfg.min_inlier_ratio * len(src):
             pre = loose.H
             warped = cv2.warpPerspective(cur, pre, cur.shape[::-1], flags=cv2.INTER_LINEAR)
+            covered = _covered_blocks(pre, cur.shape, cfg.block)
             src2, dst2, points2, _ = _block_vectors(ref, warped, cfg, np.zeros(2),
-                                                    _covered_blocks(pre, cur.shape, cfg.block))
+                                                    covered if usable is None else covered & usable)
             fit2 = globalmotion.ransac(cfg.model, src2, dst2, threshold=cfg.threshold,
                                        iterations=cfg.iterations, seed=seed) if len(src2) >= cfg.min_blocks \
                 else None
