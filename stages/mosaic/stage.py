@@ -34,7 +34,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     preview_width: int = 640
     tile: int = 256
     refine: Literal["canvas", "none"] = "canvas"
-    refine_every: int = 4
+    refine_every: int = 1
     max_correction: float = 25.0    # px; a larger correction is not trusted
     bands: int = 5                  # multiband levels
 
