@@ -162,7 +162,8 @@ class Flight:
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Camera centre (x, y, -altitude) in map pixels and world -> camera rotation at time ``t`` (s)."""
         c = self.cfg
-        seg = next((s for s in self._path if s[0] <= t < s[1]), self._path[-1])
+        seg = self._path[0] if t < self._path[0][0] else \
+            next((s for s in self._path if s[0] <= t < s[1]), self._path[-1])  # (before 0: the first leg)
         t0, _, x0, y0, h0, rate = seg
         dt = t - t0
         if rate:

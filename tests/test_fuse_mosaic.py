@@ -1,0 +1,178 @@
+"""Fusion and mosaicking: the pure cores on real pixels with known overlaps, every method through stitch,
+the pair-fusion command, and drift correction on a synthetic flight against ground truth."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import SAMPLE, run_cli
+from stages.capture.simulate import Flight, FlightConfig
+from stages.fuse import core as fusion
+from stages.mosaic import blend
+from stages.mosaic.canvas import TiledCanvas
+
+
+@pytest.fixture(scope="module")
+def colour_frame() -> np.ndarray:
+    cap = cv2.VideoCapture(str(SAMPLE))
+    for _ in range(40):
+        ok, img = cap.read()
+    assert ok
+    return img
+
+
+def complementary_blur(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two views of one real frame, each blurred on a different half (the multi-focus fusion setting)."""
+    w = img.shape[1]
+    soft = cv2.GaussianBlur(img, (0, 0), 2.5)
+    a, b = img.copy(), img.copy()
+    a[:, : w // 2] = soft[:, : w // 2]
+    b[:, w // 2:] = soft[:, w // 2:]
+    return a, b
+
+
+def test_wavelet_fusion_recovers_clarity_better_than_averaging(colour_frame):
+    a, b = complementary_blur(colour_frame)
+    masks = [np.ones(a.shape[:2], bool)] * 2
+    wav = fusion.fuse([a, b], masks, "wavelet", [1.0, 1.0])
+    avg = fusion.fuse([a, b], masks, "average", [1.0, 1.0])
+    err = lambda f: np.abs(f.astype(float) - colour_frame.astype(float)).mean()  # noqa: E731
+    assert err(wav) < 0.75 * err(avg)
+    assert fusion.qabf(a, b, wav) > fusion.qabf(a, b, avg)
+    assert fusion.spatial_frequency(wav) > fusion.spatial_frequency(avg)
+    assert fusion.fuse([a, b], masks, "none") is a
+
+
+def test_fusion_never_invents_content_outside_a_neighbour(colour_frame):
+    a, b = complementary_blur(colour_frame)
+    mask_b = np.zeros(a.shape[:2], bool)
+    mask_b[:, :100] = True  # b only valid on the left
+    for method in ("average", "wavelet"):
+        out = fusion.fuse([a, b], [np.ones_like(mask_b), mask_b], method, [1.0, 1.0])
+        assert np.abs(out[:, 160:].astype(int) - a[:, 160:].astype(int)).max() <= 2
+
+
+def test_quality_measures_behave():
+    rng = np.random.default_rng(0)
+    flat = np.full((64, 64), 128, np.uint8)
+    busy = rng.integers(0, 255, (64, 64)).astype(np.uint8)
+    assert fusion.entropy(flat) == 0 and fusion.entropy(busy) > 7
+    assert fusion.spatial_frequency(flat) == 0 < fusion.spatial_frequency(busy)
+    assert fusion.qabf(busy, busy, busy) > 0.95
+
+
+@pytest.mark.parametrize("method", blend.METHODS)
+def test_blends_of_two_crops_with_a_known_overlap_reproduce_the_image(colour_frame, method):
+    """Two crops of one real frame pasted at their true offsets: inside the overlap every blend must give
+    the original pixels back (the content agrees), and the union must be covered."""
+    left, right = colour_frame[:, :200], colour_frame[:, 120:]
+    canvas = TiledCanvas(3, tile=64)
+    for img, dx in ((left, 0), (right, 120)):
+        H = np.array([[1.0, 0, dx], [0, 1.0, 0], [0, 0, 1.0]])
+        w = blend.weight_map(img.shape[:2], method)
+        x0, y0, patch, wpatch = canvas.warp(img, w, H)
+        if method == "multiband":
+            base, wb = canvas.read((x0, y0, x0 + wpatch.shape[1], y0 + wpatch.shape[0]))
+            painted, inside = wb > 0, wpatch > 0
+            mask = np.where(inside, np.where(painted, wpatch / np.maximum(wpatch + wb, 1e-6), 1.0), 0.0)
+            top = patch.astype(np.float32)
+            base = np.where(painted[..., None], base, top)
+            out = blend.multiband(base, np.where(inside[..., None], top, base), mask.astype(np.float32))
+            canvas.write(x0, y0, out, np.maximum(wb, wpatch), inside)
+        else:
+            if method == "contrast":
+                base, wb = canvas.read((x0, y0, x0 + wpatch.shape[1], y0 + wpatch.shape[0]))
+                patch = patch.astype(np.float32) * blend.gain(patch, base, (wpatch > 0) & (wb > 0))
+            canvas.add(x0, y0, patch, wpatch, overwrite=method == "overwrite")
+    out = canvas.render()
+    assert out.shape == colour_frame.shape
+    inner = (slice(2, -2), slice(2, -2))
+    diff = np.abs(out[inner].astype(int) - colour_frame[inner].astype(int))
+    assert diff.mean() < 1.5 and np.percentile(diff, 99) <= 6, (method, diff.mean())
+
+
+def test_gain_compensation_finds_a_known_exposure_change(colour_frame):
+    darker = (colour_frame.astype(np.float32) * 0.8)
+    g = blend.gain(darker, colour_frame.astype(np.float32), np.ones(colour_frame.shape[:2], bool))
+    assert np.allclose(g, 1 / 0.8, atol=0.02)
+
+
+def test_feather_and_hat_weights_fall_off_towards_the_border():
+    for method in ("feather", "hat"):
+        w = blend.weight_map((60, 80), method)
+        assert w[30, 40] >= 0.95 * w.max() and w[0, 0] < 0.05 * w.max() and (w > 0).all()
+    with pytest.raises(ValueError, match="methods are"):
+        blend.weight_map((4, 4), "poisson")
+
+
+def test_canvas_grows_in_every_direction_without_touching_old_tiles(colour_frame):
+    canvas = TiledCanvas(3, tile=64)
+    ones = np.ones(colour_frame.shape[:2], np.float32)
+    for dx, dy in ((0, 0), (-500, 0), (0, -400), (700, 300)):
+        H = np.array([[1.0, 0, dx], [0, 1.0, dy], [0, 0, 1.0]])
+        canvas.add(*canvas.warp(colour_frame, ones, H))
+    assert canvas.box == (-500, -400, 700 + 320, 300 + 240)
+    assert canvas.tiles() < 4 * 6 * 5  # only tiles under frames exist
+    img, _ = canvas.read((0, 0, 320, 240))
+    assert np.abs(img - colour_frame).max() < 1e-3
+
+
+@pytest.mark.parametrize("sets", [["fuse.method=average"], ["fuse.method=wavelet", "fuse.window=2"],
+                                  ["mosaic.blend=overwrite"], ["mosaic.blend=average"], ["mosaic.blend=hat"],
+                                  ["mosaic.blend=contrast"], ["mosaic.blend=multiband"]])
+def test_every_fusion_and_blend_runs_in_stitch(tmp_path, sets):
+    out = tmp_path / "run"
+    args = ["stitch", str(SAMPLE), "-o", str(out), "--record", "off", "--set", "capture.max_frames=12"]
+    for s in sets:
+        args += ["--set", s]
+    r = run_cli(*args)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_placed"] == 12
+    if sets[0].startswith("fuse"):
+        assert summary["stages"]["fuse/0"]["counters"].get("fused", 0) >= 10
+
+
+def test_fuse_command_fuses_a_registered_pair(tmp_path, colour_frame):
+    a, b = complementary_blur(colour_frame)
+    shifted = cv2.warpAffine(b, np.float32([[1, 0, -6], [0, 1, 3]]), (320, 240), borderMode=cv2.BORDER_REFLECT)
+    cv2.imwrite(str(tmp_path / "a.png"), a)
+    cv2.imwrite(str(tmp_path / "b.png"), shifted)
+    r = run_cli("fuse", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "-o", str(tmp_path / "f.png"),
+                "--set", "fuse.method=wavelet")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    H = np.reshape(report["H"], (3, 3))
+    assert abs(H[0, 2] - 6) < 0.5 and abs(H[1, 2] + 3) < 0.5  # b's pixels map 6 right, 3 up into a
+    assert report["fused"]["qabf"] > report["average"]["qabf"]
+    assert cv2.imread(str(tmp_path / "f.png")).shape == a.shape
+
+
+def global_errors(out, flight: Flight) -> np.ndarray:
+    recs = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
+    truth = list(flight.frames())
+    c = np.array([[0, 0, 1], [320, 0, 1], [320, 240, 1], [0, 240, 1]], float).T
+    H0, G0 = np.reshape(recs[0]["H"], (3, 3)), truth[0].H
+    errs = []
+    for rec, t in zip(recs, truth):
+        a, b = np.linalg.inv(H0) @ np.reshape(rec["H"], (3, 3)), np.linalg.inv(G0) @ t.H
+        pa, pb = a @ c, b @ c
+        errs.append(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max())
+    return np.array(errs)
+
+
+def test_drift_correction_bounds_the_error_of_a_synthetic_flight(tmp_path):
+    spec = "synthetic:frames=150,seed=1"
+    flight = Flight(FlightConfig(frames=150, seed=1))
+    runs = {}
+    for refine in ("none", "canvas"):
+        out = tmp_path / refine
+        r = run_cli("stitch", spec, "-o", str(out), "--record", "off", "--set", f"mosaic.refine={refine}")
+        assert r.returncode == 0, r.stderr
+        runs[refine] = global_errors(out, flight)
+    chained, refined = runs["none"], runs["canvas"]
+    assert np.median(refined) < 2.0 and refined[-1] < 3.0, (np.median(refined), refined[-1])
+    assert refined[-1] < 0.5 * chained[-1]
