@@ -4,7 +4,10 @@ used to compare them.
 Wavelet fusion follows Li, Manjunath & Mitra 1995 ("Multisensor image fusion using the wavelet
 transform"): the approximation band is averaged (weighted by sharpness), each detail coefficient is taken
 from the source with the highest local activity (mean absolute coefficient in a 3x3 window, weighted by
-sharpness), and the choice map is made consistent by a 3x3 majority filter. The quality measures are the
+sharpness), and the choice map is made consistent by a 3x3 majority filter. For a pair, where the two
+sources' local details agree (Burt & Kolczynski 1993 match measure above ``match``) they are averaged with
+activity weights instead of selected: neighbouring video frames mostly agree, and selecting there only
+adds noise. The quality measures are the
 edge-preservation metric Q^AB/F of Xydeas & Petrovic 2000, spatial frequency (Eskicioglu & Fisher 1995)
 and entropy.
 """
@@ -39,7 +42,20 @@ def average(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def _fuse_channel(chans: np.ndarray, weights: np.ndarray, wavelet: str, level: int) -> np.ndarray:
+def _pair_details(coefs: np.ndarray, s: np.ndarray, match: float) -> np.ndarray:
+    """Burt & Kolczynski's rule for two detail bands: select where they differ, weighted mean where they
+    match; the choice map is made consistent by a 3x3 majority filter."""
+    a, b = coefs
+    ea, eb = (cv2.blur(x * x, (3, 3)) * w for x, w in zip((a, b), s[:, 0, 0]))
+    m = 2 * cv2.blur(a * b, (3, 3)) * np.sqrt(s[0, 0, 0] * s[1, 0, 0]) / np.maximum(ea + eb, 1e-12)
+    pick_a = (cv2.blur((ea >= eb).astype(np.float32), (3, 3)) > 0.5)
+    w_min = np.clip(0.5 - 0.5 * (1 - m) / (1 - match), 0.0, 0.5)
+    w_a = np.where(m > match, np.where(pick_a, 1 - w_min, w_min), pick_a.astype(np.float32))
+    return w_a * a + (1 - w_a) * b
+
+
+def _fuse_channel(chans: np.ndarray, weights: np.ndarray, wavelet: str, level: int,
+                  match: float = 0.75) -> np.ndarray:
     """Wavelet fusion of one channel of k aligned images (k x H x W float32)."""
     h, w = chans.shape[1:]
     decs = [pywt.wavedec2(c, wavelet, level=level, mode="symmetric") for c in chans]
@@ -50,12 +66,11 @@ def _fuse_channel(chans: np.ndarray, weights: np.ndarray, wavelet: str, level: i
         bands = []
         for b in range(3):
             coefs = np.stack([d[lv][b] for d in decs])                       # k x h' x w'
+            if len(coefs) == 2:
+                bands.append(_pair_details(coefs, s, match))
+                continue
             activity = np.stack([cv2.blur(np.abs(c), (3, 3)) for c in coefs]) * s
-            choice = np.argmax(activity, axis=0).astype(np.uint8)
-            if len(coefs) == 2:   # consistency check: 3x3 majority of the binary choice map
-                choice = (cv2.blur(choice.astype(np.float32), (3, 3)) > 0.5).astype(np.uint8)
-            else:                 # several sources: keep a choice only where its neighbours agree
-                choice = cv2.medianBlur(choice, 3)
+            choice = cv2.medianBlur(np.argmax(activity, axis=0).astype(np.uint8), 3)  # consistency check
             bands.append(np.take_along_axis(coefs, choice[None].astype(np.int64), axis=0)[0])
         fused.append(tuple(bands))
     out = pywt.waverec2(fused, wavelet, mode="symmetric")

@@ -1,0 +1,187 @@
+"""Mosaic and fusion benchmark. Prints markdown tables (and writes bench/results/mosaic.md):
+1. ms per frame of each blending method and each fusion method at 320x240 and 640x480;
+2. fusion quality on registered real pairs (airplane01): Q^AB/F (Xydeas & Petrovic), spatial frequency and
+   entropy of wavelet fusion against plain averaging;
+3. global corner error of every frame against ground truth on a 300-frame synthetic flapping flight: the
+   stitch pipeline with and without drift correction, beside chained cv2.findTransformECC and ORB + RANSAC.
+
+Usage: .venv/bin/python bench/mosaic.py [--frames N] [--out FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from register import DATA, ecc, machine, orb, video_frames  # noqa: E402
+from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
+from stages.denoise.core import sharpness  # noqa: E402
+from stages.fuse import core as fusion  # noqa: E402
+from stages.mosaic.blend import METHODS as BLENDS  # noqa: E402
+from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
+from stages.register.core import RegisterConfig, register_pair  # noqa: E402
+
+
+class _Ctx:
+    def log(self, text: str) -> None:
+        print(text, file=sys.stderr)
+
+
+def sim(n: int, size: tuple[int, int], seed: int = 3) -> list:
+    w, h = size
+    return list(Flight(FlightConfig(frames=n, width=w, height=h, altitude=300.0 * w / 320, seed=seed)).frames())
+
+
+def blend_rows(n: int) -> list[str]:
+    rows = ["| method | 320x240 ms/frame | 640x480 ms/frame |", "|---|---|---|"]
+    flights = {s: sim(n, s) for s in ((320, 240), (640, 480))}
+    for method in BLENDS:
+        cells = []
+        for frames in flights.values():
+            stage = MosaicStage(MosaicParams(blend=method, scale=1.0, refine="none"), _Ctx())
+            stage.S = np.eye(3)
+            G0 = np.linalg.inv(frames[0].H)
+            ts = []
+            for f in frames:
+                t = time.perf_counter()
+                stage._paste(f.image, G0 @ f.H)
+                ts.append(time.perf_counter() - t)
+            cells.append(f"{1000 * np.median(ts[1:]):.2f}")
+        rows.append(f"| blend {method} | " + " | ".join(cells) + " |")
+    for method in ("average", "wavelet"):
+        cells = []
+        for frames in flights.values():
+            ts = []
+            for a, b in zip(frames[:-1], frames[1:]):
+                h, w = b.image.shape[:2]
+                M = np.linalg.inv(b.H) @ a.H
+                t = time.perf_counter()
+                warped = cv2.warpPerspective(a.image, M, (w, h))
+                mask = cv2.warpPerspective(np.full((h, w), 255, np.uint8), M, (w, h)) > 0
+                fusion.fuse([b.image, warped], [np.ones((h, w), bool), mask], method, [1.0, 1.0])
+                ts.append(time.perf_counter() - t)
+            cells.append(f"{1000 * np.median(ts):.2f}")
+        rows.append(f"| fuse {method} (window 1, incl. warp) | " + " | ".join(cells) + " |")
+    return rows
+
+
+def fusion_rows(n: int) -> list[str]:
+    path = DATA / "video" / "airplane01.mjpeg"
+    if not path.exists():
+        return [f"(skipped: {path} not present)"]
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while len(frames) < n + 1:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    scores = {"wavelet": [], "average": []}
+    wins = 0
+    for a, b in zip(frames[:-1], frames[1:]):
+        ga, gb = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (a, b))
+        r = register_pair(ga, gb, RegisterConfig(), seed=1)
+        if r.status != "ok":
+            continue
+        h, w = a.shape[:2]
+        bw = cv2.warpPerspective(b, r.H, (w, h))
+        mask = cv2.erode(cv2.warpPerspective(np.full((h, w), 255, np.uint8), r.H, (w, h)), np.ones((7, 7), np.uint8)) > 0
+        crop = np.ix_(mask.any(1), mask.any(0))
+        s = [sharpness(a[crop]), sharpness(bw[crop])]
+        q = {}
+        for method in scores:
+            f = fusion.fuse([a, bw], [np.ones((h, w), bool), mask], method, s)
+            q[method] = fusion.qabf(a[crop], bw[crop], f[crop])
+            scores[method].append((q[method], fusion.spatial_frequency(f[crop]), fusion.entropy(f[crop])))
+        wins += q["wavelet"] > q["average"]
+    rows = ["| fusion | Q^AB/F | spatial frequency | entropy |", "|---|---|---|---|"]
+    for method, vals in scores.items():
+        v = np.array(vals)
+        rows.append(f"| {method} | {v[:, 0].mean():.4f} | {v[:, 1].mean():.3f} | {v[:, 2].mean():.4f} |")
+    rows.append(f"\nWavelet fusion beats averaging on Q^AB/F in {wins} of {len(scores['wavelet'])} registered "
+                f"airplane01 pairs.")
+    return rows
+
+
+def corner_errors(H: list[np.ndarray], G: list[np.ndarray], w: int = 320, h: int = 240) -> np.ndarray:
+    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
+    out = []
+    for a, b in zip(H, G):
+        if a is None:
+            out.append(np.nan)
+            continue
+        pa, pb = a @ c, b @ c
+        out.append(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max())
+    return np.array(out)
+
+
+def chained(pair_fn, frames: list[np.ndarray]) -> list[np.ndarray | None]:
+    """Chain a pairwise estimator (cur -> ref) into frame -> first-frame transforms; a failed pair breaks it."""
+    out, H = [np.eye(3)], np.eye(3)
+    for ref, cur in zip(frames[:-1], frames[1:]):
+        R = pair_fn(ref, cur) if H is not None else None
+        H = None if R is None or H is None else H @ R
+        out.append(H)
+    return out
+
+
+def drift_rows(n: int) -> list[str]:
+    spec = f"synthetic:frames={n},seed=1"
+    truth = list(Flight(FlightConfig(frames=n, seed=1)).frames())
+    G = [np.linalg.inv(truth[0].H) @ t.H for t in truth]
+    rows = ["| method | median corner error px | at the end px | failed frames | wall s |", "|---|---|---|---|---|"]
+    for label, sets in (("flapstitch stitch (canvas drift correction)", []),
+                        ("flapstitch stitch, chained (mosaic.refine=none)", ["--set", "mosaic.refine=none"])):
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", spec, "-o", tmp, "--record", "off",
+                            *sets], check=True, cwd=ROOT, capture_output=True)
+            wall = time.perf_counter() - t
+            recs = [json.loads(line) for line in (Path(tmp) / "transforms.jsonl").read_text().splitlines()]
+        H0 = np.linalg.inv(np.reshape(recs[0]["H"], (3, 3)))
+        H = [None if r["H"] is None else H0 @ np.reshape(r["H"], (3, 3)) for r in recs]
+        e = corner_errors(H, G)
+        rows.append(f"| {label} | {np.nanmedian(e):.2f} | {e[-1]:.2f} | {int(np.isnan(e).sum())} | {wall:.1f} |")
+    grey = [cv2.cvtColor(t.image, cv2.COLOR_BGR2GRAY) for t in truth]
+    for label, fn in (("chained cv2.findTransformECC (euclidean)", ecc), ("chained ORB + RANSAC homography", orb)):
+        t = time.perf_counter()
+        H = chained(fn, grey)
+        wall = time.perf_counter() - t
+        e = corner_errors(H, G)
+        end = f"{e[-1]:.2f}" if np.isfinite(e[-1]) else "lost"
+        rows.append(f"| {label} | {np.nanmedian(e):.2f} | {end} | {int(np.isnan(e).sum())} | {wall:.1f} |")
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300, help="frames of the synthetic flight (default 300)")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "mosaic.md"))
+    a = ap.parse_args()
+    cv2.setNumThreads(1)
+    lines = ["# Mosaic and fusion benchmark", "", f"Machine: {machine()}", "", "## Time per frame (one core)", ""]
+    lines += blend_rows(40)
+    lines += ["", "## Fusion quality on registered real pairs (airplane01, 60 pairs)", ""]
+    lines += fusion_rows(60)
+    lines += ["", f"## Global corner error against ground truth, {a.frames}-frame synthetic flapping flight", "",
+              "Corner error of every frame's placement relative to frame 0, in frame pixels.", ""]
+    lines += drift_rows(a.frames)
+    text = "\n".join(lines) + "\n"
+    print(text)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
