@@ -88,8 +88,7 @@ class TiledCanvas:
         wgt = np.zeros((y1 - y0, x1 - x0), np.float32)
         for key, ts, rs in self._spans(x0, y0, x1, y1, create=False):
             ws = self.wsum[key][ts]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                img[rs] = np.where(ws[..., None] > 0, self.acc[key][ts] / ws[..., None], 0.0)
+            img[rs] = self.acc[key][ts] / np.maximum(ws, 1e-12)[..., None]  # unpainted: 0 / tiny = 0
             wgt[rs] = ws
         return img, wgt
 
