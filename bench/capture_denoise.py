@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from register import DATA, machine  # noqa: E402
+from register import DATA, machine, report  # noqa: E402
 from stages.capture import sources  # noqa: E402
 from stages.denoise.core import METHODS, denoise, sharpness  # noqa: E402
 from stages.imagemsg import from_array  # noqa: E402
@@ -96,10 +96,7 @@ def main() -> None:
         lines += source_rows(a.frames, Path(tmp))
     lines += ["", "## Denoise (colour frames with sensor noise)", ""]
     lines += denoise_rows(a.frames)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(text)
+    report(lines, a.out)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from register import DATA, ecc, machine, orb, video_frames  # noqa: E402
+from register import DATA, ecc, machine, orb, report  # noqa: E402
 from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
 from stages.denoise.core import sharpness  # noqa: E402
 from stages.fuse import core as fusion  # noqa: E402
@@ -177,10 +177,7 @@ def main() -> None:
     lines += ["", f"## Global corner error against ground truth, {a.frames}-frame synthetic flapping flight", "",
               "Corner error of every frame's placement relative to frame 0, in frame pixels.", ""]
     lines += drift_rows(a.frames)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(text)
+    report(lines, a.out)
 
 
 if __name__ == "__main__":

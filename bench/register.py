@@ -184,6 +184,14 @@ def machine() -> str:
             f"OpenCV {cv2.__version__}; {datetime.date.today().isoformat()}")
 
 
+def report(lines: list[str], out: str) -> None:
+    """Print a markdown report and write it to ``out`` (bench/results/...)."""
+    text = "\n".join(lines) + "\n"
+    print(text)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=40, help="frame pairs per clip (default 40)")
@@ -194,7 +202,7 @@ def main() -> None:
         clips["airplane01"] = video_frames(DATA / "video" / "airplane01.mjpeg", a.pairs + 1)
     slow, _ = flight(a.pairs + 1, (320, 240), speed=20.0, roll_deg=0.3, pitch_deg=0.3, bob=0.002, exposure_s=0.002)
     clips["low-motion synthetic"] = slow
-    lines = [f"# Registration benchmark", "", f"Machine: {machine()}", "",
+    lines = ["# Registration benchmark", "", f"Machine: {machine()}", "",
              f"## Block matching, classic conventions (16x16, p = 7, every block), {a.pairs} pairs per clip", ""]
     lines += block_table(clips)
     lines += ["", f"## Pair registration to a homography vs OpenCV baselines: synthetic flapping flight "
@@ -202,10 +210,7 @@ def main() -> None:
               "Corner error: largest distance of the four frame corners mapped by the estimate and by the "
               "ground truth (median over pairs; failed pairs are counted, not included).", ""]
     lines += pair_table(a.pairs)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(text)
+    report(lines, a.out)
 
 
 if __name__ == "__main__":

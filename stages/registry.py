@@ -30,7 +30,3 @@ def load(name: str) -> tuple[type[Stage], str]:
         raise UserError(f"{impl} is not a flapstitch Stage class")
     return cls, impl
 
-
-def params_types() -> dict[str, type]:
-    """Each built-in stage's Params type, for validating ``--set`` before anything starts."""
-    return {name: load(name)[0].Params for name in ORDER}

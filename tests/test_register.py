@@ -104,3 +104,30 @@ def test_too_small_overlap_fails(sample_frames):
     ref, cur = img[:, :170], img[:, 150:320]  # 20 px of 170 in common
     res = register_pair(np.ascontiguousarray(ref), np.ascontiguousarray(cur), RegisterConfig(), seed=1)
     assert res.status == "failed"
+
+
+def test_attitude_predicts_the_wing_beat_jumps_of_a_simulated_flight():
+    from stages.capture.simulate import Flight, FlightConfig
+    from stages.register.core import attitude_prior
+    flight = Flight(FlightConfig(frames=30, roll_deg=8.0, pitch_deg=5.0, seed=2))
+    frames = list(flight.frames())
+    focal = flight.K[0, 0]
+    centre = np.array([160.0, 120.0, 1.0])
+    jumps, misses = [], []
+    for a, b in zip(frames[:-1], frames[1:]):
+        G = np.linalg.inv(a.H) @ b.H  # cur -> ref pixels
+        p = G @ centre
+        true = np.array([p[1] / p[2] - 120.0, p[0] / p[2] - 160.0])
+        jumps.append(np.abs(true).max())
+        misses.append(np.abs(attitude_prior(a.q, b.q, focal, (240, 320)) - true).max())
+    assert max(jumps) > 30 and np.median(misses) < 0.25 * np.median(jumps)
+
+
+def test_stitch_uses_the_attitude_prior_when_given_a_focal_length(tmp_path):
+    import json
+    from conftest import run_cli
+    r = run_cli("stitch", "synthetic:frames=20,roll_deg=8", "-o", str(tmp_path), "--record", "off",
+                "--set", "register.focal_px=277.13")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["frames_placed"] == 20 and summary["stages"]["register/0"]["counters"]["attitude_priors"] == 19

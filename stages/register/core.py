@@ -255,6 +255,30 @@ def valid_blocks(valid: np.ndarray, block: int, margin: int) -> np.ndarray:
     return inner[: rows * block, : cols * block].reshape(rows, block, cols, block).min(axis=(1, 3)) > 0
 
 
+def quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def attitude_prior(q_ref: np.ndarray, q_cur: np.ndarray, focal_px: float, shape: tuple[int, int],
+                   world_to_camera: bool = True) -> np.ndarray:
+    """(dy, dx) of the frame centre predicted by the camera rotation between two attitudes: the
+    homography K R_ref R_cur^T K^-1 of a pure rotation (the wing beat's roll and pitch dominate the
+    frame-to-frame motion of a flapping-wing camera)."""
+    h, w = shape
+    K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
+    Rr, Rc = quaternion_matrix(q_ref), quaternion_matrix(q_cur)
+    if not world_to_camera:
+        Rr, Rc = Rr.T, Rc.T
+    H = K @ Rr @ Rc.T @ np.linalg.inv(K)
+    c = np.array([w / 2, h / 2, 1.0])
+    p = H @ c
+    return np.array([p[1] / p[2] - c[1], p[0] / p[2] - c[0]])
+
+
 def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
                   prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None) -> PairResult:
     """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess and

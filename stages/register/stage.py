@@ -16,7 +16,7 @@ from pipeline.stage import Input, Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.imagemsg import ImageError, grey, to_array
-from stages.register.core import RegisterConfig, register_pair
+from stages.register.core import RegisterConfig, attitude_prior, register_pair
 
 
 class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -36,6 +36,8 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     max_blocks: int = 128
     normalise: bool = True
     fallback: int = 3
+    focal_px: float = 0.0          # > 0: predict from the frames' attitude (camera focal length, pixels)
+    attitude_frame: Literal["world_to_camera", "camera_to_world"] = "world_to_camera"
 
     def __post_init__(self) -> None:
         if self.block < 4 or self.range < 1:
@@ -47,7 +49,8 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
 def core_config(params: RegisterParams) -> RegisterConfig:
     """The pure core's configuration from the stage parameters."""
     values = msgspec.to_builtins(params)
-    values.pop("fallback")
+    for stage_only in ("fallback", "focal_px", "attitude_frame"):
+        values.pop(stage_only)
     return RegisterConfig(**values)
 
 
@@ -75,12 +78,13 @@ class RegisterStage(Stage):
     def __init__(self, params: RegisterParams, ctx) -> None:
         super().__init__(params, ctx)
         self.cfg = core_config(params)
-        self.history: deque[tuple[int, np.ndarray]] = deque(maxlen=1 + params.fallback)
+        self.history: deque[tuple[int, np.ndarray, list[float] | None]] = deque(maxlen=1 + params.fallback)
 
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
         frame = inputs.get("frame")
         stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
         ref_seq = self.history[-1][0] if self.history else -1
+        q = frame.attitude if isinstance(frame, Frame) else None
         cur = None
         reason = "input frame never arrived"
         if isinstance(frame, Frame) and frame.image is not None:
@@ -96,7 +100,7 @@ class RegisterStage(Stage):
                 yield "registration", _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
             return
         refs = list(reversed(self.history))
-        self.history.append((seq, cur))
+        self.history.append((seq, cur, q))
         if not owned:
             return
         if not refs:
@@ -104,11 +108,16 @@ class RegisterStage(Stage):
                                                 confidence=1.0)
             return
         tried = []
-        for ref_seq, ref in refs:
+        for ref_seq, ref, q_ref in refs:
             if ref.shape != cur.shape:
                 tried.append(f"vs {ref_seq}: frame size changed")
                 continue
-            res = register_pair(ref, cur, self.cfg, seed=seed_of(self.params, seq))
+            prior = None
+            if self.params.focal_px > 0 and q is not None and q_ref is not None:
+                prior = attitude_prior(np.asarray(q_ref), np.asarray(q), self.params.focal_px, cur.shape,
+                                       self.params.attitude_frame == "world_to_camera")
+                self.count("attitude_priors")
+            res = register_pair(ref, cur, self.cfg, seed=seed_of(self.params, seq), prior=prior)
             if res.status == "ok":
                 if tried:
                     self.count("fallbacks")
