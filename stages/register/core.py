@@ -97,12 +97,13 @@ def _phase_translation(ref: np.ndarray, cur: np.ndarray) -> tuple[np.ndarray, fl
 
 
 def _quarter_fit(r4: np.ndarray, c4: np.ndarray, guess: np.ndarray, min_std: float, seed: int,
-                 search_range: int = 4) -> tuple[int, np.ndarray]:
-    """Block vectors at 1/4 scale around ``guess`` (full-scale dy, dx) fitted by a similarity: (inliers,
-    cur -> ref at 1/4 scale); a translation by the median vector where no similarity holds."""
+                 search_range: int = 4) -> tuple[float, np.ndarray]:
+    """Block vectors at 1/4 scale around ``guess`` (full-scale dy, dx) fitted by a similarity: (fraction
+    of the blocks that agree, cur -> ref at 1/4 scale); a translation by the median vector where no
+    similarity holds."""
     mask = textured_blocks(c4, 8, min_std / 2)
     if mask.sum() < 3:
-        return 0, np.array([[1.0, 0, guess[1] / 4], [0, 1.0, guess[0] / 4], [0, 0, 1.0]])
+        return 0.0, np.array([[1.0, 0, guess[1] / 4], [0, 1.0, guess[0] / 4], [0, 0, 1.0]])
     m = block_motion(r4, c4, block=8, search_range=search_range, criterion="sad", search="full", mask=mask,
                      prediction=np.rint(guess / 4))
     ok = m.evaluated
@@ -110,14 +111,14 @@ def _quarter_fit(r4: np.ndarray, c4: np.ndarray, guess: np.ndarray, min_std: flo
     med = np.median(v, axis=0)
     H = np.array([[1.0, 0, med[1]], [0, 1.0, med[0]], [0, 0, 1.0]])
     if len(v) < 6:
-        return 0, H
+        return 0.0, H
     rr, cc = np.nonzero(ok)
     src = np.column_stack([cc * 8 + 3.5, rr * 8 + 3.5])
     fit = globalmotion.ransac("similarity", src, src + v[:, ::-1], threshold=1.0, iterations=64, seed=seed)
     if fit is None:
-        return 0, H
-    n = int(fit.inliers.sum())
-    return n, (fit.H if n >= 0.35 * len(v) else H)
+        return 0.0, H
+    agree = float(fit.inliers.mean())
+    return agree, (fit.H if agree >= 0.35 else H)
 
 
 def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: float, seed: int,
@@ -139,15 +140,18 @@ def coarse_motion(ref: np.ndarray, cur: np.ndarray, search_range: int, min_std: 
                          prediction=np.rint(base / 8))
         if m.evaluated.any():
             hypotheses[0] = np.median(m.vectors[m.evaluated], axis=0) * 8
-    t_pc, response = _phase_translation(ref, cur)
-    if response > 0.05 and np.abs(t_pc - hypotheses[0]).max() > 4.0:  # a second opinion worth testing
-        hypotheses.append(t_pc)
     r4, c4 = _level(ref, 4, True), _level(cur, 4, True)
-    best_n, best_H = -1, np.eye(3)
+    best_n, best_H = -1.0, np.eye(3)
     for i, guess in enumerate(hypotheses):  # a given prior may be rough (rotation, scale): search wider
         n, H4 = _quarter_fit(r4, c4, guess, min_std, seed, 8 if prior is not None and i == 1 else 4)
         if n > best_n:
             best_n, best_H = n, H4
+    if best_n < 0.6:  # no clear consensus yet: ask phase correlation for a second opinion
+        t_pc, response = _phase_translation(ref, cur)
+        if response > 0.05 and all(np.abs(t_pc - g).max() > 4.0 for g in hypotheses):
+            n, H4 = _quarter_fit(r4, c4, t_pc, min_std, seed)
+            if n > best_n:
+                best_n, best_H = n, H4
     S = np.diag([r4.shape[1] / w, r4.shape[0] / h, 1.0])
     return np.linalg.inv(S) @ best_H @ S
 

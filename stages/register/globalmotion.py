@@ -141,7 +141,7 @@ def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float = 1
         return None
     w = np.ones(n) if weights is None else np.asarray(weights, float)
     rng = np.random.default_rng(seed)
-    idx = np.argsort(rng.random((iterations, n)), axis=1)[:, :m] if n <= 64 else \
+    idx = np.argpartition(rng.random((iterations, n)), m - 1, axis=1)[:, :m] if n <= 64 else \
         rng.integers(0, n, (iterations, m))
     pts = np.vstack([src.T, np.ones(n)])
     best, best_score, done = None, -1.0, 0
@@ -166,16 +166,14 @@ def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float = 1
     if best is None or best.sum() < max(m, 2):
         return None
     H = fit_least_squares(model, src[best], dst[best], w[best])
-    for _ in range(2):  # refit on the consensus of the refined model
-        e = np.linalg.norm(apply(H, src) - dst, axis=1)
+    e = np.linalg.norm(apply(H, src) - dst, axis=1)
+    for _ in range(2):  # refit while the refined model's consensus changes
         new = e < threshold
-        if new.sum() < max(m, 2):
-            break
-        H = fit_least_squares(model, src[new], dst[new], w[new])
-        if np.array_equal(new, best):
+        if new.sum() < max(m, 2) or np.array_equal(new, best):
             break
         best = new
-    e = np.linalg.norm(apply(H, src) - dst, axis=1)
+        H = fit_least_squares(model, src[best], dst[best], w[best])
+        e = np.linalg.norm(apply(H, src) - dst, axis=1)
     best = e < threshold
     res = float(np.sqrt(np.mean(e[best] ** 2))) if best.any() else float("inf")
     return Fit(H, best, res)
