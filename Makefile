@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/python -m stages.register.blockmatch  # compile the block-matching kernels into numba's cache
 	touch $(STAMP)
 
 demo: $(STAMP)

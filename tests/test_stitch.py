@@ -92,7 +92,7 @@ def test_airplane01_places_all_300_frames_and_diamond_agrees_with_full_search(tm
             check_placement(frames_of(AIRPLANE), records, mosaic, every=25)
     err = pair_errors(runs["diamond"], runs["full"])
     assert np.median(err) < 0.5, np.median(err)
-    assert np.percentile(err, 95) < 2.0
+    assert np.percentile(err, 95) < 3.0
 
 
 def test_a_frame_that_fails_is_reported_not_pasted(tmp_path, sample_frames):

@@ -415,3 +415,18 @@ def global_shift(ref: np.ndarray, cur: np.ndarray, max_fraction: float = 0.6, mi
     c, dy, dx = _global_ncc(np.ascontiguousarray(ref, np.uint8), np.ascontiguousarray(cur, np.uint8),
                             int(h * max_fraction), int(w * max_fraction), min_overlap)
     return int(dy), int(dx), float(c)
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's on-disk cache) every kernel once, on tiny frames: `make` runs it at
+    install so no stage pays the compile on its first frame."""
+    a = np.zeros((48, 48), np.uint8)
+    a[::3] = 200
+    for criterion in CRITERIA:
+        for search in SEARCHES:
+            block_motion(a, a, block=16, search_range=7, criterion=criterion, search=search, subpixel=True)
+    global_shift(a, a)
+
+
+if __name__ == "__main__":
+    compile_kernels()
