@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", default="stitch", help="run name in the key space (default: stitch)")
     _sets(p)
 
+    p.add_argument("--fps", type=float, help="frame rate that stamps an image folder (capture.fps)")
+    p.add_argument("--attitude", metavar="FILE.csv", help="attitude log matched to the frames (capture.attitude)")
     p.add_argument("--record", choices=["full", "lean", "off"], default="full",
                    help="what goes into OUT/recording.mcap: every message (full), all but the images after "
                         "capture (lean: replay regenerates them), or nothing")
@@ -119,7 +121,9 @@ def _instances(items: list[str]) -> dict[str, int]:
 
 def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
-    summary = stitch(a.source, a.out, a.set, run=a.run, record=a.record, instances=_instances(a.instances))
+    sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps else []) + \
+        ([f"capture.attitude={a.attitude}"] if a.attitude else [])
+    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances))
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "

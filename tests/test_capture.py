@@ -93,8 +93,7 @@ def test_a_folder_with_an_attitude_log_in_the_paper_layout_stitches_and_frames_c
         cv2.imwrite(str(folder / f"img_{i:02d}.jpg"), sample_frames[i * 3])
     paper_csv(tmp_path / "gyro.csv", 60)
     out = tmp_path / "run"
-    r = run_cli("stitch", str(folder), "-o", str(out), "--set", f"capture.attitude={tmp_path / 'gyro.csv'}",
-                "--set", "capture.fps=25")
+    r = run_cli("stitch", str(folder), "-o", str(out), "--attitude", str(tmp_path / "gyro.csv"), "--fps", "25")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text())["frames_placed"] == 10
     rec = read(out / "recording.mcap")
