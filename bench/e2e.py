@@ -25,10 +25,11 @@ def stitch(source: Path, out: Path, sets: list[str]) -> dict:
 
 
 def main() -> None:
-    sets = sys.argv[1:]
+    sets = [a for a in sys.argv[1:] if a != "--set"]  # e.g. bench/e2e.py --set mosaic.refine=none
     print(f"# flapstitch stitch throughput ({platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores, Python {platform.python_version()}) {' '.join(sets)}")
-    print(f"{'clip':26} {'frames':>6} {'placed':>6} {'wall s':>7} {'fps':>7}  per-stage ms p50 (capture denoise register fuse mosaic)")
+    print(f"{'clip':26} {'frames':>6} {'placed':>6} {'wall s':>7} {'fps':>7} {'start s':>7} {'stream fps':>10}"
+          "  per-stage ms p50 (capture denoise register fuse mosaic)")
     for name, clip in CLIPS:
         if not clip.exists():
             print(f"{name:26} skipped: {clip} not present")
@@ -41,7 +42,8 @@ def main() -> None:
         ms = " ".join(f"{best['stages'][k]['ms_p50']:.2f}" for k in sorted(best["stages"],
                       key=lambda k: ["capture", "denoise", "register", "fuse", "mosaic"].index(k.split("/")[0])))
         print(f"{name:26} {best['frames_in']:6d} {best['frames_placed']:6d} {best['wall_s']:7.2f} "
-              f"{best['fps']:7.1f}  {ms}   (best of 3; wall includes start-up)")
+              f"{best['fps']:7.1f} {best.get('startup_s', 0):7.2f} {best.get('stream_fps', 0):10.1f}  {ms}"
+              "   (best of 3; fps over the wall time, stream fps once frames flow)")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ class Watch:
 
     statuses: dict[str, StageStatus] = field(default_factory=dict)
     updates: int = 0
+    first_update: float = 0.0   # monotonic time of the first and the latest mosaic update
+    last_update: float = 0.0
     done: threading.Event = field(default_factory=threading.Event)
     errors: int = 0
 
@@ -46,6 +48,9 @@ class Watch:
             decode(sample.payload.to_bytes(), MosaicUpdate)
         except DecodeError:
             return
+        now = time.monotonic()
+        self.first_update = self.first_update or now
+        self.last_update = now
         self.updates += 1
 
     def on_eos(self, sample) -> None:
@@ -172,7 +177,12 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             recorder.close()
         router.close()
     wall = time.monotonic() - t0
-    return summarise(watch, wall, procs, recorder)
+    summary = summarise(watch, wall, procs, recorder)
+    if watch.updates > 1:  # throughput once frames flow, without process start-up
+        stream = watch.last_update - watch.first_update
+        summary["startup_s"] = round(watch.first_update - t0, 3)
+        summary["stream_fps"] = round((watch.updates - 1) / stream, 2) if stream > 0 else 0.0
+    return summary
 
 
 def _wait_alive(router, ns: Namespace, stages: list[str], procs, deadline: float) -> None:
