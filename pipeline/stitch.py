@@ -157,7 +157,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 raise UserError(f"no progress for {timeout_s:.0f} s; stage logs are in {logs}")
             watch.done.wait(0.1)
         progress.update(watch.updates)
-        _join(procs, watch, 30.0)
+        _join(procs, 30.0)
     finally:
         progress.close()
         for proc, _ in procs.values():
@@ -204,9 +204,10 @@ def _check_processes(procs) -> None:
             raise UserError(f"stage {name} exited with code {code}: {tail(log, 3) or 'no output'} (log: {log})")
 
 
-def _join(procs, watch: Watch, timeout: float) -> None:
+def _join(procs, timeout: float) -> None:
+    """Wait (up to ``timeout`` in all) for the stage processes to exit after their end of stream."""
     deadline = time.monotonic() + timeout
-    for name, (proc, log) in procs.items():
+    for proc, _ in procs.values():
         try:
             proc.wait(max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
