@@ -130,6 +130,7 @@ class StageRunner:
         self.wait_timeout_s = wait_timeout_s
         self.resume = resume
         self.window = window
+        self.drain_s = 2.0  # after every input's end of stream, how long to wait for stragglers
         self._sink_seq = -1
         self._sink_cv = threading.Condition()
         self.stop = threading.Event()
@@ -316,12 +317,18 @@ class StageRunner:
         totals: dict[str, int] = {}
         pending: dict[int, dict[str, Message]] = {}
         next_seq = 0
+        idle_since = time.monotonic()
         while not self.stop.is_set():
             if len(totals) == len(by_stage) and next_seq >= min(totals.values()):
                 return True
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.2)
+                idle_since = time.monotonic()
             except queue.Empty:
+                if len(totals) == len(by_stage) and time.monotonic() - idle_since > self.drain_s:
+                    # every input has ended and nothing more comes: what is still missing is lost
+                    self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, "its inputs ended")
+                    next_seq += 1
                 continue
             if kind == "eos":
                 try:
@@ -353,13 +360,18 @@ class StageRunner:
             while next_seq in pending and (len(pending[next_seq]) == len(names) or len(pending) > self.max_pending):
                 got = pending.pop(next_seq)
                 if len(got) < len(names):
-                    lost = ", ".join(sorted(names - set(got)))
-                    self.counters["missing"] += 1
-                    self.report_error(key, f"seq {next_seq} never got its {lost} input; "
-                                           f"{self.max_pending} later seqs arrived first", next_seq)
-                self._deliver(next_seq, got)
+                    self._deliver_incomplete(next_seq, got, names, f"{self.max_pending} later seqs arrived first")
+                else:
+                    self._deliver(next_seq, got)
                 next_seq += 1
         return False
+
+    def _deliver_incomplete(self, seq: int, got: dict[str, Message], names: set[str], why: str) -> None:
+        """Report what seq lost, then let the adapter emit its failed output for it (nothing vanishes)."""
+        lost = ", ".join(sorted(names - set(got)))
+        self.counters["missing"] += 1
+        self.report_error(self.ctx.input_ns.key("*", "*"), f"seq {seq} never got its {lost} input; {why}", seq)
+        self._deliver(seq, got)
 
     def _deliver(self, seq: int, inputs: dict[str, Message]) -> None:
         assert self.adapter is not None

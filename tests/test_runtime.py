@@ -260,3 +260,25 @@ set = {{ output_dir = "{out}" }}
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
             proc.wait(20)
+
+
+def test_a_frame_lost_upstream_is_reported_and_the_stream_still_ends(router, bus, sample_frames):
+    ns = Namespace("t-lost", "main")
+    bus.listen(ns.instance_key("register", "0", "error"))
+    bus.listen(ns.key("register", "registration"))
+    proc = start_stage(router, "register", ns.run)
+    try:
+        bus.wait_alive(ns, "register")
+        for seq in (0, 2):  # seq 1 never comes
+            bus.put(ns.key("denoise", "frame"), frame_msg(sample_frames[seq], seq))
+        bus.put(ns.key("denoise", "eos"), encode(EndOfStream(stage="denoise", instance="0", count=3)))
+        regs = [decode(p, Registration) for p in bus.wait(ns.key("register", "registration"), 3)]
+        assert [(r.seq, r.status) for r in regs] == [(0, "ok"), (1, "failed"), (2, "ok")]
+        assert regs[1].reason == "input frame never arrived"
+        report = decode(bus.wait(ns.instance_key("register", "0", "error"), 1)[0], ErrorReport)
+        assert report.seq == 1 and "never got its frame input" in report.error
+        code, _, err = finish(proc)
+        assert code == 0, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
