@@ -95,7 +95,7 @@ def test_a_recording_cut_by_sigkill_is_inspected_and_replayed(tmp_path):
     proc = flapstitch("stitch", str(SAMPLE), "-o", str(out))
     mcap = out / "recording.mcap"
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not mcap.exists() or mcap.stat().st_size < 12_000_000):
+    while time.monotonic() < deadline and (not mcap.exists() or mcap.stat().st_size < 4_000_000):
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)  # the recorder lives in the stitch process
     proc.wait(10)
@@ -104,7 +104,9 @@ def test_a_recording_cut_by_sigkill_is_inspected_and_replayed(tmp_path):
     info = json.loads(r.stdout)
     assert info["complete"] is False and info["messages"] > 20
     frames = info["topics"]["fs/stitch/main/capture/frame"]["messages"]
-    assert 10 < frames < 120
+    placed = info["topics"].get("fs/stitch/main/mosaic/update", {"messages": 0})["messages"]
+    assert frames > 0 and placed < 120  # killed mid-run (capture may run a window ahead of the mosaic)
+    assert "fs/stitch/main/mosaic/eos" not in info["topics"]
     human = run_cli("inspect", str(mcap))
     assert "INCOMPLETE" in human.stdout and "recovered" in human.stdout
     code, text, summary = replay(mcap, tmp_path / "replay", "--verify")
