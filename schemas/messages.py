@@ -84,12 +84,13 @@ class Attitude(Message, tag="flapstitch.Attitude/1"):
 
 class Registration(Message, tag="flapstitch.Registration/1"):
     """Transform of frame ``seq`` against frame ``reference_seq``: ``H`` (row-major 3x3) maps pixels of
-    frame ``seq`` into pixels of the reference frame. ``reference_seq`` is -1 for the first frame."""
+    frame ``seq`` into pixels of the reference frame. ``reference_seq`` is -1 for the first frame. Model
+    ``attitude``: the rotation came from the gyro and only scale and translation from the images."""
 
     seq: Seq
     stamp_ns: Stamp
     reference_seq: Annotated[int, Meta(ge=-1)]
-    model: Literal["identity", "translation", "euclidean", "similarity", "affine", "homography"]
+    model: Literal["identity", "translation", "euclidean", "similarity", "affine", "homography", "attitude"]
     H: Matrix3
     status: Literal["ok", "failed"]
     reason: str = ""

@@ -31,6 +31,7 @@ def test_ransac_recovers_each_model_despite_outliers(model):
     rng = np.random.default_rng(1)
     src = rng.uniform(0, 320, (120, 2))
     G = {"translation": about_centre((240, 320), 0, 1, 5.5, -3.25),
+         "scale_translation": about_centre((240, 320), 0, 1.03, 4, -2),
          "euclidean": about_centre((240, 320), 4.0, 1, 2, 1),
          "similarity": about_centre((240, 320), -3.0, 1.05, 1, 2),
          "affine": np.array([[1.02, 0.03, 4], [-0.02, 0.98, -2], [0, 0, 1]]),
@@ -121,6 +122,28 @@ def test_attitude_predicts_the_wing_beat_jumps_of_a_simulated_flight():
         jumps.append(np.abs(true).max())
         misses.append(np.abs(attitude_prior(a.q, b.q, focal, (240, 320)) - true).max())
     assert max(jumps) > 30 and np.median(misses) < 0.25 * np.median(jumps)
+
+
+def test_attitude_model_takes_rotation_from_the_gyro_and_scale_from_the_blocks():
+    from stages.capture.simulate import Flight, FlightConfig
+    from stages.register.core import rectifier
+    flight = Flight(FlightConfig(frames=12, roll_deg=6.0, pitch_deg=4.0, seed=3))
+    frames = list(flight.frames())
+    f = flight.K[0, 0]
+    grey = [cv2.cvtColor(x.image, cv2.COLOR_BGR2GRAY) for x in frames]
+    free, fixed = [], []
+    for a, b, ga, gb in zip(frames[:-1], frames[1:], grey[:-1], grey[1:]):
+        G = np.linalg.inv(a.H) @ b.H
+        rect = (rectifier(a.q, f, (240, 320)), rectifier(b.q, f, (240, 320)))
+        r = register_pair(ga, gb, RegisterConfig(), seed=1, rectify=rect)
+        assert r.status == "ok", r.reason
+        fixed.append(corner_error(r.H, G, (240, 320)))
+        # the rectified fit has only scale and translation left: A = P_ref H P_cur^-1 is diagonal-free
+        A = rect[0] @ r.H @ np.linalg.inv(rect[1])
+        A /= A[2, 2]
+        assert abs(A[0, 1]) < 1e-9 and abs(A[1, 0]) < 1e-9 and abs(A[0, 0] - A[1, 1]) < 1e-9
+        free.append(corner_error(register_pair(ga, gb, RegisterConfig(), seed=1).H, G, (240, 320)))
+    assert np.median(fixed) < 0.3 and np.median(fixed) <= np.median(free), (fixed, free)
 
 
 def test_stitch_uses_the_attitude_prior_when_given_a_focal_length(tmp_path):

@@ -283,11 +283,27 @@ def attitude_prior(q_ref: np.ndarray, q_cur: np.ndarray, focal_px: float, shape:
     return np.array([p[1] / p[2] - c[1], p[0] / p[2] - c[0]])
 
 
+def rectifier(q: np.ndarray, focal_px: float, shape: tuple[int, int], world_to_camera: bool = True) -> np.ndarray:
+    """Homography K R^T K^-1 taking a frame's pixels to the view of a camera at the same place with the
+    world's orientation (looking straight down for a nadir world frame). Between two such views of flat
+    ground only scale and translation remain."""
+    h, w = shape
+    K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
+    R = quaternion_matrix(q)
+    return K @ (R.T if world_to_camera else R) @ np.linalg.inv(K)
+
+
 def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
-                  prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None) -> PairResult:
+                  prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None,
+                  rectify: tuple[np.ndarray, np.ndarray] | None = None) -> PairResult:
     """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess and
     ``ref_valid`` marks the pixels of ``ref`` that hold image (a view of a partly painted canvas): blocks
     near anything else are not used.
+
+    ``rectify`` = (P_ref, P_cur), homographies (full-resolution pixels) that remove each frame's rotation
+    (``rectifier`` of its gyro attitude): the blocks then fit only scale and translation between the
+    rectified views, ``H = P_ref^-1 A P_cur``, so the rotation, tilt and perspective come from the gyro and
+    cannot drift.
 
     When the blocks disagree at ``threshold`` but agree at three times it (a zoom or rotation that one
     block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
@@ -311,7 +327,7 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "
                                                f"need {cfg.min_blocks}", blocks=nblocks)
     prior_s = None if prior is None else np.asarray(prior, float) * s
-    res = _register_prepared(ref, cur, cfg, seed, s, prior_s, usable)
+    res = _register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify)
     if res.status == "failed" and prior is None and cfg.coarse_range > 0 and res.reason.startswith(
             ("ambiguous", "no consistent", "only")):
         G, score = global_motion_search(raw[0], raw[1], np.arange(-10.0, 10.5, 2.5))  # shading is signal here
@@ -319,14 +335,32 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
             # a rough whole-frame estimate: a wider fine search around what it predicts, no coarse step
             wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
             wide = _register_prepared(ref, cur, wide_cfg, seed, s, block_predictions(G, cur.shape, cfg.block),
-                                      usable)
+                                      usable, rectify)
             if wide.status == "ok":
                 return wide
     return res
 
 
+def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: float,
+         rectify: tuple[np.ndarray, np.ndarray] | None) -> globalmotion.Fit | None:
+    """RANSAC fit of the global model to block vectors at working scale ``s``: ``cfg.model``, or with
+    ``rectify`` scale and translation between the rectified views (threshold in full-resolution pixels)."""
+    if rectify is None:
+        return globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
+                                   seed=seed)
+    unscale = np.diag([1 / s, 1 / s, 1.0])
+    Wr, Wc = rectify[0] @ unscale, rectify[1] @ unscale
+    fit = globalmotion.ransac("scale_translation", globalmotion.apply(Wc, src), globalmotion.apply(Wr, dst),
+                              threshold=cfg.threshold / s, iterations=cfg.iterations, seed=seed)
+    if fit is None:
+        return None
+    H = np.linalg.inv(Wr) @ fit.H @ Wc
+    return globalmotion.Fit(H / H[2, 2], fit.inliers, fit.residual * s)
+
+
 def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int, s: float,
-                       prior_s: np.ndarray | None, usable: np.ndarray | None) -> PairResult:
+                       prior_s: np.ndarray | None, usable: np.ndarray | None,
+                       rectify: tuple[np.ndarray, np.ndarray] | None = None) -> PairResult:
     """register_pair on frames already at working scale ``s`` and normalised."""
     if cfg.coarse_range > 0:
         guess = block_predictions(coarse_motion(ref, cur, cfg.coarse_range, cfg.texture, seed, prior_s),
@@ -337,8 +371,7 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
     if len(src) < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=len(src),
                           search_points=points)
-    fit = globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
-                              seed=seed)
+    fit = _fit(cfg, src, dst, seed, s, rectify)
     pre = np.eye(3)
     if fit is None or fit.inliers.sum() < cfg.min_inlier_ratio * len(src):
         loose = globalmotion.ransac(_loose_model(cfg.model), src, dst, threshold=3 * cfg.threshold,
@@ -349,12 +382,12 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
             covered = _covered_blocks(pre, cur.shape, cfg.block)
             src2, dst2, points2, _ = _block_vectors(ref, warped, cfg, np.zeros(2),
                                                     covered if usable is None else covered & usable)
-            fit2 = globalmotion.ransac(cfg.model, src2, dst2, threshold=cfg.threshold,
-                                       iterations=cfg.iterations, seed=seed) if len(src2) >= cfg.min_blocks \
-                else None
+            if rectify is not None:  # the constrained fit needs the blocks where they are in ``cur``
+                src2 = globalmotion.apply(np.linalg.inv(pre), src2)
+            fit2 = _fit(cfg, src2, dst2, seed, s, rectify) if len(src2) >= cfg.min_blocks else None
             if fit2 is not None:
                 fit, src, points = fit2, src2, points + points2
-            else:
+            if fit2 is None or rectify is not None:
                 pre = np.eye(3)
     if fit is None:
         return PairResult(np.eye(3), "failed", "no consistent motion among the blocks", blocks=len(src),

@@ -1,7 +1,8 @@
 """Global motion models fitted robustly to block correspondences.
 
-Models: translation, euclidean (rotation + translation, as in the source paper), similarity, affine and
-homography. Fitting is RANSAC (Fischler & Bolles 1981) with a caller-given seed, hypotheses scored in one
+Models: translation, scale_translation (isotropic scale + translation: the motion left between frames
+whose rotation the gyro has removed), euclidean (rotation + translation, as in the source paper), similarity,
+affine and homography. Fitting is RANSAC (Fischler & Bolles 1981) with a caller-given seed, hypotheses scored in one
 batch, followed by least-squares refits on the inliers (for the homography the normalised DLT of Hartley
 1997). No global RNG state is touched, so a result depends only on the inputs and the seed.
 """
@@ -11,8 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MODELS = ("translation", "euclidean", "similarity", "affine", "homography")
-MIN_POINTS = {"translation": 1, "euclidean": 2, "similarity": 2, "affine": 3, "homography": 4}
+MODELS = ("translation", "scale_translation", "euclidean", "similarity", "affine", "homography")
+MIN_POINTS = {"translation": 1, "scale_translation": 2, "euclidean": 2, "similarity": 2, "affine": 3,
+              "homography": 4}
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,12 @@ def fit_least_squares(model: str, src: np.ndarray, dst: np.ndarray, w: np.ndarra
         H = np.eye(3)
         H[:2, 2] = (w / w.sum()) @ (dst - src)
         return H
+    if model == "scale_translation":
+        w = w / w.sum()
+        ms, md = w @ src, w @ dst
+        s, d = src - ms, dst - md
+        k = float(w @ (s * d).sum(1)) / max(float(w @ (s * s).sum(1)), 1e-12)
+        return np.array([[k, 0, md[0] - k * ms[0]], [0, k, md[1] - k * ms[1]], [0, 0, 1.0]])
     if model in ("euclidean", "similarity"):
         return _similarity_ls(src, dst, w, scale=model == "similarity")
     if model == "affine":
@@ -96,6 +104,13 @@ def _hypotheses(model: str, src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -
     H = np.tile(np.eye(3), (k, 1, 1))
     if model == "translation":
         H[:, :2, 2] = d[:, 0] - s[:, 0]
+        return H
+    if model == "scale_translation":
+        vs, vd = s[:, 1] - s[:, 0], d[:, 1] - d[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = (vs * vd).sum(1) / (vs * vs).sum(1)
+        H[:, 0, 0] = H[:, 1, 1] = z
+        H[:, :2, 2] = d[:, 0] - z[:, None] * s[:, 0]
         return H
     if model in ("euclidean", "similarity"):
         vs, vd = s[:, 1] - s[:, 0], d[:, 1] - d[:, 0]

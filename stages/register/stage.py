@@ -16,7 +16,7 @@ from pipeline.stage import Input, Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.imagemsg import ImageError, grey, to_array
-from stages.register.core import RegisterConfig, attitude_prior, register_pair
+from stages.register.core import RegisterConfig, attitude_prior, rectifier, register_pair
 
 
 class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -24,7 +24,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     criterion: Literal["sad", "mad", "mse", "ncc"] = "sad"
     block: int = 16
     range: int = 7
-    model: Literal["translation", "euclidean", "similarity", "affine", "homography"] = "homography"
+    model: Literal["translation", "euclidean", "similarity", "affine", "homography", "attitude"] = "homography"
     threshold: float = 1.0
     iterations: int = 200
     texture: float = 4.0
@@ -37,6 +37,8 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     normalise: bool = True
     fallback: int = 3
     focal_px: float = 0.0          # > 0: predict from the frames' attitude (camera focal length, pixels)
+    # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
+    # a pair without attitude falls back to a homography (counted as no_attitude)
     attitude_frame: Literal["world_to_camera", "camera_to_world"] = "world_to_camera"
 
     def __post_init__(self) -> None:
@@ -44,6 +46,8 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("register.block must be >= 4 and register.range >= 1")
         if self.fallback < 0:
             raise ValueError("register.fallback must be >= 0")
+        if self.model == "attitude" and self.focal_px <= 0:
+            raise ValueError("register.model=attitude needs the camera's focal length: set register.focal_px")
 
 
 def core_config(params: RegisterParams) -> RegisterConfig:
@@ -51,6 +55,8 @@ def core_config(params: RegisterParams) -> RegisterConfig:
     values = msgspec.to_builtins(params)
     for stage_only in ("fallback", "focal_px", "attitude_frame"):
         values.pop(stage_only)
+    if values["model"] == "attitude":  # the core fits it given rectifiers; without attitude: a homography
+        values["model"] = "homography"
     return RegisterConfig(**values)
 
 
@@ -112,25 +118,33 @@ class RegisterStage(Stage):
             if ref.shape != cur.shape:
                 tried.append(f"vs {ref_seq}: frame size changed")
                 continue
-            prior = None
-            if self.params.focal_px > 0 and q is not None and q_ref is not None:
-                prior = attitude_prior(np.asarray(q_ref), np.asarray(q), self.params.focal_px, cur.shape,
-                                       self.params.attitude_frame == "world_to_camera")
+            prior = rect = None
+            p = self.params
+            if p.focal_px > 0 and q is not None and q_ref is not None:
+                w2c = p.attitude_frame == "world_to_camera"
+                prior = attitude_prior(np.asarray(q_ref), np.asarray(q), p.focal_px, cur.shape, w2c)
                 self.count("attitude_priors")
-            res = register_pair(ref, cur, self.cfg, seed=seed_of(self.params, seq), prior=prior)
+                if p.model == "attitude":
+                    rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
+                            rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
+            elif p.model == "attitude":
+                self.count("no_attitude")
+            res = register_pair(ref, cur, self.cfg, seed=seed_of(p, seq), prior=prior, rectify=rect)
             if res.status == "ok":
                 if tried:
                     self.count("fallbacks")
-                yield "registration", self._result(seq, stamp, ref_seq, res, "")
+                yield "registration", self._result(seq, stamp, ref_seq, res, "", "attitude" if rect else None)
                 return
             tried.append(f"vs {ref_seq}: {res.reason}")
         self.count("failed")
         yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].shape == cur.shape else None,
                                            "; ".join(tried))
 
-    def _result(self, seq: int, stamp: int, ref_seq: int, res, reason: str) -> Registration:
+    def _result(self, seq: int, stamp: int, ref_seq: int, res, reason: str, model: str | None = None
+                ) -> Registration:
         if res is None:
             return _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
-        return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason, self.cfg.model,
+        return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason,
+                             model or self.cfg.model,
                              inliers=res.inliers, blocks=res.blocks, residual=res.residual,
                              confidence=res.confidence, search_points=res.search_points)
