@@ -156,27 +156,30 @@ def test_fuse_command_fuses_a_registered_pair(tmp_path, colour_frame):
 
 def global_errors(out, flight: Flight) -> np.ndarray:
     recs = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
-    truth = list(flight.frames())
     c = np.array([[0, 0, 1], [320, 0, 1], [320, 240, 1], [0, 240, 1]], float).T
-    H0, G0 = np.reshape(recs[0]["H"], (3, 3)), truth[0].H
+    H0, G0 = np.reshape(recs[0]["H"], (3, 3)), flight.frame_to_map(0)
     errs = []
-    for rec, t in zip(recs, truth):
-        a, b = np.linalg.inv(H0) @ np.reshape(rec["H"], (3, 3)), np.linalg.inv(G0) @ t.H
+    for rec in recs:
+        a = np.linalg.inv(H0) @ np.reshape(rec["H"], (3, 3))
+        b = np.linalg.inv(G0) @ flight.frame_to_map(rec["seq"])
         pa, pb = a @ c, b @ c
         errs.append(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max())
     return np.array(errs)
 
 
-def test_drift_correction_bounds_the_error_of_a_synthetic_flight(tmp_path):
-    spec = "synthetic:frames=150,seed=1"
-    flight = Flight(FlightConfig(frames=150, seed=1))
+def test_drift_correction_keeps_a_300_frame_flight_within_the_target(tmp_path):
+    """The issue's target: at most 1 px median and 3 px at the end of a 300-frame flapping flight, with the
+    gyro's rotation (register.model=attitude) and keyframe refinement; chaining the same pairs drifts more."""
+    spec = "synthetic:frames=300,seed=1"
+    flight = Flight(FlightConfig(frames=300, seed=1))
+    gyro = ["--set", "register.model=attitude", "--set", f"register.focal_px={flight.K[0, 0]:.4f}"]
     runs = {}
-    for refine in ("none", "canvas"):
+    for refine in ("none", "keyframe"):
         out = tmp_path / refine
-        r = run_cli("stitch", spec, "-o", str(out), "--record", "off", "--set", f"mosaic.refine={refine}")
+        r = run_cli("stitch", spec, "-o", str(out), "--record", "off", *gyro, "--set", f"mosaic.refine={refine}")
         assert r.returncode == 0, r.stderr
         runs[refine] = global_errors(out, flight)
-    chained, refined = runs["none"], runs["canvas"]
-    # measured on this flight: refined 1.3 px median, 4.3 px at the end; chained 2.7 px and 10.0 px
-    assert np.median(refined) < 3.0 and refined[-1] < 8.0, (np.median(refined), refined[-1])
+    chained, refined = runs["none"], runs["keyframe"]
+    # measured here: refined 0.17 px median, 0.83 px at the end; chained 3.3 px and 7.2 px
+    assert np.median(refined) < 1.0 and refined[-1] < 3.0, (np.median(refined), refined[-1])
     assert refined[-1] < chained[-1] and np.median(refined) < np.median(chained)

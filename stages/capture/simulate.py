@@ -187,6 +187,11 @@ class Flight:
         H = np.column_stack([P[:, 0], P[:, 1], -P @ C])
         return H / H[2, 2]
 
+    def frame_to_map(self, seq: int) -> np.ndarray:
+        """The ground truth of frame ``seq``: homography from its pixels to map pixels at mid-exposure."""
+        Hf = np.linalg.inv(self.world_to_frame(seq / self.cfg.fps))
+        return Hf / Hf[2, 2]
+
     def frames(self) -> Iterator[SimFrame]:
         c = self.cfg
         rng = np.random.default_rng(c.seed + 2)
@@ -213,8 +218,7 @@ class Flight:
             if c.jpeg_quality:
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(c.jpeg_quality)])
                 img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-            Hf = np.linalg.inv(self.world_to_frame(t_mid))
-            yield SimFrame(seq, int(round(t_mid * 1e9)), img, Hf / Hf[2, 2], quaternion(self.pose(t_mid)[1]))
+            yield SimFrame(seq, int(round(t_mid * 1e9)), img, self.frame_to_map(seq), quaternion(self.pose(t_mid)[1]))
 
     def attitude_log(self) -> Iterator[tuple[int, np.ndarray]]:
         """(t_ns, q) at ``attitude_hz`` over the flight: what the robot's gyro/AHRS would log."""

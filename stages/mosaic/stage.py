@@ -23,7 +23,7 @@ from schemas.messages import Message
 from stages.imagemsg import ImageError, from_array, grey, to_array
 from stages.mosaic import blend
 from stages.mosaic.canvas import TiledCanvas
-from stages.register.core import RegisterConfig, register_pair
+from stages.register.core import RegisterConfig, overlap_fraction, register_pair
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -33,8 +33,9 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     preview_every: int = 25
     preview_width: int = 640
     tile: int = 256
-    refine: Literal["canvas", "none"] = "canvas"
+    refine: Literal["keyframe", "canvas", "none"] = "keyframe"
     refine_every: int = 1
+    key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
     max_correction: float = 25.0    # px; a larger correction is not trusted
     bands: int = 5                  # multiband levels
 
@@ -69,6 +70,7 @@ class MosaicStage(Stage):
         self.S: np.ndarray | None = None              # first-frame pixels -> canvas pixels
         self.weights: dict[tuple[int, int], np.ndarray] = {}
         self.since_refine = 0
+        self.key: tuple[np.ndarray, np.ndarray] | None = None  # keyframe (grey) and its placement
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
 
@@ -108,14 +110,19 @@ class MosaicStage(Stage):
         H = H / H[2, 2]
         correction = 0.0
         self.since_refine += 1
-        if anchored or (self.params.refine == "canvas" and self.since_refine >= self.params.refine_every):
-            refined = self._refine(img, H, seq, anchored)
+        p: MosaicParams = self.params
+        constrained = reg.status == "ok" and reg.model == "attitude"
+        if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
+            on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
+            refined = self._refine(img, H, seq, anchored, constrained, on)
             if refined is not None:
                 correction = corner_shift(self.S @ H, self.S @ refined, img.shape[:2])
                 H = refined
                 self.since_refine = 0
                 self.count("reanchored" if anchored else "refined")
-            elif anchored:
+            elif not anchored and self.canvas is not None:
+                self.count("unrefined")
+            if anchored and refined is None:
                 why = reg.reason if reg.status != "ok" else f"reference frame {reg.reference_seq} was not placed"
                 yield "update", self._failed(seq, f.stamp_ns, f.source,
                                              f"registration failed ({why}) and the frame does not match the canvas")
@@ -123,6 +130,10 @@ class MosaicStage(Stage):
         self._paste(img, H)
         self.placed[seq] = H
         self.last = H
+        if p.refine == "keyframe" and (self.key is None or anchored or overlap_fraction(
+                np.linalg.inv(self.key[1]) @ H, img.shape[:2]) < p.key_overlap):
+            self.key = (grey(img), H)
+            self.count("keyframes")
         self.count("placed")
         self.records.append({"seq": seq, "source": f.source, "H": H, "status": "ok",
                              "reason": "re-anchored on the canvas" if anchored else ""})
@@ -133,14 +144,13 @@ class MosaicStage(Stage):
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
 
-    # ---- canvas -----------------------------------------------------------------------------------
-    def _refine(self, img: np.ndarray, H: np.ndarray, seq: int, anchored: bool) -> np.ndarray | None:
-        """``H`` corrected by registering the frame against the canvas seen through it; None if that fails
-        or asks for an implausible correction."""
+    # ---- drift correction -------------------------------------------------------------------------
+    def _canvas_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The canvas seen through placement ``H`` (grey, frame-sized) and where it is painted."""
         if self.canvas is None or self.canvas.box is None:
             return None
         assert self.S is not None
-        h, w = img.shape[:2]
+        h, w = shape
         Hc = self.S @ H
         x0, y0, x1, y1 = self.canvas.footprint(Hc, (h, w))
         m = 8
@@ -150,19 +160,40 @@ class MosaicStage(Stage):
         view = cv2.warpPerspective(region, T, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         valid = cv2.warpPerspective((wgt > 0).astype(np.uint8), T, (w, h),
                                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
-        if valid.mean() < 0.2:
-            return None
         view = np.clip(np.rint(view), 0, 255).astype(np.uint8)
         if view.ndim == 3 and view.shape[2] == 1:
             view = view[..., 0]
+        return grey(view), valid
+
+    def _key_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The keyframe seen through placement ``H`` and where it covers the frame."""
+        if self.key is None:
+            return None
+        key, Hk = self.key
+        h, w = shape
+        M = np.linalg.inv(Hk) @ H  # frame pixels -> keyframe pixels
+        view = cv2.warpPerspective(key, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        valid = cv2.warpPerspective(np.ones_like(key), M, (w, h),
+                                    flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        return view, valid
+
+    def _refine(self, img: np.ndarray, H: np.ndarray, seq: int, anchored: bool, constrained: bool,
+                on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
+        """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
+        if that fails or asks for an implausible correction. ``constrained``: the placement's rotation came
+        from the gyro, so only scale and translation are corrected."""
+        h, w = img.shape[:2]
+        seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
+        if seen is None or seen[1].mean() < 0.2:
+            return None
         cfg = self.anchor_cfg if anchored else self.refine_cfg
-        res = register_pair(grey(view), grey(img), cfg, seed=seq, ref_valid=valid)
+        fixed = (np.eye(3), np.eye(3)) if constrained else None  # small residual: rotation ~ conjugation-free
+        res = register_pair(seen[0], grey(img), cfg, seed=seq, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None
         refined = H @ res.H
         refined /= refined[2, 2]
-        limit = self.params.max_correction * (4.0 if anchored else 1.0)
-        if not anchored and corner_shift(H, refined, (h, w)) > limit:
+        if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
             return None
         return refined
 
