@@ -77,6 +77,20 @@ def test_register_pair_recovers_known_motion_of_a_real_frame(sample_frames, case
     assert res.confidence > 0.3
 
 
+@pytest.mark.parametrize("angle", [20.0, 25.0])
+def test_keypoints_start_the_blocks_where_the_rotation_is_too_large_for_them(sample_frames, angle):
+    img = sample_frames[60]
+    m = 40
+    ref = img[m:-m, m:-m]
+    G = about_centre(ref.shape, angle, 1.0, 30.0, 10.0)
+    T = np.array([[1.0, 0, m], [0, 1.0, m], [0, 0, 1.0]])
+    cur = cv2.warpPerspective(img, T @ G, ref.shape[::-1], flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
+    assert register_pair(ref, cur, RegisterConfig(features=False), seed=1).status == "failed"
+    res = register_pair(ref, cur, RegisterConfig(), seed=1)
+    assert res.status == "ok", res.reason
+    assert res.method == "blocks" and corner_error(res.H, G, ref.shape) < 0.5  # blocks refined the SIFT guess
+
+
 def test_real_consecutive_frames_register_with_high_confidence(sample_frames):
     oks = [register_pair(sample_frames[k - 1], sample_frames[k], RegisterConfig(), seed=k).status
            for k in range(1, 40)]

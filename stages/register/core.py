@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from stages.register import globalmotion
+from stages.register import features, globalmotion
 from stages.register.blockmatch import block_motion, global_shift
 
 
@@ -32,6 +32,7 @@ class RegisterConfig:
     work_width: int = 480
     max_blocks: int = 128
     normalise: bool = True
+    features: bool = True
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class PairResult:
     residual: float = 0.0
     confidence: float = 0.0
     search_points: float = 0.0
+    method: str = "blocks"          # or "features": the blocks disagreed, the SIFT fit was used
 
 
 def block_std(img: np.ndarray, block: int) -> np.ndarray:
@@ -309,7 +311,10 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
     block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
     the second pass must pass every check on its own. When the usual coarse motion finds no consensus at
     all, the whole-frame translation is searched exhaustively at 1/8 scale (survey photos with half-frame
-    steps; repetitive texture where phase correlation has no single peak) and the pair is matched again."""
+    steps; repetitive texture where phase correlation has no single peak) and the pair is matched again.
+    When that fails too and ``cfg.features`` is set, SIFT keypoints give the coarse motion (larger steps and
+    rotations); the blocks are matched around it, and if they still disagree (tree parallax, foliage) the
+    keypoint fit is the result (``method="features"``)."""
     s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
     if s < 1.0:
         size = (round(cur.shape[1] * s), round(cur.shape[0] * s))
@@ -338,7 +343,40 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
                                       usable, rectify)
             if wide.status == "ok":
                 return wide
+    if res.status == "failed" and cfg.features and res.reason.startswith(("ambiguous", "no consistent", "only")):
+        feat = _feature_pair(raw, (ref, cur), cfg, seed, s, rectify, ref_valid, usable)
+        if feat is not None:
+            return feat
     return res
+
+
+def _feature_pair(raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
+                  cfg: RegisterConfig, seed: int, s: float, rectify: tuple[np.ndarray, np.ndarray] | None,
+                  ref_valid: np.ndarray | None, usable: np.ndarray | None) -> PairResult | None:
+    """The pair registered from SIFT keypoints (working scale ``s``), refined by blocks where they agree;
+    None if the keypoints give no trustworthy motion either."""
+    src, dst = features.matches(raw[0], raw[1], ref_valid)
+    if len(src) < 2 * cfg.min_blocks:
+        return None
+    fit = _fit(replace(cfg, threshold=2 * cfg.threshold), src, dst, seed, s, rectify)  # keypoints: ~1 px
+    if fit is None or fit.inliers.sum() < 2 * cfg.min_blocks or fit.inliers.mean() < cfg.min_inlier_ratio / 2:
+        return None
+    wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
+    wide = _register_prepared(*prepared, wide_cfg, seed, s, block_predictions(fit.H, raw[1].shape, cfg.block),
+                              usable, rectify)
+    if wide.status == "ok":
+        return wide
+    S = np.diag([s, s, 1.0])
+    H = np.linalg.inv(S) @ fit.H @ S
+    H = H / H[2, 2]
+    n_in = int(fit.inliers.sum())
+    common = dict(inliers=n_in, blocks=len(src), residual=round(fit.residual / s, 4), method="features",
+                  confidence=round(float(fit.inliers.mean() * np.exp(-fit.residual / (2 * cfg.threshold))), 4))
+    why = plausible(H)
+    ov = overlap_fraction(H, (raw[0].shape[0] / s, raw[0].shape[1] / s))
+    if why or ov < cfg.min_overlap:
+        return PairResult(H, "failed", why or f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}", **common)
+    return PairResult(H, "ok", **common)
 
 
 def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: float,

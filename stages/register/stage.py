@@ -35,6 +35,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     work_width: int = 480
     max_blocks: int = 128
     normalise: bool = True
+    features: bool = True           # SIFT keypoints when the blocks find no consistent motion
     fallback: int = 3
     focal_px: float = 0.0          # > 0: predict from the frames' attitude (camera focal length, pixels)
     # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
@@ -133,6 +134,8 @@ class RegisterStage(Stage):
             if res.status == "ok":
                 if tried:
                     self.count("fallbacks")
+                if res.method == "features":
+                    self.count("feature_fits")
                 yield "registration", self._result(seq, stamp, ref_seq, res, "", "attitude" if rect else None)
                 return
             tried.append(f"vs {ref_seq}: {res.reason}")
