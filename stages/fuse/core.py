@@ -7,7 +7,8 @@ from the source with the highest local activity (mean absolute coefficient in a 
 sharpness), and the choice map is made consistent by a 3x3 majority filter. For a pair, where the two
 sources' local details agree (Burt & Kolczynski 1993 match measure above ``match``) they are averaged with
 activity weights instead of selected: neighbouring video frames mostly agree, and selecting there only
-adds noise. The quality measures are the
+adds noise. By default the transform is the stationary wavelet transform (Rockinger 1997), which does not
+alias when the registration is off by a fraction of a pixel. The quality measures are the
 edge-preservation metric Q^AB/F of Xydeas & Petrovic 2000, spatial frequency (Eskicioglu & Fisher 1995)
 and entropy.
 """
@@ -42,45 +43,62 @@ def average(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def _pair_details(coefs: np.ndarray, s: np.ndarray, match: float) -> np.ndarray:
-    """Burt & Kolczynski's rule for two detail bands: select where they differ, weighted mean where they
-    match; the choice map is made consistent by a 3x3 majority filter."""
-    a, b = coefs
-    ea, eb = (cv2.blur(x * x, (3, 3)) * w for x, w in zip((a, b), s[:, 0, 0]))
-    m = 2 * cv2.blur(a * b, (3, 3)) * np.sqrt(s[0, 0, 0] * s[1, 0, 0]) / np.maximum(ea + eb, 1e-12)
-    pick_a = (cv2.blur((ea >= eb).astype(np.float32), (3, 3)) > 0.5)
+def _pair_weights(a: np.ndarray, b: np.ndarray, s: np.ndarray, match: float) -> np.ndarray:
+    """Weight of source a for two detail bands by Burt & Kolczynski's rule: where the local match measure
+    is below ``match`` the more active source is selected, above it the two are averaged, the more active
+    one weighted more; the choice is made consistent by a 3x3 majority filter."""
+    ea, eb = cv2.blur(a * a, (3, 3)) * s[0], cv2.blur(b * b, (3, 3)) * s[1]
+    m = 2 * cv2.blur(a * b, (3, 3)) * np.sqrt(s[0] * s[1]) / np.maximum(ea + eb, 1e-12)
+    pick_a = cv2.blur((ea >= eb).astype(np.float32), (3, 3)) > 0.5
     w_min = np.clip(0.5 - 0.5 * (1 - m) / (1 - match), 0.0, 0.5)
-    w_a = np.where(m > match, np.where(pick_a, 1 - w_min, w_min), pick_a.astype(np.float32))
-    return w_a * a + (1 - w_a) * b
+    return np.where(m > match, np.where(pick_a, 1 - w_min, w_min), pick_a.astype(np.float32))
 
 
-def _fuse_channel(chans: np.ndarray, weights: np.ndarray, wavelet: str, level: int,
-                  match: float = 0.75) -> np.ndarray:
-    """Wavelet fusion of one channel of k aligned images (k x H x W float32)."""
-    h, w = chans.shape[1:]
-    decs = [pywt.wavedec2(c, wavelet, level=level, mode="symmetric") for c in chans]
-    s = weights.reshape(-1, 1, 1)
-    approx = np.stack([d[0] for d in decs])
-    fused = [(approx * s).sum(0) / s.sum()]
+def _detail_weights(bands: np.ndarray, s: np.ndarray, match: float) -> np.ndarray:
+    """k x h x w weights (summing to 1) of k sources' coefficients of one detail band: the pair rule for
+    two, else the most active source (mean absolute coefficient in 3x3, times sharpness), majority-filtered."""
+    if len(bands) == 2:
+        wa = _pair_weights(bands[0], bands[1], s, match)
+        return np.stack([wa, 1 - wa])
+    activity = np.stack([cv2.blur(np.abs(c), (3, 3)) for c in bands]) * s[:, None, None]
+    choice = cv2.medianBlur(np.argmax(activity, axis=0).astype(np.uint8), 3)  # consistency check
+    return (np.arange(len(bands))[:, None, None] == choice[None]).astype(np.float32)
+
+
+def _decompose(x: np.ndarray, wavelet: str, level: int, transform: str) -> list:
+    """[approximation, details of the coarsest level, ..., of the finest] of a 2-D array."""
+    if transform == "swt":
+        return pywt.swt2(x, wavelet, level=level, trim_approx=True)
+    return pywt.wavedec2(x, wavelet, level=level, mode="symmetric")
+
+
+def _reconstruct(coefs: list, wavelet: str, transform: str) -> np.ndarray:
+    if transform == "swt":
+        return pywt.iswt2(coefs, wavelet)
+    return pywt.waverec2(coefs, wavelet, mode="symmetric")
+
+
+def _fuse_plane(planes: np.ndarray, s: np.ndarray, wavelet_name: str, level: int, transform: str,
+                match: float) -> np.ndarray:
+    """Wavelet fusion of k aligned planes (k x H x W float32, sides fitting the transform)."""
+    decs = [_decompose(c, wavelet_name, level, transform) for c in planes]
+    fused = [sum(si * d[0] for si, d in zip(s, decs)) / s.sum()]  # approximations: sharpness-weighted mean
     for lv in range(1, level + 1):
         bands = []
         for b in range(3):
-            coefs = np.stack([d[lv][b] for d in decs])                       # k x h' x w'
-            if len(coefs) == 2:
-                bands.append(_pair_details(coefs, s, match))
-                continue
-            activity = np.stack([cv2.blur(np.abs(c), (3, 3)) for c in coefs]) * s
-            choice = cv2.medianBlur(np.argmax(activity, axis=0).astype(np.uint8), 3)  # consistency check
-            bands.append(np.take_along_axis(coefs, choice[None].astype(np.int64), axis=0)[0])
+            coefs = np.stack([d[lv][b] for d in decs])
+            bands.append((_detail_weights(coefs, s, match) * coefs).sum(0))
         fused.append(tuple(bands))
-    out = pywt.waverec2(fused, wavelet, mode="symmetric")
-    return out[:h, :w]
+    return _reconstruct(fused, wavelet_name, transform)
 
 
 def wavelet(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[float] | None = None, *,
-            wavelet_name: str = "db2", level: int = 2) -> np.ndarray:
-    """Wavelet fusion of aligned images (grey or BGR uint8). Where a neighbour is not valid it is replaced
-    by images[0] first, so the fusion never invents content at the borders."""
+            wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0) -> np.ndarray:
+    """Wavelet fusion of aligned images (grey or BGR uint8). ``transform`` ``swt`` is the stationary
+    (undecimated) transform, which Rockinger 1997 showed to avoid the shift-variance artefacts of the
+    decimated ``dwt`` when the sources are not perfectly aligned. Colour images are fused on the luminance
+    (Y of YCrCb), where the detail is; their chroma is the sharpness-weighted mean. Where a neighbour is not
+    valid it is replaced by images[0] first, so the fusion never invents content at the borders."""
     x = _stack(images)
     m = np.stack(masks)
     base = x[0]
@@ -88,24 +106,33 @@ def wavelet(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
         mi = m[i] if x.ndim == 3 else m[i][..., None]
         x[i] = np.where(mi, x[i], base)
     s = np.maximum(np.asarray(sharpness if sharpness else [1.0] * len(x), np.float32), 1e-6)
-    max_level = pywt.dwt_max_level(min(base.shape[:2]), pywt.Wavelet(wavelet_name).dec_len)
-    level = max(1, min(level, max_level))
-    if x.ndim == 3:
-        out = _fuse_channel(x, s, wavelet_name, level)
+    h, w = base.shape[:2]
+    if transform == "swt":
+        level = max(1, min(level, pywt.swt_max_level(min(h, w))))
+        k = 2 ** level  # the stationary transform needs sides divisible by 2^level: pad by reflection
+        x = np.stack([cv2.copyMakeBorder(i, 0, -h % k, 0, -w % k, cv2.BORDER_REFLECT_101) for i in x])
     else:
-        out = np.stack([_fuse_channel(x[..., c], s, wavelet_name, level) for c in range(x.shape[-1])], -1)
+        level = max(1, min(level, pywt.dwt_max_level(min(h, w), pywt.Wavelet(wavelet_name).dec_len)))
+    if x.ndim == 3:
+        out = _fuse_plane(x, s, wavelet_name, level, transform, match)[:h, :w]
+    else:
+        ycc = np.stack([cv2.cvtColor(i, cv2.COLOR_BGR2YCrCb) for i in x])
+        fused = (ycc * (s / s.sum())[:, None, None, None]).sum(0)
+        fused[..., 0] = _fuse_plane(ycc[..., 0], s, wavelet_name, level, transform, match)
+        out = cv2.cvtColor(fused, cv2.COLOR_YCrCb2BGR)[:h, :w]
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 def fuse(images: list[np.ndarray], masks: list[np.ndarray], method: str, sharpness: list[float] | None = None,
-         *, wavelet_name: str = "db2", level: int = 2) -> np.ndarray:
+         *, wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0) -> np.ndarray:
     """Fuse images[0] with its aligned neighbours images[1:] by ``method``."""
     if method == "none" or len(images) == 1:
         return images[0]
     if method == "average":
         return average(images, masks, sharpness)
     if method == "wavelet":
-        return wavelet(images, masks, sharpness, wavelet_name=wavelet_name, level=level)
+        return wavelet(images, masks, sharpness, wavelet_name=wavelet_name, level=level, transform=transform,
+                       match=match)
     raise ValueError(f"unknown fusion method {method!r}; methods are {', '.join(METHODS)}")
 
 

@@ -22,14 +22,18 @@ from stages.imagemsg import ImageError, from_array, to_array
 class FuseParams(msgspec.Struct, forbid_unknown_fields=True):
     method: Literal["none", "average", "wavelet"] = "none"
     window: int = 1                 # earlier frames fused into each frame
-    wavelet: str = "db2"
-    level: int = 2
+    wavelet: str = "haar"
+    level: int = 3
+    transform: Literal["swt", "dwt"] = "swt"   # stationary (shift-invariant) or decimated wavelet transform
+    match: float = 0.0              # Burt & Kolczynski match threshold: average above it, select below
     min_overlap: float = 0.5        # a neighbour must cover this fraction of the frame
 
     def __post_init__(self) -> None:
         import pywt
         if self.window < 0 or self.level < 1:
             raise ValueError("fuse.window must be >= 0 and fuse.level >= 1")
+        if not -1.0 <= self.match < 1.0:
+            raise ValueError("fuse.match must be in [-1, 1)")
         if self.wavelet not in pywt.wavelist(kind="discrete"):
             raise ValueError(f"fuse.wavelet {self.wavelet!r} is not a discrete PyWavelets wavelet (e.g. db2, haar, sym4)")
 
@@ -125,4 +129,5 @@ class FuseStage(Stage):
             masks.append(mask)
             weights.append(max(s_sharp, 1e-6))
             used.append(s)
-        return core.fuse(images, masks, p.method, weights, wavelet_name=p.wavelet, level=p.level), used
+        return core.fuse(images, masks, p.method, weights, wavelet_name=p.wavelet, level=p.level,
+                         transform=p.transform, match=p.match), used

@@ -39,7 +39,8 @@ def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_va
     crop = np.ix_(m.any(1), m.any(0))  # the common area, without B's warped border
     weights = [sharpness(A[crop]), sharpness(Bw[crop])]
     method = p.method if p.method != "none" else "wavelet"
-    fused = core.fuse([A, Bw], [np.ones((h, w), bool), mask], method, weights, wavelet_name=p.wavelet, level=p.level)
+    fused = core.fuse([A, Bw], [np.ones((h, w), bool), mask], method, weights, wavelet_name=p.wavelet,
+                      level=p.level, transform=p.transform, match=p.match)
     avg = core.average([A, Bw], [np.ones((h, w), bool), mask], weights)
     if not cv2.imwrite(out, fused):
         raise UserError(f"cannot write {out}: does its folder exist?")
