@@ -120,6 +120,25 @@ def test_canvas_grows_in_every_direction_without_touching_old_tiles(colour_frame
     assert np.abs(img - colour_frame).max() < 1e-3
 
 
+def test_frozen_tiles_render_the_same_hold_less_and_thaw_on_a_revisit(colour_frame):
+    w = blend.weight_map(colour_frame.shape[:2], "feather")
+    path = [np.array([[1.0, 0, 37.0 * i], [0, 1.0, 11.0 * i], [0, 0, 1.0]]) for i in range(30)]
+    plain, frozen = TiledCanvas(3, tile=64), TiledCanvas(3, tile=64, freeze_after=5)
+    for H in path:
+        for c in (plain, frozen):
+            c.add(*c.warp(colour_frame, w, H))
+    assert len(frozen.frozen) > 20 and frozen.tiles() == plain.tiles()
+    assert frozen.memory_bytes() < 0.4 * plain.memory_bytes()
+    assert np.array_equal(frozen.render(), plain.render())  # lossless for what was painted
+    thumb, scale = frozen.thumbnail(200)
+    assert scale < 1 and thumb.shape[1] <= 400 and abs(thumb.shape[1] - plain.render().shape[1] * scale) <= 1
+    for c in (plain, frozen):  # fly back over the start: the frozen tiles there thaw
+        c.add(*c.warp(colour_frame, w, path[0]))
+    assert (0, 0) in frozen.acc
+    diff = np.abs(frozen.render().astype(int) - plain.render().astype(int))
+    assert diff.max() <= 1  # thawed tiles carry their 8-bit pixels: at most one grey level off
+
+
 @pytest.mark.parametrize("sets", [["fuse.method=average"], ["fuse.method=wavelet", "fuse.window=2"],
                                   ["mosaic.blend=overwrite"], ["mosaic.blend=average"], ["mosaic.blend=hat"],
                                   ["mosaic.blend=contrast"], ["mosaic.blend=multiband"]])

@@ -1,5 +1,9 @@
 """A tiled canvas that grows in any direction: frames are warped into their footprint only and
-accumulated (weighted sum and weight) into fixed-size tiles created on demand."""
+accumulated (weighted sum and weight) into fixed-size tiles created on demand.
+
+Memory stays bounded on long flights: a tile no paste has touched for ``freeze_after`` pastes is frozen,
+kept as its blended 8-bit pixels and float16 weights (at most 60000), both PNG-compressed (lossless; about a tenth of the
+float32 working tile). Rendering a frozen tile gives exactly what it gave before; a revisit thaws it."""
 from __future__ import annotations
 
 import math
@@ -7,15 +11,32 @@ import math
 import cv2
 import numpy as np
 
+Key = tuple[int, int]
+
+
+def _png(a: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    assert ok
+    return buf.tobytes()
+
+
+def _unpng(b: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED)
+
 
 class TiledCanvas:
     """Weighted-average compositing onto ``tile`` x ``tile`` float32 tiles keyed by tile index."""
 
-    def __init__(self, channels: int = 3, tile: int = 256) -> None:
+    def __init__(self, channels: int = 3, tile: int = 256, freeze_after: int = 0) -> None:
         self.channels = channels
         self.tile = tile
-        self.acc: dict[tuple[int, int], np.ndarray] = {}
-        self.wsum: dict[tuple[int, int], np.ndarray] = {}
+        self.freeze_after = freeze_after             # 0: never freeze
+        self.acc: dict[Key, np.ndarray] = {}         # active tiles: weighted sums ...
+        self.wsum: dict[Key, np.ndarray] = {}        # ... and weights
+        self.frozen: dict[Key, tuple[bytes, bytes]] = {}
+        self.touched: dict[Key, int] = {}            # active tile -> paste count when last changed
+        self.thumbs: dict[Key, tuple[int, np.ndarray]] = {}  # tile -> (reduction, rendered thumbnail)
+        self.pastes = 0
         self.box: tuple[int, int, int, int] | None = None  # x0, y0, x1, y1 (exclusive)
 
     def footprint(self, H: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -39,58 +60,21 @@ class TiledCanvas:
         if patch.ndim == 2:
             patch = patch[..., None]
         ph, pw = wpatch.shape
-        t = self.tile
-        for ty in range(math.floor(y0 / t), math.floor((y0 + ph - 1) / t) + 1):
-            for tx in range(math.floor(x0 / t), math.floor((x0 + pw - 1) / t) + 1):
-                ys, xs = max(ty * t, y0), max(tx * t, x0)
-                ye, xe = min((ty + 1) * t, y0 + ph), min((tx + 1) * t, x0 + pw)
-                w = wpatch[ys - y0:ye - y0, xs - x0:xe - x0]
-                if not (w > 0).any():
-                    continue
-                acc, ws = self._tile((ty, tx))
-                sl = (slice(ys - ty * t, ye - ty * t), slice(xs - tx * t, xe - tx * t))
-                p = patch[ys - y0:ye - y0, xs - x0:xe - x0].astype(np.float32)
-                if overwrite:
-                    m = w > 0
-                    acc[sl][m] = p[m]
-                    ws[sl][m] = 1.0
-                else:
-                    acc[sl] += p * w[..., None]
-                    ws[sl] += w
+        for key, ts, rs in self._spans(x0, y0, x0 + pw, y0 + ph, create=True):
+            w = wpatch[rs]
+            if not (w > 0).any():
+                continue
+            acc, ws = self._tile(key)
+            p = patch[rs].astype(np.float32)
+            if overwrite:
+                m = w > 0
+                acc[ts][m] = p[m]
+                ws[ts][m] = 1.0
+            else:
+                acc[ts] += p * w[..., None]
+                ws[ts] += w
         self._grow(x0, y0, x0 + pw, y0 + ph)
-
-    def _tile(self, key: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        if key not in self.acc:
-            self.acc[key] = np.zeros((self.tile, self.tile, self.channels), np.float32)
-            self.wsum[key] = np.zeros((self.tile, self.tile), np.float32)
-        return self.acc[key], self.wsum[key]
-
-    def _grow(self, x0: int, y0: int, x1: int, y1: int) -> None:
-        b = self.box
-        self.box = (x0, y0, x1, y1) if b is None else (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1))
-
-    def _spans(self, x0: int, y0: int, x1: int, y1: int, create: bool):
-        """(tile key, tile slice, region slice) of every tile overlapping the box."""
-        t = self.tile
-        for ty in range(math.floor(y0 / t), math.floor((y1 - 1) / t) + 1):
-            for tx in range(math.floor(x0 / t), math.floor((x1 - 1) / t) + 1):
-                if not create and (ty, tx) not in self.acc:
-                    continue
-                ys, xs = max(ty * t, y0), max(tx * t, x0)
-                ye, xe = min((ty + 1) * t, y1), min((tx + 1) * t, x1)
-                yield (ty, tx), (slice(ys - ty * t, ye - ty * t), slice(xs - tx * t, xe - tx * t)), \
-                    (slice(ys - y0, ye - y0), slice(xs - x0, xe - x0))
-
-    def read(self, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """The blended canvas (float32 H x W x C) and its weight (H x W) inside ``box``; zero where unpainted."""
-        x0, y0, x1, y1 = box
-        img = np.zeros((y1 - y0, x1 - x0, self.channels), np.float32)
-        wgt = np.zeros((y1 - y0, x1 - x0), np.float32)
-        for key, ts, rs in self._spans(x0, y0, x1, y1, create=False):
-            ws = self.wsum[key][ts]
-            img[rs] = self.acc[key][ts] / np.maximum(ws, 1e-12)[..., None]  # unpainted: 0 / tiny = 0
-            wgt[rs] = ws
-        return img, wgt
+        self._pasted()
 
     def write(self, x0: int, y0: int, img: np.ndarray, wgt: np.ndarray, where: np.ndarray) -> None:
         """Replace the canvas by ``img`` with weight ``wgt`` where ``where`` (a region at (x0, y0))."""
@@ -107,12 +91,114 @@ class TiledCanvas:
         ys, xs = np.nonzero(where)
         if len(ys):
             self._grow(x0 + int(xs.min()), y0 + int(ys.min()), x0 + int(xs.max()) + 1, y0 + int(ys.max()) + 1)
+        self._pasted()
 
-    def tiles(self) -> int:
-        return len(self.acc)
+    def read(self, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """The blended canvas (float32 H x W x C) and its weight (H x W) inside ``box``; zero where unpainted."""
+        x0, y0, x1, y1 = box
+        img = np.zeros((y1 - y0, x1 - x0, self.channels), np.float32)
+        wgt = np.zeros((y1 - y0, x1 - x0), np.float32)
+        for key, ts, rs in self._spans(x0, y0, x1, y1, create=False):
+            if key in self.frozen:
+                pix, ws = self._unfreeze(key)
+                img[rs] = pix[ts]
+            else:
+                ws = self.wsum[key]
+                img[rs] = self.acc[key][ts] / np.maximum(ws[ts], 1e-12)[..., None]  # unpainted: 0 / tiny = 0
+            wgt[rs] = ws[ts]
+        return img, wgt
 
     def render(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
-        """The canvas inside ``box`` (default: everything painted) as uint8; unpainted pixels are black."""
-        img, _ = self.read(box or self.box or (0, 0, 1, 1))
-        img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
-        return img[..., 0] if self.channels == 1 else img
+        """The canvas inside ``box`` (default: everything painted) as uint8, built tile by tile; unpainted
+        pixels are black."""
+        x0, y0, x1, y1 = box or self.box or (0, 0, 1, 1)
+        out = np.zeros((y1 - y0, x1 - x0, self.channels), np.uint8)
+        for key, ts, rs in self._spans(x0, y0, x1, y1, create=False):
+            out[rs] = self._pixels(key)[ts]
+        return out[..., 0] if self.channels == 1 else out
+
+    def thumbnail(self, max_width: int) -> tuple[np.ndarray, float]:
+        """The whole canvas at most about ``2 * max_width`` wide, from per-tile thumbnails cached until the
+        tile changes (a preview then costs the changed tiles, not the whole flight): (image, scale)."""
+        x0, y0, x1, y1 = self.box or (0, 0, 1, 1)
+        r = 1
+        while (x1 - x0) / r > 2 * max_width and r < self.tile:
+            r *= 2
+        t, n = self.tile, self.tile // r
+        tx0, ty0 = math.floor(x0 / t), math.floor(y0 / t)
+        tx1, ty1 = math.floor((x1 - 1) / t) + 1, math.floor((y1 - 1) / t) + 1
+        out = np.zeros(((ty1 - ty0) * n, (tx1 - tx0) * n, self.channels), np.uint8)
+        for key in [*self.acc, *self.frozen]:
+            cached = self.thumbs.get(key)
+            if cached is None or cached[0] != r:
+                small = cv2.resize(self._pixels(key), (n, n), interpolation=cv2.INTER_AREA) if r > 1 \
+                    else self._pixels(key)
+                cached = (r, small.reshape(n, n, self.channels))
+                self.thumbs[key] = cached
+            oy, ox = (key[0] - ty0) * n, (key[1] - tx0) * n
+            out[oy:oy + n, ox:ox + n] = cached[1]
+        cx, cy = (x0 - tx0 * t) // r, (y0 - ty0 * t) // r
+        out = out[cy: cy + math.ceil((y1 - y0) / r), cx: cx + math.ceil((x1 - x0) / r)]
+        return (out[..., 0] if self.channels == 1 else out), 1.0 / r
+
+    def tiles(self) -> int:
+        return len(self.acc) + len(self.frozen)
+
+    def memory_bytes(self) -> int:
+        """Bytes held by the tiles (active float32 arrays and frozen PNGs)."""
+        active = sum(a.nbytes for a in self.acc.values()) + sum(w.nbytes for w in self.wsum.values())
+        return active + sum(len(p) + len(w) for p, w in self.frozen.values())
+
+    # ---- tiles -----------------------------------------------------------------------------------
+    def _spans(self, x0: int, y0: int, x1: int, y1: int, create: bool):
+        """(tile key, tile slice, region slice) of every tile overlapping the box (only existing ones
+        unless ``create``)."""
+        t = self.tile
+        for ty in range(math.floor(y0 / t), math.floor((y1 - 1) / t) + 1):
+            for tx in range(math.floor(x0 / t), math.floor((x1 - 1) / t) + 1):
+                if not create and (ty, tx) not in self.acc and (ty, tx) not in self.frozen:
+                    continue
+                ys, xs = max(ty * t, y0), max(tx * t, x0)
+                ye, xe = min((ty + 1) * t, y1), min((tx + 1) * t, x1)
+                yield (ty, tx), (slice(ys - ty * t, ye - ty * t), slice(xs - tx * t, xe - tx * t)), \
+                    (slice(ys - y0, ye - y0), slice(xs - x0, xe - x0))
+
+    def _tile(self, key: Key) -> tuple[np.ndarray, np.ndarray]:
+        """The active tile ``key`` for writing (thawed or created as needed)."""
+        if key in self.frozen:
+            pix, ws = self._unfreeze(key)
+            del self.frozen[key]
+            self.acc[key] = pix.astype(np.float32) * ws[..., None]
+            self.wsum[key] = ws
+        elif key not in self.acc:
+            self.acc[key] = np.zeros((self.tile, self.tile, self.channels), np.float32)
+            self.wsum[key] = np.zeros((self.tile, self.tile), np.float32)
+        self.touched[key] = self.pastes
+        self.thumbs.pop(key, None)
+        return self.acc[key], self.wsum[key]
+
+    def _pixels(self, key: Key) -> np.ndarray:
+        """Tile ``key`` blended to uint8 (tile x tile x channels)."""
+        if key in self.frozen:
+            return self._unfreeze(key)[0]
+        ws = self.wsum[key]
+        return np.clip(np.rint(self.acc[key] / np.maximum(ws, 1e-12)[..., None]), 0, 255).astype(np.uint8)
+
+    def _unfreeze(self, key: Key) -> tuple[np.ndarray, np.ndarray]:
+        pix, w = self.frozen[key]
+        img = _unpng(pix).reshape(self.tile, self.tile, self.channels)
+        return img, _unpng(w).view(np.float16).astype(np.float32)
+
+    def _pasted(self) -> None:
+        self.pastes += 1
+        if not self.freeze_after:
+            return
+        for key in [k for k, at in self.touched.items() if self.pastes - at > self.freeze_after]:
+            pix = self._pixels(key)  # from the float32 weights: renders as before
+            ws = np.minimum(self.wsum.pop(key), 6e4).astype(np.float16)  # float16's range; 6e4 frames deep
+            del self.acc[key], self.touched[key]
+            self.frozen[key] = (_png(pix[..., 0] if self.channels == 1 else pix), _png(ws.view(np.uint16)))
+
+    def _grow(self, x0: int, y0: int, x1: int, y1: int) -> None:
+        b = self.box
+        self.box = (x0, y0, x1, y1) if b is None else (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1))

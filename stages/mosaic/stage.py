@@ -33,6 +33,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     preview_every: int = 25
     preview_width: int = 640
     tile: int = 256
+    freeze_after: int = 100         # pastes after which an untouched tile is frozen (compressed); 0: never
     refine: Literal["keyframe", "canvas", "none"] = "keyframe"
     refine_every: int = 1
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
@@ -201,7 +202,7 @@ class MosaicStage(Stage):
         p: MosaicParams = self.params
         assert self.S is not None
         if self.canvas is None:
-            self.canvas = TiledCanvas(channels=1 if img.ndim == 2 else 3, tile=p.tile)
+            self.canvas = TiledCanvas(channels=1 if img.ndim == 2 else 3, tile=p.tile, freeze_after=p.freeze_after)
         Hc = self.S @ H
         s = self.S[0, 0]
         if s < 1.0:  # shrink first (area filter) so the warp does not alias
@@ -237,14 +238,25 @@ class MosaicStage(Stage):
 
     def _preview(self, seq: int, stamp: int) -> MosaicPreview:
         assert self.canvas is not None and self.S is not None
-        img = self.canvas.render()
+        self._gauges()
+        img, r = self.canvas.thumbnail(self.params.preview_width)
         s = min(1.0, self.params.preview_width / img.shape[1])
         if s < 1.0:
             img = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                              interpolation=cv2.INTER_AREA)
-        return MosaicPreview(seq=seq, stamp_ns=stamp, image=from_array(img, "jpeg", 80), scale=float(s * self.S[0, 0]))
+        return MosaicPreview(seq=seq, stamp_ns=stamp, image=from_array(img, "jpeg", 80),
+                             scale=float(s * r * self.S[0, 0]))
+
+    def _gauges(self) -> None:
+        """Canvas size in the counters: tiles, frozen tiles and KiB held."""
+        assert self.canvas is not None
+        self.counters["canvas_tiles"] = self.canvas.tiles()
+        self.counters["canvas_frozen_tiles"] = len(self.canvas.frozen)
+        self.counters["canvas_kib"] = self.canvas.memory_bytes() // 1024
 
     def finish(self) -> Iterable[Output]:
+        if self.canvas is not None:
+            self._gauges()
         if self.params.output_dir:
             self.write_outputs(Path(self.params.output_dir))
         return ()

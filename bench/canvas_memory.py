@@ -1,0 +1,99 @@
+"""Canvas memory on a 10,000-frame flight: frames of the flight simulator's map pasted at their true
+placements (one warp per frame, no blur: what is measured is the canvas, not the registration), with tile
+freezing on and off. Prints, and writes bench/results/canvas_memory.md: tiles, KiB held by the canvas,
+peak RSS of the process, ms per paste, ms for a preview and for the final render.
+
+Usage: .venv/bin/python bench/canvas_memory.py [--frames N] [--out FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from register import machine, report  # noqa: E402
+from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
+from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
+
+
+class _Ctx:
+    def log(self, text: str) -> None:
+        print(text, file=sys.stderr)
+
+
+def rss_mib() -> int:
+    """Resident set size of this process now."""
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") // (1 << 20)
+
+
+def run(frames: int, legs: str, freeze_after: int) -> dict[str, float]:
+    flight = Flight(FlightConfig(frames=frames, legs=legs, map_size=4096, seed=1))
+    base_mib = rss_mib()
+    c = flight.cfg
+    stage = MosaicStage(MosaicParams(blend="feather", scale=1.0, refine="none", freeze_after=freeze_after), _Ctx())
+    stage.S = np.eye(3)
+    G0 = np.linalg.inv(flight.frame_to_map(0))
+    paste, peak_kib = [], 0
+    for seq in range(frames):
+        H = flight.frame_to_map(seq)  # frame -> map; the map tiles itself so a long flight never runs off it
+        img = cv2.warpPerspective(flight.map, np.linalg.inv(H), (c.width, c.height), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_WRAP)
+        t = time.perf_counter()
+        stage._paste(img, G0 @ H)
+        paste.append(time.perf_counter() - t)
+        if seq % 500 == 0:
+            peak_kib = max(peak_kib, stage.canvas.memory_bytes() // 1024)
+            print(f"  {legs} freeze_after={freeze_after}: {seq}/{frames} frames, {stage.canvas.tiles()} tiles, "
+                  f"{stage.canvas.memory_bytes() >> 20} MiB", file=sys.stderr)
+    t = time.perf_counter()
+    stage._preview(frames - 1, 0)
+    cold = time.perf_counter() - t
+    stage._paste(img, G0 @ H)  # one more frame: the next preview re-renders only the tiles it touched
+    t = time.perf_counter()
+    stage._preview(frames, 0)
+    warm = time.perf_counter() - t
+    t = time.perf_counter()
+    mosaic = stage.canvas.render()
+    render = time.perf_counter() - t
+    canvas = stage.canvas
+    return dict(tiles=canvas.tiles(), frozen=len(canvas.frozen), kib=canvas.memory_bytes() // 1024,
+                peak_kib=max(peak_kib, canvas.memory_bytes() // 1024),
+                rss_mib=rss_mib() - base_mib, paste_ms=1000 * float(np.median(paste)), cold_ms=1000 * cold,
+                warm_ms=1000 * warm, render_s=render,
+                mpx=mosaic.shape[0] * mosaic.shape[1] / 1e6)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=10_000)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "canvas_memory.md"))
+    a = ap.parse_args()
+    cv2.setNumThreads(1)
+    lines = ["# Canvas memory on a long flight", "", f"Machine: {machine()}", "",
+             f"{a.frames} frames of 320x240 at their true placements, feather blend, scale 1. Flight paths: "
+             "`racetrack` (the simulator's default legs, flown round and round) and `straight` (one leg: "
+             "new ground in every frame, the worst case).", "",
+             "| path | freeze_after | tiles | frozen | canvas MiB at the end | RSS growth MiB | ms/paste (median) "
+             "| preview ms (cold / next) | final render s | mosaic Mpx |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for legs, name in (("900/90/300/90/900/90/300/90", "racetrack"), ("1000000000", "straight")):
+        for freeze in (100, 0):
+            r = run(a.frames, legs, freeze)
+            lines.append(f"| {name} | {freeze} | {r['tiles']} | {r['frozen']} | {r['kib'] / 1024:.0f} | "
+                         f"{r['rss_mib']} | {r['paste_ms']:.2f} | {r['cold_ms']:.0f} / {r['warm_ms']:.0f} | {r['render_s']:.2f} | "
+                         f"{r['mpx']:.1f} |")
+    lines += ["", "RSS growth: resident memory after the flight minus before it (with the map already built)."]
+    report(lines, a.out)
+
+
+if __name__ == "__main__":
+    main()
