@@ -2,8 +2,9 @@
 1. ms per frame of each blending method and each fusion method at 320x240 and 640x480;
 2. fusion quality on registered real pairs (airplane01): Q^AB/F (Xydeas & Petrovic), spatial frequency and
    entropy of wavelet fusion against plain averaging;
-3. global corner error of every frame against ground truth on a 300-frame synthetic flapping flight: the
-   stitch pipeline with and without drift correction, beside chained cv2.findTransformECC and ORB + RANSAC.
+3. global corner error of every frame against ground truth on 300-frame synthetic flapping flights (4 seeds):
+   the stitch pipeline with and without the gyro's rotation and with each drift correction, beside chained
+   cv2.findTransformECC and ORB + RANSAC.
 
 Usage: .venv/bin/python bench/mosaic.py [--frames N] [--out FILE]
 """
@@ -136,31 +137,52 @@ def chained(pair_fn, frames: list[np.ndarray]) -> list[np.ndarray | None]:
     return out
 
 
-def drift_rows(n: int) -> list[str]:
-    spec = f"synthetic:frames={n},seed=1"
-    truth = list(Flight(FlightConfig(frames=n, seed=1)).frames())
-    G = [np.linalg.inv(truth[0].H) @ t.H for t in truth]
-    rows = ["| method | median corner error px | at the end px | failed frames | wall s |", "|---|---|---|---|---|"]
-    for label, sets in (("flapstitch stitch (canvas drift correction)", []),
-                        ("flapstitch stitch, chained (mosaic.refine=none)", ["--set", "mosaic.refine=none"])):
-        with tempfile.TemporaryDirectory() as tmp:
-            t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", spec, "-o", tmp, "--record", "off",
-                            *sets], check=True, cwd=ROOT, capture_output=True)
-            wall = time.perf_counter() - t
-            recs = [json.loads(line) for line in (Path(tmp) / "transforms.jsonl").read_text().splitlines()]
-        H0 = np.linalg.inv(np.reshape(recs[0]["H"], (3, 3)))
-        H = [None if r["H"] is None else H0 @ np.reshape(r["H"], (3, 3)) for r in recs]
-        e = corner_errors(H, G)
-        rows.append(f"| {label} | {np.nanmedian(e):.2f} | {e[-1]:.2f} | {int(np.isnan(e).sum())} | {wall:.1f} |")
-    grey = [cv2.cvtColor(t.image, cv2.COLOR_BGR2GRAY) for t in truth]
+def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray]) -> tuple[np.ndarray, float]:
+    """Corner errors of a stitch run against ground truth, and its wall time."""
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", spec, "-o", tmp, "--record", "off", *sets],
+                       check=True, cwd=ROOT, capture_output=True)
+        wall = time.perf_counter() - t
+        recs = [json.loads(line) for line in (Path(tmp) / "transforms.jsonl").read_text().splitlines()]
+    H0 = np.linalg.inv(np.reshape(recs[0]["H"], (3, 3)))
+    H = [None if r["H"] is None else H0 @ np.reshape(r["H"], (3, 3)) for r in recs]
+    return corner_errors(H, G), wall
+
+
+def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
+    gyro = ["--set", "register.model=attitude", "--set", "register.focal_px={focal}"]
+    variants = [
+        ("gyro rotation + keyframe refinement (register.model=attitude; the default refinement)", gyro, []),
+        ("gyro rotation + canvas refinement (mosaic.refine=canvas)", gyro, ["--set", "mosaic.refine=canvas"]),
+        ("gyro rotation, chained (mosaic.refine=none)", gyro, ["--set", "mosaic.refine=none"]),
+        ("homography + keyframe refinement (no gyro)", [], []),
+        ("homography + canvas refinement (no gyro)", [], ["--set", "mosaic.refine=canvas"]),
+        ("homography, chained (no gyro)", [], ["--set", "mosaic.refine=none"]),
+    ]
+    head = "| method | " + " | ".join(f"seed {s}: median / end px" for s in seeds) + " | wall s (seed 1) |"
+    rows = [head, "|---" * (len(seeds) + 2) + "|"]
+    flights = {s: Flight(FlightConfig(frames=n, seed=s)) for s in seeds}
+    truth = {s: [np.linalg.inv(f.frame_to_map(0)) @ f.frame_to_map(i) for i in range(n)] for s, f in flights.items()}
+    for label, base, sets in variants:
+        cells, wall1 = [], 0.0
+        for s in seeds:
+            args = [a.format(focal=f"{flights[s].K[0, 0]:.4f}") for a in base] + sets
+            e, wall = stitch_errors(f"synthetic:frames={n},seed={s}", args, truth[s])
+            wall1 = wall1 or wall
+            failed = int(np.isnan(e).sum())
+            cells.append(f"{np.nanmedian(e):.2f} / {e[-1]:.2f}" + (f" ({failed} failed)" if failed else ""))
+            print(f"  {label}, seed {s}: {cells[-1]}", file=sys.stderr)
+        rows.append(f"| {label} | " + " | ".join(cells) + f" | {wall1:.1f} |")
+    frames = list(flights[seeds[0]].frames())
+    grey = [cv2.cvtColor(t.image, cv2.COLOR_BGR2GRAY) for t in frames]
     for label, fn in (("chained cv2.findTransformECC (euclidean)", ecc), ("chained ORB + RANSAC homography", orb)):
         t = time.perf_counter()
-        H = chained(fn, grey)
+        e = corner_errors(chained(fn, grey), truth[seeds[0]])
         wall = time.perf_counter() - t
-        e = corner_errors(H, G)
         end = f"{e[-1]:.2f}" if np.isfinite(e[-1]) else "lost"
-        rows.append(f"| {label} | {np.nanmedian(e):.2f} | {end} | {int(np.isnan(e).sum())} | {wall:.1f} |")
+        cells = [f"{np.nanmedian(e):.2f} / {end} ({int(np.isnan(e).sum())} failed)"] + ["not run"] * (len(seeds) - 1)
+        rows.append(f"| {label} | " + " | ".join(cells) + f" | {wall:.1f} |")
     return rows
 
 
@@ -174,9 +196,10 @@ def main() -> None:
     lines += blend_rows(40)
     lines += ["", "## Fusion quality on registered real pairs (airplane01, 60 pairs)", ""]
     lines += fusion_rows(60)
-    lines += ["", f"## Global corner error against ground truth, {a.frames}-frame synthetic flapping flight", "",
-              "Corner error of every frame's placement relative to frame 0, in frame pixels.", ""]
-    lines += drift_rows(a.frames)
+    lines += ["", f"## Global corner error against ground truth, {a.frames}-frame synthetic flapping flights", "",
+              "Largest corner error of every frame's placement relative to frame 0, in frame pixels (320x240): "
+              "median over the flight and at its last frame. Targets: 1 px median, 3 px at the end.", ""]
+    lines += drift_rows(a.frames, (1, 2, 3, 4))
     report(lines, a.out)
 
 
