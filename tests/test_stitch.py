@@ -79,16 +79,19 @@ def pair_errors(a: list[dict], b: list[dict], shape=(240, 320)) -> np.ndarray:
 
 def test_airplane01_places_all_300_frames_and_diamond_agrees_with_full_search(tmp_path):
     runs = {}
-    for search in ("diamond", "full"):
-        out = tmp_path / search
-        r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--set", f"register.search={search}",
-                    "--record", "off")
+    # the default run is checked against the frames; the two searches are compared on chained
+    # registrations (mosaic.refine=none), where nothing but the search differs
+    for name, sets in (("default", []), ("diamond", ["mosaic.refine=none"]),
+                       ("full", ["register.search=full", "mosaic.refine=none"])):
+        out = tmp_path / name
+        r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--record", "off",
+                    *[a for x in sets for a in ("--set", x)])
         assert r.returncode == 0, r.stderr
         summary, records, mosaic = read_run(out)
         assert summary["frames_placed"] == 300, [x for x in records if x["status"] != "ok"][:3]
         assert len({v["pid"] for v in summary["stages"].values()}) == 5
-        runs[search] = records
-        if search == "diamond":
+        runs[name] = records
+        if name == "default":
             check_placement(frames_of(AIRPLANE), records, mosaic, every=25)
     err = pair_errors(runs["diamond"], runs["full"])
     assert np.median(err) < 0.5, np.median(err)
