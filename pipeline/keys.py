@@ -38,12 +38,21 @@ class Namespace:
     def liveliness_key(self, stage: str, instance: str) -> str:
         return f"{ROOT}/{self.run}/{self.variant}/alive/{stage}/{instance}"
 
+    def barrier_key(self, who: str) -> str:
+        """Where a session of this pipeline answers delivery barriers (``pipeline.session.flush``)."""
+        return f"{ROOT}/{self.run}/{self.variant}/barrier/{who}"
+
     @property
     def all(self) -> str:
         return f"{ROOT}/{self.run}/{self.variant}/**"
 
     def with_variant(self, variant: str) -> "Namespace":
         return Namespace(self.run, variant)
+
+
+def barrier_wildcard(run: str) -> str:
+    """Every barrier of one run, all variants (a consumer may be another variant's A/B stage)."""
+    return f"{ROOT}/{check_chunk('run', run)}/*/barrier/**"
 
 
 def run_wildcard(run: str) -> str:

@@ -145,7 +145,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
     splitting into numbered files by size or duration."""
     import signal
 
-    from pipeline.session import open_session
+    from pipeline.session import declare_barrier, open_session
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -166,6 +166,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
             current.write(str(sample.key_expr), sample.payload.to_bytes())
 
     sub = session.declare_subscriber(key, on_sample)
+    barrier = declare_barrier(session, "fs/*/*/barrier/record")  # stages flush to us before they exit
     print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
     try:
         while not stop.wait(0.5):
@@ -179,6 +180,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
                 print(f"recording continues in {path()}", flush=True)
     finally:
         sub.undeclare()
+        barrier.undeclare()
         with lock:
             current.close()
         session.close()

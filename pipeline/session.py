@@ -58,6 +58,24 @@ def open_session(mode: str = "client", *, connect: list[str] | None = None, list
         raise UserError(f"cannot open a Zenoh {mode} session on {target}: {msg}") from None
 
 
+def declare_barrier(session: zenoh.Session, key: str) -> zenoh.Queryable:
+    """Answer delivery barriers on ``key`` (wildcards allowed): a reply leaves after everything published to
+    this session before the barrier's query (Zenoh keeps one link's messages of one priority in order)."""
+    def answer(query: zenoh.Query) -> None:
+        concrete = "/".join("x" if c in ("*", "**") else c for c in str(query.key_expr).split("/"))
+        query.reply(concrete, b"")
+    return session.declare_queryable(key, answer)
+
+
+def flush(session: zenoh.Session, barriers: str, timeout_s: float = 10.0) -> int:
+    """Wait until every session answering ``barriers`` has received what this session published so far, or
+    ``timeout_s``; returns how many answered. A process that exits right after its last put can otherwise
+    lose that put (an end of stream) in its send queue."""
+    replies = session.get(barriers, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                          timeout=timeout_s)
+    return sum(1 for r in replies if r.ok is not None)
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
     return text.split(" at /")[0]

@@ -20,8 +20,9 @@ import numpy as np
 import zenoh
 
 from pipeline import __version__
-from pipeline.keys import Namespace
+from pipeline.keys import Namespace, barrier_wildcard
 from pipeline.params import config_hash, to_json
+from pipeline.session import declare_barrier, flush
 from schemas import DecodeError, EndOfStream, ErrorReport, StageStatus, decode, encode, peek
 from schemas.messages import Message
 
@@ -189,6 +190,7 @@ class StageRunner:
         subs = self._subscribe()
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
                                                                                   self.ctx.instance))
+        barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
         self.adapter = self.cls(self.params, self.ctx)
         beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
         try:
@@ -207,6 +209,8 @@ class StageRunner:
             self.stop.set()
             self.adapter.close()
             self._publish_status()
+            flush(self.session, barrier_wildcard(self.ctx.ns.run))  # the end of stream must not die with us
+            barrier.undeclare()
             token.undeclare()
             for sub in subs:
                 sub.undeclare()

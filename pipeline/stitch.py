@@ -17,7 +17,7 @@ from pipeline.params import parse_sets, resolve
 from pipeline.processes import spawn, stage_command, tail
 from pipeline.progress import Progress
 from pipeline.recorder import Recorder
-from pipeline.session import free_tcp_port, open_session
+from pipeline.session import declare_barrier, free_tcp_port, open_session
 from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
 from stages.registry import ORDER, load
 
@@ -114,6 +114,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             router.declare_subscriber(f"fs/{ns.run}/{ns.variant}/*/*/error", watch.on_error)]
     if recorder:
         subs.append(recorder.attach(router, run_wildcard(ns.run)))
+    subs.append(declare_barrier(router, ns.barrier_key("stitch")))  # stages flush to the recorder and watch
     procs: dict[str, tuple[subprocess.Popen, Path]] = {}
     handles = []
     stages = [s for s in ORDER if s in values and (feed is None or s != "capture")]

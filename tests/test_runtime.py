@@ -3,6 +3,7 @@ parameter errors, namespaces, the router command."""
 from __future__ import annotations
 
 import os
+import sys
 import signal
 import subprocess
 import threading
@@ -282,3 +283,41 @@ def test_a_frame_lost_upstream_is_reported_and_the_stream_still_ends(router, bus
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+PUBLISH_AND_EXIT = """
+import sys, zenoh
+from pipeline.session import flush, open_session
+session = open_session("client", connect=[sys.argv[1]])
+pub = session.declare_publisher(sys.argv[2], congestion_control=zenoh.CongestionControl.BLOCK,
+                                reliability=zenoh.Reliability.RELIABLE)
+for i in range(16):
+    pub.put(bytes([i]) * (8 << 20))
+pub.put(b"last")
+print(flush(session, sys.argv[3]))
+session.close()
+"""
+
+
+def test_a_process_that_flushes_and_exits_loses_nothing_to_a_slow_consumer(router, bus):
+    """What a stage does before it exits (an end of stream once died with a process that quit right after
+    publishing it): the flush is answered by the consumer's barrier, and everything reaches the consumer,
+    busy with large frames, although the publisher is gone by then."""
+    from pipeline.session import declare_barrier
+    ns = Namespace("flushtest")
+    key = ns.key("capture", "frame")
+    got: list[bytes] = []
+    slow = bus.session.declare_subscriber(key, lambda s: (time.sleep(0.2), got.append(s.payload.to_bytes()[-4:])))
+    barrier = declare_barrier(bus.session, ns.barrier_key("consumer"))
+    try:
+        r = subprocess.run([sys.executable, "-c", PUBLISH_AND_EXIT, router, key, f"fs/{ns.run}/*/barrier/**"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.split() == ["1"]  # one barrier answered: the consumer's
+        deadline = time.monotonic() + 30
+        while len(got) < 17 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(got) == 17 and got[-1] == b"last"
+    finally:
+        slow.undeclare()
+        barrier.undeclare()
