@@ -56,6 +56,25 @@ def test_the_wing_beat_moves_and_blurs_the_view():
     assert np.median(blurred) < np.median(sharp)
 
 
+def test_the_reported_attitude_carries_the_configured_gyro_errors():
+    from stages.register.core import quaternion_matrix
+    exact = Flight(FlightConfig(frames=40, seed=2))
+    noisy = Flight(FlightConfig(frames=40, seed=2, gyro_noise_deg=0.5))
+    drift = Flight(FlightConfig(frames=40, seed=2, gyro_drift_deg_s=2.0))
+
+    def angle(q1, q2) -> float:
+        R = quaternion_matrix(q1) @ quaternion_matrix(q2).T
+        return math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+    frames = {name: list(f.frames()) for name, f in (("exact", exact), ("noisy", noisy), ("drift", drift))}
+    assert all(np.array_equal(a.image, b.image) for a, b in zip(frames["exact"], frames["noisy"]))
+    errs = [angle(a.q, b.q) for a, b in zip(frames["exact"], frames["noisy"])]
+    assert 0.3 < np.median(errs) < 1.5  # three axes of 0.5 deg white noise
+    late = angle(frames["exact"][-1].q, frames["drift"][-1].q)
+    assert abs(late - 2.0 * 39 / 25) < 0.05  # 2 deg/s of yaw drift after 39 frames at 25 fps
+    assert angle(frames["exact"][0].q, frames["drift"][0].q) < 1e-6
+
+
 def test_stitch_of_a_synthetic_flight_needs_no_data_and_follows_the_ground_truth(tmp_path):
     out = tmp_path / "run"
     spec = "synthetic:frames=60,seed=5"

@@ -40,6 +40,8 @@ class FlightConfig:
     flicker: float = 0.04           # exposure gain jitter (fraction)
     jpeg_quality: int = 0           # 0: no JPEG artefacts
     attitude_hz: float = 200.0      # rate of the attitude log
+    gyro_noise_deg: float = 0.0     # white noise (per axis, degrees) on the attitude the robot reports
+    gyro_drift_deg_s: float = 0.0   # yaw drift of the reported attitude (degrees per second)
     seed: int = 1
     map_size: int = 2400            # procedural map side (when no map image is given)
 
@@ -187,6 +189,17 @@ class Flight:
         H = np.column_stack([P[:, 0], P[:, 1], -P @ C])
         return H / H[2, 2]
 
+    def reported(self, t: float, rng: np.random.Generator) -> np.ndarray:
+        """The attitude quaternion the robot's AHRS reports at ``t``: the true one with ``gyro_noise_deg``
+        white noise and ``gyro_drift_deg_s`` of yaw drift."""
+        R = self.pose(t)[1]
+        c = self.cfg
+        if c.gyro_noise_deg or c.gyro_drift_deg_s:
+            e = np.radians(rng.normal(0.0, c.gyro_noise_deg, 3)) if c.gyro_noise_deg else np.zeros(3)
+            e[2] += np.radians(c.gyro_drift_deg_s) * t
+            R = cv2.Rodrigues(e)[0] @ R
+        return quaternion(R)
+
     def frame_to_map(self, seq: int) -> np.ndarray:
         """The ground truth of frame ``seq``: homography from its pixels to map pixels at mid-exposure."""
         Hf = np.linalg.inv(self.world_to_frame(seq / self.cfg.fps))
@@ -195,6 +208,7 @@ class Flight:
     def frames(self) -> Iterator[SimFrame]:
         c = self.cfg
         rng = np.random.default_rng(c.seed + 2)
+        gyro = np.random.default_rng(c.seed + 3)
         yy, xx = np.mgrid[0:c.height, 0:c.width].astype(np.float32)
         r2 = ((xx - c.width / 2) ** 2 + (yy - c.height / 2) ** 2) / ((c.width / 2) ** 2 + (c.height / 2) ** 2)
         vignette = (1 - c.vignetting * r2)[..., None]
@@ -218,11 +232,12 @@ class Flight:
             if c.jpeg_quality:
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(c.jpeg_quality)])
                 img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-            yield SimFrame(seq, int(round(t_mid * 1e9)), img, self.frame_to_map(seq), quaternion(self.pose(t_mid)[1]))
+            yield SimFrame(seq, int(round(t_mid * 1e9)), img, self.frame_to_map(seq), self.reported(t_mid, gyro))
 
     def attitude_log(self) -> Iterator[tuple[int, np.ndarray]]:
         """(t_ns, q) at ``attitude_hz`` over the flight: what the robot's gyro/AHRS would log."""
         c = self.cfg
+        gyro = np.random.default_rng(c.seed + 4)
         for i in range(int(c.frames / c.fps * c.attitude_hz) + 1):
             t = i / c.attitude_hz
-            yield int(round(t * 1e9)), quaternion(self.pose(t)[1])
+            yield int(round(t * 1e9)), self.reported(t, gyro)
