@@ -99,6 +99,7 @@ class Registration(Message, tag="flapstitch.Registration/1"):
     residual: float = 0.0
     confidence: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.0
     search_points: float = 0.0
+    rectifier: Matrix3 | None = None  # model attitude: the gyro's rectifier of frame seq (pixels -> level view)
 
 
 class FusedFrame(Message, tag="flapstitch.FusedFrame/1"):

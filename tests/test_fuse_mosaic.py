@@ -199,6 +199,6 @@ def test_drift_correction_keeps_a_300_frame_flight_within_the_target(tmp_path):
         assert r.returncode == 0, r.stderr
         runs[refine] = global_errors(out, flight)
     chained, refined = runs["none"], runs["keyframe"]
-    # measured here: refined 0.17 px median, 0.83 px at the end; chained 3.3 px and 7.2 px
+    # measured here: refined 0.23 px median, 0.32 px at the end; chained 3.8 px and 7.8 px
     assert np.median(refined) < 1.0 and refined[-1] < 3.0, (np.median(refined), refined[-1])
     assert refined[-1] < chained[-1] and np.median(refined) < np.median(chained)

@@ -71,7 +71,8 @@ class MosaicStage(Stage):
         self.S: np.ndarray | None = None              # first-frame pixels -> canvas pixels
         self.weights: dict[tuple[int, int], np.ndarray] = {}
         self.since_refine = 0
-        self.key: tuple[np.ndarray, np.ndarray] | None = None  # keyframe (grey) and its placement
+        self.key: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # grey, placement, rectifier
+        self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
 
@@ -113,9 +114,12 @@ class MosaicStage(Stage):
         self.since_refine += 1
         p: MosaicParams = self.params
         constrained = reg.status == "ok" and reg.model == "attitude"
+        P = None if reg.rectifier is None else np.asarray(reg.rectifier, np.float64).reshape(3, 3)
+        if not self.placed and P is not None:
+            self.P0 = P
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
-            refined = self._refine(img, H, seq, anchored, constrained, on)
+            refined = self._refine(img, H, seq, anchored, P if constrained else None, on)
             if refined is not None:
                 correction = corner_shift(self.S @ H, self.S @ refined, img.shape[:2])
                 H = refined
@@ -133,7 +137,7 @@ class MosaicStage(Stage):
         self.last = H
         if p.refine == "keyframe" and (self.key is None or anchored or overlap_fraction(
                 np.linalg.inv(self.key[1]) @ H, img.shape[:2]) < p.key_overlap):
-            self.key = (grey(img), H)
+            self.key = (grey(img), H, P)
             self.count("keyframes")
         self.count("placed")
         self.records.append({"seq": seq, "source": f.source, "H": H, "status": "ok",
@@ -170,7 +174,7 @@ class MosaicStage(Stage):
         """The keyframe seen through placement ``H`` and where it covers the frame."""
         if self.key is None:
             return None
-        key, Hk = self.key
+        key, Hk, _ = self.key
         h, w = shape
         M = np.linalg.inv(Hk) @ H  # frame pixels -> keyframe pixels
         view = cv2.warpPerspective(key, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
@@ -178,17 +182,25 @@ class MosaicStage(Stage):
                                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         return view, valid
 
-    def _refine(self, img: np.ndarray, H: np.ndarray, seq: int, anchored: bool, constrained: bool,
+    def _refine(self, img: np.ndarray, H: np.ndarray, seq: int, anchored: bool, P: np.ndarray | None,
                 on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
         """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
-        if that fails or asks for an implausible correction. ``constrained``: the placement's rotation came
-        from the gyro, so only scale and translation are corrected."""
+        if that fails or asks for an implausible correction. With the frame's gyro rectifier ``P`` the
+        rotation stays the gyro's: the blocks fit scale and translation between the rectified frame and the
+        rectified reference (the view's pixels are the keyframe's through M, or frame 0's through H)."""
         h, w = img.shape[:2]
         seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
         if seen is None or seen[1].mean() < 0.2:
             return None
         cfg = self.anchor_cfg if anchored else self.refine_cfg
-        fixed = (np.eye(3), np.eye(3)) if constrained else None  # small residual: rotation ~ conjugation-free
+        fixed = None
+        if P is not None:
+            if on == "keyframe" and self.key is not None and self.key[2] is not None:
+                fixed = (self.key[2] @ np.linalg.inv(self.key[1]) @ H, P)
+            elif on == "canvas" and self.P0 is not None:
+                fixed = (self.P0 @ H, P)
+            else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
+                fixed = (np.eye(3), np.eye(3))
         res = register_pair(seen[0], grey(img), cfg, seed=seq, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None

@@ -68,7 +68,7 @@ def seed_of(params: RegisterParams, seq: int) -> int:
 
 
 def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
-                  model: str, **extra: float) -> Registration:
+                  model: str, **extra) -> Registration:
     H = np.eye(3) if H is None else H
     return Registration(seq=frame_seq, stamp_ns=stamp, reference_seq=ref_seq, model=model,
                         H=[float(v) for v in H.ravel()], status=status, reason=reason, **extra)
@@ -111,8 +111,12 @@ class RegisterStage(Stage):
         if not owned:
             return
         if not refs:
+            p = self.params
+            rect = rectifier(np.asarray(q), p.focal_px, cur.shape, p.attitude_frame == "world_to_camera") \
+                if p.model == "attitude" and q is not None else None
             yield "registration", _registration(seq, stamp, -1, None, "ok", "first frame", "identity",
-                                                confidence=1.0)
+                                                confidence=1.0,
+                                                rectifier=None if rect is None else [float(v) for v in rect.ravel()])
             return
         tried = []
         for ref_seq, ref, q_ref in refs:
@@ -136,18 +140,19 @@ class RegisterStage(Stage):
                     self.count("fallbacks")
                 if res.method == "features":
                     self.count("feature_fits")
-                yield "registration", self._result(seq, stamp, ref_seq, res, "", "attitude" if rect else None)
+                yield "registration", self._result(seq, stamp, ref_seq, res, "", rect[1] if rect else None)
                 return
             tried.append(f"vs {ref_seq}: {res.reason}")
         self.count("failed")
         yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].shape == cur.shape else None,
                                            "; ".join(tried))
 
-    def _result(self, seq: int, stamp: int, ref_seq: int, res, reason: str, model: str | None = None
+    def _result(self, seq: int, stamp: int, ref_seq: int, res, reason: str, rectifier: np.ndarray | None = None
                 ) -> Registration:
         if res is None:
             return _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
         return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason,
-                             model or self.cfg.model,
+                             "attitude" if rectifier is not None else self.cfg.model,
+                             rectifier=None if rectifier is None else [float(v) for v in rectifier.ravel()],
                              inliers=res.inliers, blocks=res.blocks, residual=res.residual,
                              confidence=res.confidence, search_points=res.search_points)
