@@ -137,8 +137,22 @@ def chained(pair_fn, frames: list[np.ndarray]) -> list[np.ndarray | None]:
     return out
 
 
-def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray]) -> tuple[np.ndarray, float]:
-    """Corner errors of a stitch run against ground truth, and its wall time."""
+def corners_of(M: np.ndarray, w: int = 320, h: int = 240) -> np.ndarray:
+    p = M @ np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
+    return (p[:2] / p[2]).T
+
+
+def up_to_one_homography(H: list[np.ndarray], G: list[np.ndarray]) -> list[np.ndarray]:
+    """``H`` after the one homography that best maps all their corners onto the truth's: what is left once
+    frame 0's own error (its attitude, which every placement is expressed in) is taken out."""
+    fix, _ = cv2.findHomography(np.vstack([corners_of(a) for a in H]), np.vstack([corners_of(b) for b in G]), 0)
+    return [fix @ a for a in H]
+
+
+def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray], relative: bool = False
+                  ) -> tuple[np.ndarray, float]:
+    """Corner errors of a stitch run against ground truth (``relative``: up to one homography), and its wall
+    time."""
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", spec, "-o", tmp, "--record", "off", *sets],
@@ -147,6 +161,8 @@ def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray]) -> tuple[np.n
         recs = [json.loads(line) for line in (Path(tmp) / "transforms.jsonl").read_text().splitlines()]
     H0 = np.linalg.inv(np.reshape(recs[0]["H"], (3, 3)))
     H = [None if r["H"] is None else H0 @ np.reshape(r["H"], (3, 3)) for r in recs]
+    if relative:
+        H = up_to_one_homography(H, G)
     return corner_errors(H, G), wall
 
 
@@ -186,6 +202,26 @@ def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
     return rows
 
 
+def gyro_noise_rows(n: int, seed: int = 1) -> list[str]:
+    """How the gyro's attitude errors carry into the mosaic: register.model=attitude against the homography,
+    both with keyframe refinement, as the reported attitude gets white noise (the images stay the same)."""
+    flight = Flight(FlightConfig(frames=n, seed=seed))
+    truth = [np.linalg.inv(flight.frame_to_map(0)) @ flight.frame_to_map(i) for i in range(n)]
+    gyro = ["--set", "register.model=attitude", "--set", f"register.focal_px={flight.K[0, 0]:.4f}"]
+    rows = ["| attitude noise (deg, per axis) | gyro rotation: median / end px | the same up to one homography "
+            "| homography: median / end px | the same up to one homography |", "|---|---|---|---|---|"]
+    for noise in (0.0, 0.05, 0.1, 0.3):
+        spec = f"synthetic:frames={n},seed={seed},gyro_noise_deg={noise}"
+        cells = []
+        for sets in (gyro, []):
+            for relative in (False, True):
+                e, _ = stitch_errors(spec, sets, truth, relative)
+                cells.append(f"{np.nanmedian(e):.2f} / {e[-1]:.2f}")
+        rows.append(f"| {noise} | " + " | ".join(cells) + " |")
+        print(f"  gyro noise {noise}: {cells}", file=sys.stderr)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300, help="frames of the synthetic flight (default 300)")
@@ -200,6 +236,13 @@ def main() -> None:
               "Largest corner error of every frame's placement relative to frame 0, in frame pixels (320x240): "
               "median over the flight and at its last frame. Targets: 1 px median, 3 px at the end.", ""]
     lines += drift_rows(a.frames, (1, 2, 3, 4))
+    lines += ["", "### Sensitivity to attitude errors (seed 1)", "",
+              "The gyro model trusts the reported rotation; white noise on it (what a real AHRS adds, and "
+              "what a few milliseconds of frame/attitude timing error cause during a wing beat) goes into "
+              "the placements. \"Up to one homography\" takes out the single projective distortion that frame "
+              "0's own attitude error gives every placement expressed in frame 0's pixels: what remains is the "
+              "mosaic's inconsistency.", ""]
+    lines += gyro_noise_rows(a.frames)
     report(lines, a.out)
 
 
