@@ -39,7 +39,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     fallback: int = 3
     focal_px: float = 0.0          # > 0: predict from the frames' attitude (camera focal length, pixels)
     # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
-    # a pair without attitude falls back to a homography (counted as no_attitude)
+    # a frame without attitude falls back to a homography (counted as no_attitude)
     attitude_frame: Literal["world_to_camera", "camera_to_world"] = "world_to_camera"
 
     def __post_init__(self) -> None:
@@ -119,6 +119,8 @@ class RegisterStage(Stage):
                                                 rectifier=None if rect is None else [float(v) for v in rect.ravel()])
             return
         tried = []
+        if self.params.model == "attitude" and q is None:
+            self.count("no_attitude")  # frames registered by a homography for want of their attitude
         for ref_seq, ref, q_ref in refs:
             if ref.shape != cur.shape:
                 tried.append(f"vs {ref_seq}: frame size changed")
@@ -132,8 +134,6 @@ class RegisterStage(Stage):
                 if p.model == "attitude":
                     rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
                             rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
-            elif p.model == "attitude":
-                self.count("no_attitude")
             res = register_pair(ref, cur, self.cfg, seed=seed_of(p, seq), prior=prior, rectify=rect)
             if res.status == "ok":
                 if tried:
