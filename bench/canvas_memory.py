@@ -20,14 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from register import machine, report  # noqa: E402
+from register import StderrContext, machine, report  # noqa: E402
 from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
 from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
-
-
-class _Ctx:
-    def log(self, text: str) -> None:
-        print(text, file=sys.stderr)
 
 
 def rss_mib() -> int:
@@ -40,7 +35,7 @@ def run(frames: int, legs: str, freeze_after: int) -> dict[str, float]:
     flight = Flight(FlightConfig(frames=frames, legs=legs, map_size=4096, seed=1))
     base_mib = rss_mib()
     c = flight.cfg
-    stage = MosaicStage(MosaicParams(blend="feather", scale=1.0, refine="none", freeze_after=freeze_after), _Ctx())
+    stage = MosaicStage(MosaicParams(blend="feather", scale=1.0, refine="none", freeze_after=freeze_after), StderrContext())
     stage.S = np.eye(3)
     G0 = np.linalg.inv(flight.frame_to_map(0))
     paste, peak_kib = [], 0

@@ -25,18 +25,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from register import DATA, ecc, machine, orb, report  # noqa: E402
+from register import DATA, StderrContext, ecc, machine, orb, report  # noqa: E402
 from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
 from stages.denoise.core import sharpness  # noqa: E402
 from stages.fuse import core as fusion  # noqa: E402
 from stages.mosaic.blend import METHODS as BLENDS  # noqa: E402
 from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
 from stages.register.core import RegisterConfig, register_pair  # noqa: E402
-
-
-class _Ctx:
-    def log(self, text: str) -> None:
-        print(text, file=sys.stderr)
 
 
 def sim(n: int, size: tuple[int, int], seed: int = 3) -> list:
@@ -50,7 +45,7 @@ def blend_rows(n: int) -> list[str]:
     for method in BLENDS:
         cells = []
         for frames in flights.values():
-            stage = MosaicStage(MosaicParams(blend=method, scale=1.0, refine="none"), _Ctx())
+            stage = MosaicStage(MosaicParams(blend=method, scale=1.0, refine="none"), StderrContext())
             stage.S = np.eye(3)
             G0 = np.linalg.inv(frames[0].H)
             ts = []

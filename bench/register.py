@@ -184,6 +184,13 @@ def machine() -> str:
             f"OpenCV {cv2.__version__}; {datetime.date.today().isoformat()}")
 
 
+class StderrContext:
+    """The context a stage core is given outside a pipeline: its log lines go to stderr."""
+
+    def log(self, text: str) -> None:
+        print(text, file=sys.stderr)
+
+
 def report(lines: list[str], out: str) -> None:
     """Print a markdown report and write it to ``out`` (bench/results/...)."""
     text = "\n".join(lines) + "\n"
