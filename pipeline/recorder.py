@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import zenoh
 from mcap.writer import CompressionType, Writer
 
 from pipeline import __version__, foxglove
@@ -22,7 +21,7 @@ PROFILE = "flapstitch"
 
 
 class Recorder:
-    """Writes messages to an MCAP file; thread-safe (Zenoh callbacks arrive on several threads)."""
+    """Writes messages to an MCAP file; thread-safe (run metadata comes from another thread than the messages)."""
 
     def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_s: float = 1.0,
                  skip: tuple[str, ...] = ()) -> None:
@@ -127,10 +126,6 @@ class Recorder:
         with self._lock:
             self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
 
-    def attach(self, session: zenoh.Session, key_expr: str) -> zenoh.Subscriber:
-        """Record everything matching ``key_expr`` on ``session`` until the subscriber is undeclared."""
-        return session.declare_subscriber(key_expr, lambda s: self.write(str(s.key_expr), s.payload.to_bytes()))
-
     def close(self) -> None:
         with self._lock:
             if self._closed:
@@ -146,6 +141,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
     import signal
 
     from pipeline.session import declare_barrier, open_session
+    from pipeline.tap import Tap
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -161,11 +157,11 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
     lock = threading.Lock()
     started = time.monotonic()
 
-    def on_sample(sample) -> None:
+    def on_message(k: str, payload: bytes) -> None:
         with lock:
-            current.write(str(sample.key_expr), sample.payload.to_bytes())
+            current.write(k, payload)
 
-    sub = session.declare_subscriber(key, on_sample)
+    tap = Tap(session, key, on_message)
     barrier = declare_barrier(session, "fs/*/*/barrier/record")  # stages flush to us before they exit
     print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
     try:
@@ -179,7 +175,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
                     started = time.monotonic()
                 print(f"recording continues in {path()}", flush=True)
     finally:
-        sub.undeclare()
+        tap.close()
         barrier.undeclare()
         with lock:
             current.close()

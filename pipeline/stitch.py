@@ -18,6 +18,7 @@ from pipeline.processes import spawn, stage_command, tail
 from pipeline.progress import Progress
 from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
+from pipeline.tap import Tap
 from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
 from stages.registry import ORDER, load
 
@@ -29,6 +30,7 @@ LEAN_SKIP = ("/denoise/frame", "/fuse/frame")
 class Watch:
     """What the orchestrator learns from the bus: statuses, mosaic progress, the end of the stream."""
 
+    ns: Namespace
     statuses: dict[str, StageStatus] = field(default_factory=dict)
     updates: int = 0
     first_update: float = 0.0   # monotonic time of the first and the latest mosaic update
@@ -36,32 +38,29 @@ class Watch:
     done: threading.Event = field(default_factory=threading.Event)
     errors: int = 0
 
-    def on_status(self, sample) -> None:
+    def on_message(self, key: str, payload: bytes) -> None:
+        """One message of the pipeline's namespace (the rest of the run is ignored)."""
+        prefix = f"fs/{self.ns.run}/{self.ns.variant}/"
+        if not key.startswith(prefix):
+            return
+        parts = key[len(prefix):].split("/")
         try:
-            st = decode(sample.payload.to_bytes(), StageStatus)
+            if len(parts) == 3 and parts[2] == "status":
+                st = decode(payload, StageStatus)
+                self.statuses[f"{st.stage}/{st.instance}"] = st
+            elif len(parts) == 3 and parts[2] == "error":
+                self.errors += 1
+            elif parts == ["mosaic", "update"]:
+                decode(payload, MosaicUpdate)
+                now = time.monotonic()
+                self.first_update = self.first_update or now
+                self.last_update = now
+                self.updates += 1
+            elif parts == ["mosaic", "eos"]:
+                decode(payload, EndOfStream)
+                self.done.set()
         except DecodeError:
             return
-        self.statuses[f"{st.stage}/{st.instance}"] = st
-
-    def on_update(self, sample) -> None:
-        try:
-            decode(sample.payload.to_bytes(), MosaicUpdate)
-        except DecodeError:
-            return
-        now = time.monotonic()
-        self.first_update = self.first_update or now
-        self.last_update = now
-        self.updates += 1
-
-    def on_eos(self, sample) -> None:
-        try:
-            decode(sample.payload.to_bytes(), EndOfStream)
-        except DecodeError:
-            return
-        self.done.set()
-
-    def on_error(self, sample) -> None:
-        self.errors += 1
 
 
 def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -107,14 +106,17 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         if record != "off" else None
     if recorder and meta:
         recorder.add_metadata("run", meta)
-    watch = Watch()
-    subs = [router.declare_subscriber(f"fs/{ns.run}/{ns.variant}/*/*/status", watch.on_status),
-            router.declare_subscriber(ns.key("mosaic", "update"), watch.on_update),
-            router.declare_subscriber(ns.key("mosaic", "eos"), watch.on_eos),
-            router.declare_subscriber(f"fs/{ns.run}/{ns.variant}/*/*/error", watch.on_error)]
-    if recorder:
-        subs.append(recorder.attach(router, run_wildcard(ns.run)))
-    subs.append(declare_barrier(router, ns.barrier_key("stitch")))  # stages flush to the recorder and watch
+    watch = Watch(ns)
+
+    def on_message(key: str, payload: bytes) -> None:
+        if recorder:
+            recorder.write(key, payload)
+        watch.on_message(key, payload)
+
+    # one ordered, lossless tap feeds both: the recording ends with the last message, the watch sees every
+    # update before the end of stream, and the statuses are the final ones
+    tap = Tap(router, run_wildcard(ns.run), on_message)
+    barrier = declare_barrier(router, ns.barrier_key("stitch"))  # stages flush to the tap before exiting
     procs: dict[str, tuple[subprocess.Popen, Path]] = {}
     handles = []
     stages = [s for s in ORDER if s in values and (feed is None or s != "capture")]
@@ -172,8 +174,8 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         for fh in handles:
             if fh:
                 fh.close()
-        for s in subs:
-            s.undeclare()
+        tap.close()
+        barrier.undeclare()
         if recorder:
             recorder.close()
         router.close()
@@ -213,7 +215,6 @@ def _join(procs, timeout: float) -> None:
             proc.wait(max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             pass
-    time.sleep(0.05)  # let the last statuses arrive
 
 
 def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> dict[str, Any]:

@@ -321,3 +321,37 @@ def test_a_process_that_flushes_and_exits_loses_nothing_to_a_slow_consumer(route
     finally:
         slow.undeclare()
         barrier.undeclare()
+
+
+PUBLISH_TWO_KEYS = """
+import sys, zenoh
+from pipeline.session import flush, open_session
+session = open_session("client", connect=[sys.argv[1]])
+pubs = [session.declare_publisher(f"{sys.argv[2]}/{k}", congestion_control=zenoh.CongestionControl.BLOCK,
+                                  reliability=zenoh.Reliability.RELIABLE) for k in ("frame", "eos")]
+for i in range(600):
+    pubs[i % 2].put(i.to_bytes(2, "big"))
+print(flush(session, sys.argv[3]))
+session.close()
+"""
+
+
+def test_a_tap_hands_over_everything_in_arrival_order_before_it_closes(router, bus):
+    """The recorder's and the orchestrator's subscription: a slow handler still gets every message, in the
+    order they were published across keys, once the publisher has flushed and exited and the tap closes."""
+    from pipeline.session import declare_barrier
+    from pipeline.tap import Tap
+    ns = Namespace("taptest")
+    got: list[tuple[str, int]] = []
+    tap = Tap(bus.session, f"fs/{ns.run}/**",
+              lambda key, payload: (time.sleep(0.005), got.append((key.rsplit("/", 1)[1], int.from_bytes(payload)))))
+    barrier = declare_barrier(bus.session, ns.barrier_key("consumer"))
+    try:
+        r = subprocess.run([sys.executable, "-c", PUBLISH_TWO_KEYS, router, f"fs/{ns.run}/main/capture",
+                            f"fs/{ns.run}/*/barrier/**"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert len(got) < 600  # the handler is still busy: what follows is the tap's doing
+    finally:
+        tap.close()
+        barrier.undeclare()
+    assert got == [(("frame", "eos")[i % 2], i) for i in range(600)]
