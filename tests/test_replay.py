@@ -33,6 +33,21 @@ def replay(rec: Path, out: Path, *args: str) -> tuple[int, str, dict]:
     return r.returncode, r.stdout, json.loads((out / "summary.json").read_text()) if r.returncode in (0, 1) else {}
 
 
+def explain(*runs: Path) -> str:
+    """What a failed comparison needs: each run's failed frames, losses and the stage logs' complaints."""
+    lines = []
+    for run in runs:
+        failed = [ln for ln in (run / "transforms.jsonl").read_text().splitlines() if '"failed"' in ln] \
+            if (run / "transforms.jsonl").exists() else []
+        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+        losses = {k: {c: v["counters"].get(c, 0) for c in ("missing", "rejected", "duplicates")}
+                  for k, v in summary.get("stages", {}).items()}
+        complaints = [ln for log in sorted((run / "logs").glob("*.log")) for ln in log.read_text().splitlines()
+                      if ln.strip()][:20]
+        lines += [f"{run}: failed frames {failed[:5]}", f"  losses {losses}", *[f"  log: {c}" for c in complaints]]
+    return "\n".join(lines)
+
+
 def same_outputs(a: Path, b: Path) -> None:
     assert (a / "transforms.jsonl").read_bytes() == (b / "transforms.jsonl").read_bytes()
     ma, mb = cv2.imread(str(a / "mosaic.png")), cv2.imread(str(b / "mosaic.png"))
@@ -44,9 +59,20 @@ def sample_run(tmp_path_factory) -> Path:
     return stitch(tmp_path_factory.mktemp("stitch") / "run")
 
 
+def test_the_recording_holds_every_message_every_stage_published(sample_run):
+    summary = json.loads((sample_run / "summary.json").read_text())
+    recorded: dict[str, int] = {}
+    for m in read(sample_run / "recording.mcap").messages:
+        parts = m.topic.split("/")
+        if len(parts) == 5:  # fs/run/variant/stage/output: outputs and ends of stream, not statuses
+            recorded[parts[3]] = recorded.get(parts[3], 0) + 1
+    published = {k.split("/")[0]: v["counters"]["published"] for k, v in summary["stages"].items()}
+    assert published["mosaic"] > 120 and recorded == published
+
+
 def test_replay_verify_reproduces_the_stitch_bit_for_bit(sample_run, tmp_path):
     code, out, summary = replay(sample_run / "recording.mcap", tmp_path / "max", "--verify")
-    assert code == 0, out
+    assert code == 0, out + explain(sample_run, tmp_path / "max")
     assert "all identical" in out and summary["verify"]["compared"] > 400
     same_outputs(sample_run, tmp_path / "max")
 
@@ -86,7 +112,7 @@ def test_two_register_instances_give_the_same_outputs_as_one(sample_run, tmp_pat
 def test_airplane01_stitch_then_replay_verify(tmp_path):
     run = stitch(tmp_path / "run", "--record", "lean", source=need(AIRPLANE))
     code, out, _ = replay(run / "recording.mcap", tmp_path / "replay", "--verify")
-    assert code == 0, out
+    assert code == 0, out + explain(run, tmp_path / "replay")
     same_outputs(run, tmp_path / "replay")
 
 
