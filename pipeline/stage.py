@@ -217,21 +217,24 @@ class StageRunner:
         return 0
 
     def _subscribe(self) -> list[Any]:
-        subs = []
-        eos_stages: dict[str, list[Input]] = {}
+        """One subscriber per upstream stage, on all its outputs and its end of stream: Zenoh keeps one
+        publisher session's messages in order, and one subscriber's callbacks run in that order, so an end
+        of stream never overtakes the data before it (with one subscriber per key it could)."""
+        by_stage: dict[str, dict[str, Input]] = {}
         for inp in self.cls.inputs:
-            key = self.ctx.input_ns.key(inp.stage, inp.output)
-            subs.append(self.session.declare_subscriber(key, self._enqueue("msg", inp, key)))
-            eos_stages.setdefault(inp.stage, []).append(inp)
-        for stage in eos_stages:
-            key = self.ctx.input_ns.key(stage, "eos")
-            subs.append(self.session.declare_subscriber(key, self._enqueue("eos", None, key)))
-        return subs
+            by_stage.setdefault(inp.stage, {})[inp.output] = inp
+        return [self.session.declare_subscriber(self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted))
+                for stage, wanted in by_stage.items()]
 
-    def _enqueue(self, kind: str, inp: Input | None, key: str):
+    def _enqueue(self, wanted: dict[str, Input]):
         def callback(sample: zenoh.Sample) -> None:
-            item = (kind, inp, str(sample.key_expr) if kind == "eos" else key, sample.payload.to_bytes())
-            while not self.stop.is_set():  # blocking put: back-pressure to the publisher, lossless
+            key = str(sample.key_expr)
+            output = key.rsplit("/", 1)[-1]
+            inp = wanted.get(output)
+            if output != "eos" and inp is None:
+                return  # an output of that stage this one does not take
+            item = ("eos" if inp is None else "msg", inp, key, sample.payload.to_bytes())
+            while not self.stop.is_set():  # bounded: the reorder buffer, not memory, absorbs bursts
                 try:
                     self.queue.put(item, timeout=0.5)
                     return
@@ -321,18 +324,20 @@ class StageRunner:
         totals: dict[str, int] = {}
         pending: dict[int, dict[str, Message]] = {}
         next_seq = 0
-        idle_since = time.monotonic()
+        idle_since: float | None = None  # since when the queue has stayed empty (time spent working is not idle)
         while not self.stop.is_set():
             if len(totals) == len(by_stage) and next_seq >= min(totals.values()):
                 return True
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.2)
-                idle_since = time.monotonic()
+                idle_since = None
             except queue.Empty:
-                if len(totals) == len(by_stage) and time.monotonic() - idle_since > self.drain_s:
+                now = time.monotonic()
+                idle_since = idle_since or now - 0.2
+                if len(totals) == len(by_stage) and now - idle_since > self.drain_s:
                     # every input has ended and nothing more comes: what is still missing is lost
                     self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, "its inputs ended")
-                    next_seq += 1
+                    next_seq = self._deliver_ready(next_seq + 1, pending, names)
                 continue
             if kind == "eos":
                 try:
@@ -361,14 +366,20 @@ class StageRunner:
                 self.counters["duplicates"] += 1
                 continue
             pending.setdefault(seq, {})[inp.name] = msg
-            while next_seq in pending and (len(pending[next_seq]) == len(names) or len(pending) > self.max_pending):
-                got = pending.pop(next_seq)
-                if len(got) < len(names):
-                    self._deliver_incomplete(next_seq, got, names, f"{self.max_pending} later seqs arrived first")
-                else:
-                    self._deliver(next_seq, got)
-                next_seq += 1
+            next_seq = self._deliver_ready(next_seq, pending, names)
         return False
+
+    def _deliver_ready(self, next_seq: int, pending: dict[int, dict[str, Message]], names: set[str]) -> int:
+        """Deliver seqs from ``next_seq`` on while they are complete, or while the buffer is over full (then
+        the oldest seq goes as it is, even if nothing of it came); returns the next seq to deliver."""
+        while (next_seq in pending and len(pending[next_seq]) == len(names)) or len(pending) > self.max_pending:
+            got = pending.pop(next_seq, {})
+            if len(got) < len(names):
+                self._deliver_incomplete(next_seq, got, names, f"{self.max_pending} later seqs arrived first")
+            else:
+                self._deliver(next_seq, got)
+            next_seq += 1
+        return next_seq
 
     def _deliver_incomplete(self, seq: int, got: dict[str, Message], names: set[str], why: str) -> None:
         """Report what seq lost, then let the adapter emit its failed output for it (nothing vanishes)."""
