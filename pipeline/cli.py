@@ -136,6 +136,8 @@ def cmd_stitch(a: argparse.Namespace) -> int:
 def cmd_stage(a: argparse.Namespace) -> int:
     import cv2
 
+    import zenoh
+
     from pipeline.keys import Namespace
     from pipeline.params import parse_sets, resolve
     from pipeline.session import open_session
@@ -143,6 +145,7 @@ def cmd_stage(a: argparse.Namespace) -> int:
     from stages.registry import load
 
     cv2.setNumThreads(1)  # determinism: results must not depend on OpenCV's thread pool
+    zenoh.init_log_from_env_or("warn")  # lost links and leases belong in the stage's log
     cls, impl = load(a.name)
     values = parse_sets(a.set, [cls.name])
     params = resolve(cls.name, cls.Params, values.get(cls.name, {}))
