@@ -234,7 +234,7 @@ class StageRunner:
             if output != "eos" and inp is None:
                 return  # an output of that stage this one does not take
             item = ("eos" if inp is None else "msg", inp, key, sample.payload.to_bytes())
-            while not self.stop.is_set():  # bounded: the reorder buffer, not memory, absorbs bursts
+            while not self.stop.is_set():  # a full queue holds this subscriber's thread; Zenoh queues behind it
                 try:
                     self.queue.put(item, timeout=0.5)
                     return
