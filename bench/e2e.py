@@ -43,7 +43,7 @@ def main() -> None:
                       key=lambda k: ["capture", "denoise", "register", "fuse", "mosaic"].index(k.split("/")[0])))
         print(f"{name:26} {best['frames_in']:6d} {best['frames_placed']:6d} {best['wall_s']:7.2f} "
               f"{best['fps']:7.1f} {best.get('startup_s', 0):7.2f} {best.get('stream_fps', 0):10.1f}  {ms}"
-              "   (best of 3; fps over the wall time, stream fps once frames flow)")
+              "   (best of 3; fps over the wall time, stream fps from the first frame in to the last placement out)")
 
 
 if __name__ == "__main__":

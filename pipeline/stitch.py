@@ -33,8 +33,8 @@ class Watch:
     ns: Namespace
     statuses: dict[str, StageStatus] = field(default_factory=dict)
     updates: int = 0
-    first_update: float = 0.0   # monotonic time of the first and the latest mosaic update
-    last_update: float = 0.0
+    first_frame: float = 0.0    # monotonic time of the source's first frame
+    last_update: float = 0.0    # and of the latest mosaic update
     done: threading.Event = field(default_factory=threading.Event)
     errors: int = 0
 
@@ -50,11 +50,11 @@ class Watch:
                 self.statuses[f"{st.stage}/{st.instance}"] = st
             elif len(parts) == 3 and parts[2] == "error":
                 self.errors += 1
+            elif parts == ["capture", "frame"]:
+                self.first_frame = self.first_frame or time.monotonic()
             elif parts == ["mosaic", "update"]:
                 decode(payload, MosaicUpdate)
-                now = time.monotonic()
-                self.first_update = self.first_update or now
-                self.last_update = now
+                self.last_update = time.monotonic()
                 self.updates += 1
             elif parts == ["mosaic", "eos"]:
                 decode(payload, EndOfStream)
@@ -181,10 +181,10 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         router.close()
     wall = time.monotonic() - t0
     summary = summarise(watch, wall, procs, recorder)
-    if watch.updates > 1:  # throughput once frames flow, without process start-up
-        stream = watch.last_update - watch.first_update
-        summary["startup_s"] = round(watch.first_update - t0, 3)
-        summary["stream_fps"] = round((watch.updates - 1) / stream, 2) if stream > 0 else 0.0
+    if watch.updates and watch.first_frame:  # throughput once frames flow, without process start-up
+        stream = watch.last_update - watch.first_frame  # from the first frame in to the last placement out
+        summary["startup_s"] = round(watch.first_frame - t0, 3)
+        summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
     return summary
 
 
