@@ -202,3 +202,36 @@ def test_drift_correction_keeps_a_300_frame_flight_within_the_target(tmp_path):
     # measured here: refined 0.23 px median, 0.32 px at the end; chained 3.8 px and 7.8 px
     assert np.median(refined) < 1.0 and refined[-1] < 3.0, (np.median(refined), refined[-1])
     assert refined[-1] < chained[-1] and np.median(refined) < np.median(chained)
+
+
+def residual_to_similarity(A: list[np.ndarray], B: list[np.ndarray]) -> float:
+    """Median corner distance between ``A`` and ``B`` after the best scale + translation applied to ``B``."""
+    c = np.array([[0, 0, 1], [320, 0, 1], [320, 240, 1], [0, 240, 1]], float).T
+    pa = np.vstack([(a @ c)[:2].T / (a @ c)[2][:, None] for a in A])
+    pb = np.vstack([(b @ c)[:2].T / (b @ c)[2][:, None] for b in B])
+    M = np.zeros((2 * len(pb), 3))  # unknowns: scale, tx, ty
+    M[0::2, 0], M[0::2, 1], M[1::2, 0], M[1::2, 2] = pb[:, 0], 1, pb[:, 1], 1
+    sol = np.linalg.lstsq(M, pa.ravel(), rcond=None)[0]
+    return float(np.median(np.linalg.norm((M @ sol - pa.ravel()).reshape(-1, 2), axis=1)))
+
+
+def test_with_the_gyro_the_mosaic_is_a_level_map_not_frame_0s_view(tmp_path):
+    """mosaic.frame=level (the default with register.model=attitude) renders the ground as a level camera
+    with the world's heading would see it: every placement in mosaic.png is the truth's placement in frame 0's
+    level view up to one scale and shift. mosaic.frame=first keeps frame 0's tilted, turned view."""
+    from stages.capture.simulate import quaternion
+    from stages.register.core import rectifier
+    flight = Flight(FlightConfig(frames=40, seed=2))
+    P_true = rectifier(quaternion(flight.pose(0.0)[1]), flight.K[0, 0], (240, 320))
+    level_truth = [P_true @ np.linalg.inv(flight.frame_to_map(0)) @ flight.frame_to_map(i) for i in range(40)]
+    gyro = ["--set", "register.model=attitude", "--set", f"register.focal_px={flight.K[0, 0]:.4f}"]
+    residual = {}
+    for frame in ("level", "first"):
+        out = tmp_path / frame
+        r = run_cli("stitch", "synthetic:frames=40,seed=2", "-o", str(out), "--record", "off", *gyro,
+                    "--set", f"mosaic.frame={frame}")
+        assert r.returncode == 0, r.stderr
+        H = [np.reshape(json.loads(line)["H"], (3, 3)) for line in (out / "transforms.jsonl").read_text().splitlines()]
+        residual[frame] = residual_to_similarity(H, level_truth)
+    # measured: level 0.05 px, first 203 px (frame 0 banks and pitches with the wing beat)
+    assert residual["level"] < 1.0 and residual["first"] > 3 * residual["level"], residual

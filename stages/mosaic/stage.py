@@ -34,6 +34,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     preview_width: int = 640
     tile: int = 256
     freeze_after: int = 100         # pastes after which an untouched tile is frozen (compressed); 0: never
+    frame: Literal["level", "first"] = "level"  # the canvas: the gyro's level view of frame 0, or its pixels
     refine: Literal["keyframe", "canvas", "none"] = "keyframe"
     refine_every: int = 1
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
@@ -69,6 +70,7 @@ class MosaicStage(Stage):
         self.last: np.ndarray | None = None           # the latest placement
         self.records: list[dict] = []
         self.S: np.ndarray | None = None              # first-frame pixels -> canvas pixels
+        self.scale = 1.0                              # canvas pixels per frame pixel
         self.weights: dict[tuple[int, int], np.ndarray] = {}
         self.since_refine = 0
         self.key: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # grey, placement, rectifier
@@ -95,9 +97,12 @@ class MosaicStage(Stage):
         except ImageError as exc:
             yield "update", self._failed(seq, f.stamp_ns, f.source, str(exc))
             return
+        P = None if reg.rectifier is None else np.asarray(reg.rectifier, np.float64).reshape(3, 3)
         if self.S is None:
-            s = self.params.scale or min(1.0, 1024.0 / img.shape[1])
-            self.S = np.diag([s, s, 1.0])
+            self.scale = self.params.scale or min(1.0, 1024.0 / img.shape[1])
+            self.S = np.diag([self.scale, self.scale, 1.0])
+            if P is not None and self.params.frame == "level":
+                self.S = self.S @ P / P[2, 2]  # a map: level, heading from the gyro, not frame 0's pose
         H, anchored = None, False
         if reg.status == "ok" and reg.reference_seq < 0 and not self.placed:
             H = np.eye(3)
@@ -114,7 +119,6 @@ class MosaicStage(Stage):
         self.since_refine += 1
         p: MosaicParams = self.params
         constrained = reg.status == "ok" and reg.model == "attitude"
-        P = None if reg.rectifier is None else np.asarray(reg.rectifier, np.float64).reshape(3, 3)
         if not self.placed and P is not None:
             self.P0 = P
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
@@ -216,7 +220,7 @@ class MosaicStage(Stage):
         if self.canvas is None:
             self.canvas = TiledCanvas(channels=1 if img.ndim == 2 else 3, tile=p.tile, freeze_after=p.freeze_after)
         Hc = self.S @ H
-        s = self.S[0, 0]
+        s = self.scale
         if s < 1.0:  # shrink first (area filter) so the warp does not alias
             small = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                                interpolation=cv2.INTER_AREA)
@@ -257,7 +261,7 @@ class MosaicStage(Stage):
             img = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                              interpolation=cv2.INTER_AREA)
         return MosaicPreview(seq=seq, stamp_ns=stamp, image=from_array(img, "jpeg", 80),
-                             scale=float(s * r * self.S[0, 0]))
+                             scale=float(s * r * self.scale))
 
     def _gauges(self) -> None:
         """Canvas size in the counters: tiles, frozen tiles and KiB held."""
