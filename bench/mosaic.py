@@ -26,12 +26,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from register import DATA, StderrContext, ecc, machine, orb, report  # noqa: E402
-from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
+from stages.capture.simulate import Flight, FlightConfig, quaternion  # noqa: E402
 from stages.denoise.core import sharpness  # noqa: E402
 from stages.fuse import core as fusion  # noqa: E402
 from stages.mosaic.blend import METHODS as BLENDS  # noqa: E402
 from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
-from stages.register.core import RegisterConfig, register_pair  # noqa: E402
+from stages.register.core import RegisterConfig, rectifier, register_pair  # noqa: E402
 
 
 def sim(n: int, size: tuple[int, int], seed: int = 3) -> list:
@@ -144,10 +144,8 @@ def up_to_one_homography(H: list[np.ndarray], G: list[np.ndarray]) -> list[np.nd
     return [fix @ a for a in H]
 
 
-def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray], relative: bool = False
-                  ) -> tuple[np.ndarray, float]:
-    """Corner errors of a stitch run against ground truth (``relative``: up to one homography), and its wall
-    time."""
+def stitch_placements(spec: str, sets: list[str]) -> tuple[list[np.ndarray | None], float]:
+    """A stitch run's placements (frame pixels -> frame 0 pixels; None where it failed) and its wall time."""
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", spec, "-o", tmp, "--record", "off", *sets],
@@ -155,9 +153,12 @@ def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray], relative: boo
         wall = time.perf_counter() - t
         recs = [json.loads(line) for line in (Path(tmp) / "transforms.jsonl").read_text().splitlines()]
     H0 = np.linalg.inv(np.reshape(recs[0]["H"], (3, 3)))
-    H = [None if r["H"] is None else H0 @ np.reshape(r["H"], (3, 3)) for r in recs]
-    if relative:
-        H = up_to_one_homography(H, G)
+    return [None if r["H"] is None else H0 @ np.reshape(r["H"], (3, 3)) for r in recs], wall
+
+
+def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray]) -> tuple[np.ndarray, float]:
+    """Corner errors of a stitch run against ground truth, and its wall time."""
+    H, wall = stitch_placements(spec, sets)
     return corner_errors(H, G), wall
 
 
@@ -199,19 +200,28 @@ def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
 
 def gyro_noise_rows(n: int, seed: int = 1) -> list[str]:
     """How the gyro's attitude errors carry into the mosaic: register.model=attitude against the homography,
-    both with keyframe refinement, as the reported attitude gets white noise (the images stay the same)."""
-    flight = Flight(FlightConfig(frames=n, seed=seed))
-    truth = [np.linalg.inv(flight.frame_to_map(0)) @ flight.frame_to_map(i) for i in range(n)]
-    gyro = ["--set", "register.model=attitude", "--set", f"register.focal_px={flight.K[0, 0]:.4f}"]
-    rows = ["| attitude noise (deg, per axis) | gyro rotation: median / end px | the same up to one homography "
-            "| homography: median / end px | the same up to one homography |", "|---|---|---|---|---|"]
+    both with keyframe refinement, as the reported attitude gets white noise (the images stay the same).
+    Errors in frame 0's pixels, in the level map plane (the placements seen through frame 0's rectifier:
+    what ``mosaic.frame=level`` renders; the truth through frame 0's true one), and up to one homography."""
+    rows = ["| attitude noise (deg, per axis) | gyro: frame 0 px | gyro: level plane px | gyro: up to one "
+            "homography | homography: frame 0 px | homography: up to one homography |", "|---|---|---|---|---|---|"]
+    homography = None  # the images are the same whatever the noise: the homography runs once
     for noise in (0.0, 0.05, 0.1, 0.3):
+        flight = Flight(FlightConfig(frames=n, seed=seed, gyro_noise_deg=noise))
+        truth = [np.linalg.inv(flight.frame_to_map(0)) @ flight.frame_to_map(i) for i in range(n)]
+        f = flight.K[0, 0]
+        first = next(iter(flight.frames()))
+        P_reported = rectifier(first.q, f, first.image.shape[:2])
+        P_true = rectifier(quaternion(flight.pose(0.0)[1]), f, first.image.shape[:2])
         spec = f"synthetic:frames={n},seed={seed},gyro_noise_deg={noise}"
-        cells = []
-        for sets in (gyro, []):
-            for relative in (False, True):
-                e, _ = stitch_errors(spec, sets, truth, relative)
-                cells.append(f"{np.nanmedian(e):.2f} / {e[-1]:.2f}")
+        H, _ = stitch_placements(spec, ["--set", "register.model=attitude", "--set", f"register.focal_px={f:.4f}"])
+        metrics = [corner_errors(H, truth),
+                   corner_errors([None if h is None else P_reported @ h for h in H], [P_true @ g for g in truth]),
+                   corner_errors(up_to_one_homography(H, truth), truth)]
+        if homography is None:
+            Hh, _ = stitch_placements(spec, [])
+            homography = [corner_errors(Hh, truth), corner_errors(up_to_one_homography(Hh, truth), truth)]
+        cells = [f"{np.nanmedian(e):.2f} / {e[-1]:.2f}" for e in metrics + homography]
         rows.append(f"| {noise} | " + " | ".join(cells) + " |")
         print(f"  gyro noise {noise}: {cells}", file=sys.stderr)
     return rows
@@ -234,9 +244,10 @@ def main() -> None:
     lines += ["", "### Sensitivity to attitude errors (seed 1)", "",
               "The gyro model trusts the reported rotation; white noise on it (what a real AHRS adds, and "
               "what a few milliseconds of frame/attitude timing error cause during a wing beat) goes into "
-              "the placements. \"Up to one homography\" takes out the single projective distortion that frame "
-              "0's own attitude error gives every placement expressed in frame 0's pixels: what remains is the "
-              "mosaic's inconsistency.", ""]
+              "the placements. In frame 0's pixels, frame 0's own attitude error distorts every placement "
+              "projectively; the level plane (frame 0 seen through its gyro rectifier, what mosaic.png shows by "
+              "default with the gyro: mosaic.frame=level) has no such lever. \"Up to one homography\" takes out "
+              "the best single projective distortion: what remains is the mosaic's inconsistency.", ""]
     lines += gyro_noise_rows(a.frames)
     report(lines, a.out)
 
