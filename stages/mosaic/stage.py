@@ -6,7 +6,11 @@ Drift: chained pairwise transforms accumulate error. Every ``refine_every`` fram
 failure) the frame is registered against the canvas as seen through its predicted placement; the canvas
 holds every earlier frame, so errors stop compounding and revisited ground pulls the chain back. The
 correction is reported per frame. A frame whose registration failed is not pasted; the next good frame is
-re-anchored against the canvas from the last placement."""
+re-anchored against the canvas from the last placement.
+
+Placements are in frame 0's pixels; the canvas sees them through ``S``. With the gyro (registrations that
+carry a rectifier) and ``frame=level``, ``S`` includes frame 0's rectifier: the mosaic is the ground as a
+level camera with the world's heading sees it, a map rather than frame 0's banked, pitched view."""
 from __future__ import annotations
 
 import json
