@@ -38,8 +38,11 @@ def make_config(mode: str, *, connect: list[str] | None = None, listen: list[str
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect or listen:
-        # Explicit endpoints: no multicast scouting, so a pipeline never joins a stranger's by accident.
+        # Explicit endpoints: no multicast scouting, so a pipeline never joins a stranger's by accident, and
+        # no waiting for it either (a router otherwise spends scouting's default 500 ms in zenoh.open).
         conf.insert_json5("scouting/multicast/enabled", "false")
+        if conf.get_json("scouting/delay") in ("null", None):
+            conf.insert_json5("scouting/delay", "0")
     return conf
 
 
