@@ -109,17 +109,18 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
     stages = _check_keys("stages", doc.get("stages", {}), set(ORDER))
     overrides = parse_sets(sets, list(stages))
     names = [s for s in ORDER if s in stages]
+    counts = {s: _instances(s, _check_keys(f"stages.{s}", stages[s], STAGE_KEYS)) for s in names}
     for name in names:
         spec = _check_keys(f"stages.{name}", stages[name], STAGE_KEYS)
         cls, impl = load(str(spec.get("impl", name)))
         values = dict(spec.get("set", {}))
         values.update(overrides.get(name, {}))
         resolve(name, cls.Params, values)
-        n = int(spec.get("instances", 1))
-        if n < 1 or (n > 1 and not cls.shardable):
-            raise UserError(f"stages.{name}.instances = {n}: "
-                            + ("must be >= 1" if n < 1 else f"stage {name} is sequential, run one instance"))
-        wait_for = spec.get("wait_for", [s for s in names if s != name] if not cls.inputs else None)
+        n = counts[name]
+        if n > 1 and not cls.shardable:
+            raise UserError(f"stages.{name}.instances = {n}: stage {name} is sequential, run one instance")
+        wait_for = spec.get("wait_for", [f"{s}/{i}" for s in names if s != name for i in range(counts[s])]
+                            if not cls.inputs else None)  # every instance, so none misses the first frames
         for i in range(n):
             cmd = stage_command(spec.get("impl", name), connect=str(spec.get("connect", connect)), ns=ns,
                                 input_variant=pipe.get("input_variant"), instance=str(i), index=i, count=n,
@@ -129,6 +130,13 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
     if not plan.stages and not plan.router:
         raise UserError(f"launch file {file} starts nothing: add a [router] or [stages.<name>] table")
     return plan
+
+
+def _instances(name: str, spec: dict[str, Any]) -> int:
+    n = spec.get("instances", 1)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise UserError(f"stages.{name}.instances = {n!r}: give a whole number >= 1")
+    return n
 
 
 def _beside(launch_file: Path, name: Any) -> str:

@@ -243,13 +243,14 @@ class StageRunner:
         return callback
 
     def _wait_for_peers(self) -> None:
-        """Sources wait until the named stages are alive and someone subscribes to the main output."""
+        """Sources wait until the named stages ("stage": any instance, "stage/i": that one) are alive and
+        someone subscribes to the main output."""
         deadline = time.monotonic() + self.wait_timeout_s
         missing = set(self.wait_for)
         while missing and not self.stop.is_set():
             replies = self.session.liveliness().get(self.ctx.ns.liveliness_key("*", "*"), timeout=1.0)
-            alive = {str(r.ok.key_expr).split("/")[-2] for r in replies if r.ok is not None}
-            missing -= alive
+            for stage, instance in (str(r.ok.key_expr).split("/")[-2:] for r in replies if r.ok is not None):
+                missing -= {stage, f"{stage}/{instance}"}
             if missing and time.monotonic() > deadline:
                 raise TimeoutError(f"stages {', '.join(sorted(missing))} did not come up in "
                                    f"{self.wait_timeout_s:.0f} s")

@@ -132,7 +132,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 proc, fh = spawn(cmd, log)
                 procs[f"{name}/{i}"] = (proc, log)
                 handles.append(fh)
-        _wait_alive(router, ns, downstream, procs, time.monotonic() + 120)
+        _wait_alive(router, ns, list(procs), procs, time.monotonic() + 120)
         feeder_error: list[BaseException] = []
         if feed is None:
             log = logs / "capture-0.log"
@@ -188,14 +188,16 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     return summary
 
 
-def _wait_alive(router, ns: Namespace, stages: list[str], procs, deadline: float) -> None:
-    missing = set(stages)
+def _wait_alive(router, ns: Namespace, instances: list[str], procs, deadline: float) -> None:
+    """Wait until every stage instance ("stage/i") holds its liveliness token: the source must not start
+    while one instance of a stage could still miss the first frames."""
+    missing = set(instances)
     while missing:
         _check_processes(procs)
         replies = router.liveliness().get(ns.liveliness_key("*", "*"), timeout=1.0)
-        missing -= {str(r.ok.key_expr).split("/")[-2] for r in replies if r.ok is not None}
+        missing -= {"/".join(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
         if missing and time.monotonic() > deadline:
-            raise UserError(f"stages {', '.join(sorted(missing))} did not start; see their logs")
+            raise UserError(f"stage instances {', '.join(sorted(missing))} did not start; see their logs")
         if missing:
             time.sleep(0.05)
 

@@ -55,3 +55,17 @@ def test_ground_and_airborne_launch_files_stitch_the_sample(tmp_path):
         for proc in (ground, air):
             if proc is not None and proc.poll() is None:
                 proc.kill()
+
+
+def test_a_source_waits_for_every_instance_and_a_bad_instance_count_is_one_clear_error(tmp_path):
+    """With two register instances the source starts only once both are up (the second would otherwise miss
+    the first frames); a count that is not a whole number >= 1 is named, not a traceback."""
+    from pipeline.errors import UserError
+    f = tmp_path / "l.toml"
+    f.write_text('[pipeline]\nconnect = "tcp/127.0.0.1:7447"\n[stages.capture]\nset = { source = "x.mp4" }\n'
+                 '[stages.denoise]\n[stages.register]\ninstances = 2\n')
+    capture = next(c for c in load_plan(str(f), []).stages if c.name == "capture/0")
+    assert capture.cmd[capture.cmd.index("--wait-for") + 1] == "denoise/0,register/0,register/1"
+    f.write_text(f.read_text().replace("instances = 2", 'instances = "two"'))
+    with pytest.raises(UserError, match="stages.register.instances = 'two': give a whole number >= 1"):
+        load_plan(str(f), [])
