@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", default=None, help="instance name (default: the index)")
     p.add_argument("--index", type=int, default=0, help="this instance's index among --instances")
     p.add_argument("--instances", type=int, default=1, help="how many instances share this stage's seqs")
-    p.add_argument("--wait-for", default="", help="sources: comma-separated stages (any instance) or stage/i to wait for")
+    p.add_argument("--wait-for", default="",
+                   help="sources: comma-separated stages (any instance) or stage/i to wait for")
     p.add_argument("--resume", action="store_true",
                    help="join a stream already under way: start at the first seq received (restarts)")
     _sets(p)
