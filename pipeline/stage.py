@@ -187,11 +187,11 @@ class StageRunner:
     # ---- lifecycle ---------------------------------------------------------------------------------
     def run(self) -> int:
         """Run to end of stream (exit code 0) or until stopped (0 too); raises on an adapter failure."""
+        self.adapter = self.cls(self.params, self.ctx)  # first: alive means ready (kernels loaded, files open)
         subs = self._subscribe()
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
                                                                                   self.ctx.instance))
         barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
-        self.adapter = self.cls(self.params, self.ctx)
         beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
         try:
             self._publish_status()

@@ -27,7 +27,7 @@ from schemas.messages import Message
 from stages.imagemsg import ImageError, from_array, grey, to_array
 from stages.mosaic import blend
 from stages.mosaic.canvas import TiledCanvas
-from stages.register.core import RegisterConfig, overlap_fraction, register_pair
+from stages.register.core import RegisterConfig, overlap_fraction, register_pair, warm_up
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -81,6 +81,7 @@ class MosaicStage(Stage):
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
+        warm_up(self.refine_cfg)
 
     def _failed(self, seq: int, stamp: int, source: str, reason: str) -> MosaicUpdate:
         self.count("failed")

@@ -295,6 +295,14 @@ def rectifier(q: np.ndarray, focal_px: float, shape: tuple[int, int], world_to_c
     return K @ (R.T if world_to_camera else R) @ np.linalg.inv(K)
 
 
+def warm_up(cfg: RegisterConfig) -> None:
+    """Register one small synthetic pair with ``cfg``, so the kernels it needs are loaded from numba's cache
+    while the pipeline starts rather than on its first frame."""
+    rng = np.random.default_rng(0)
+    ref = cv2.GaussianBlur((rng.random((120, 160)) * 255).astype(np.uint8), (0, 0), 1.5)
+    register_pair(ref, np.roll(ref, 2, axis=1), cfg, seed=0)
+
+
 def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
                   prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None,
                   rectify: tuple[np.ndarray, np.ndarray] | None = None) -> PairResult:

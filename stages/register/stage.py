@@ -16,7 +16,7 @@ from pipeline.stage import Input, Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.imagemsg import ImageError, grey, to_array
-from stages.register.core import RegisterConfig, attitude_prior, rectifier, register_pair
+from stages.register.core import RegisterConfig, attitude_prior, rectifier, register_pair, warm_up
 
 
 class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -85,6 +85,7 @@ class RegisterStage(Stage):
     def __init__(self, params: RegisterParams, ctx) -> None:
         super().__init__(params, ctx)
         self.cfg = core_config(params)
+        warm_up(self.cfg)
         self.history: deque[tuple[int, np.ndarray, list[float] | None]] = deque(maxlen=1 + params.fallback)
 
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
