@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import typing
 from typing import Any
 
 import msgspec
@@ -42,7 +43,18 @@ def resolve(stage: str, params_type: type[msgspec.Struct], values: dict[str, Any
     try:
         return msgspec.convert(values, params_type, strict=False)
     except msgspec.ValidationError as exc:
-        raise UserError(f"bad value for {stage}: {exc}".replace("`$.", "`" + stage + ".")) from None
+        text = f"bad value for {stage}: {exc}".replace("`$.", "`" + stage + ".")
+        choices = _choices(params_type, str(exc))
+        raise UserError(text + (f"; one of {', '.join(choices)}" if choices else "")) from None
+
+
+def _choices(params_type: type[msgspec.Struct], error: str) -> list[str]:
+    """The allowed values of the Literal parameter an enum error names (``... at `$.name```), if any."""
+    if "Invalid enum value" not in error or "`$." not in error:
+        return []
+    name = error.rsplit("`$.", 1)[1].rstrip("`")
+    field = next((f for f in msgspec.structs.fields(params_type) if f.name == name), None)
+    return [str(v) for v in typing.get_args(field.type)] if field is not None else []
 
 
 def to_json(params: msgspec.Struct) -> str:

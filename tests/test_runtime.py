@@ -179,6 +179,8 @@ def test_unknown_parameter_fails_with_one_clear_line(tmp_path):
     (["stitch", "/no/such/clip.mjpeg", "-o", "OUT"], "does not exist"),
     (["stitch", str(SAMPLE), "-o", "OUT", "--set", "register.block=sixteen"], "register.block"),
     (["stitch", str(SAMPLE), "-o", "OUT", "--set", "nosuchstage.x=1"], "unknown stage 'nosuchstage'"),
+    (["stitch", str(SAMPLE), "-o", "OUT", "--set", "mosaic.blend=soft"],
+     "`mosaic.blend`; one of overwrite, average, hat, feather, contrast, multiband"),
     (["launch", "/no/such/file.toml"], "does not exist"),
 ])
 def test_user_mistakes_give_one_line_and_a_non_zero_exit(tmp_path, args, words):
