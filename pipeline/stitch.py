@@ -247,6 +247,8 @@ def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch"
     """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
     out_dir = Path(out).resolve()
     values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
+    if Path(source).is_dir():  # a survey's photos: close the loops between its flight lines unless told not to
+        values["mosaic"].setdefault("adjust", True)
     expected = preflight(values)
     ns = Namespace(run, "main")
     summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,

@@ -1,6 +1,6 @@
 """A real nadir survey: the 18 Brighton beach photos (4000x2250, three flight lines over forest, a park and
-the shore) stitched into one mosaic, checked against SIFT correspondences of every overlapping pair,
-including the pairs across flight lines that the pipeline never registered."""
+the shore) stitched into one mosaic, checked against ORB correspondences of every overlapping pair,
+including the pairs across flight lines that only the final loop closure compares."""
 from __future__ import annotations
 
 import json
@@ -14,11 +14,12 @@ IMAGES = DATA / "uav_brighton_beach" / "images"
 
 
 def pair_errors(images: list[np.ndarray], H: list[np.ndarray]) -> dict[tuple[int, int], float]:
-    """Median distance (pixels of ``images``) between SIFT matches of every overlapping pair and where the
-    mosaic placements ``H`` (image pixels -> mosaic pixels) put them."""
-    sift = cv2.SIFT_create(4000)
-    kd = [sift.detectAndCompute(img, None) for img in images]
-    matcher = cv2.BFMatcher()
+    """Median distance (pixels of ``images``) between ORB matches of every overlapping pair and where the
+    mosaic placements ``H`` (image pixels -> mosaic pixels) put them. ORB, not the SIFT the pipeline
+    registers and closes loops with: the check does not share the method it checks."""
+    orb = cv2.ORB_create(6000)
+    kd = [orb.detectAndCompute(img, None) for img in images]
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     out = {}
     for a in range(len(images)):
         for b in range(a + 1, len(images)):
@@ -50,8 +51,11 @@ def test_brighton_beach_survey_gives_one_coherent_mosaic(tmp_path):
     errs = {pair: e / k for pair, e in pair_errors(images, H).items()}  # full-resolution pixels
     along = [e for (a, b), e in errs.items() if b - a == 1]
     across = [e for (a, b), e in errs.items() if b - a > 2]
-    # measured: 2.9 px median along the lines, 34 px across them (0.9 % of the frame width)
+    # measured with loop closure (mosaic.adjust, on for image folders): 4.7 px median along the lines and
+    # 4.7 px across them; without it 4.2 px and 33 px (0.8 % of the frame width)
     assert len(along) >= 15 and len(across) >= 30
-    assert np.median(along) < 8 and np.median(across) < 80, (np.median(along), np.median(across))
+    assert np.median(along) < 8 and np.median(across) < 10, (np.median(along), np.median(across))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stages"]["mosaic/0"]["counters"]["adjust_pairs"] >= 30
     mosaic = cv2.imread(str(tmp_path / "mosaic.png"))
     assert mosaic is not None and max(mosaic.shape[:2]) > 1500

@@ -25,8 +25,9 @@ from pipeline.stage import Input, Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message
 from stages.imagemsg import ImageError, from_array, grey, to_array
-from stages.mosaic import blend
+from stages.mosaic import adjust, blend
 from stages.mosaic.canvas import TiledCanvas
+from stages.register import features
 from stages.register.core import RegisterConfig, overlap_fraction, register_pair, warm_up
 
 
@@ -43,6 +44,8 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     refine_every: int = 1
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
     max_correction: float = 25.0    # px; a larger correction is not trusted
+    adjust: bool = False            # at the end, close loops: align every overlapping pair, render again
+    adjust_max_frames: int = 64     # frames kept for it (a survey, not a long video)
     bands: int = 5                  # multiband levels
 
     def __post_init__(self) -> None:
@@ -81,6 +84,7 @@ class MosaicStage(Stage):
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
+        self.kept: list[tuple[int, np.ndarray, np.ndarray]] | None = []  # (seq, canvas-ready image, Hc)
         warm_up(self.refine_cfg)
 
     def _failed(self, seq: int, stamp: int, source: str, reason: str) -> MosaicUpdate:
@@ -141,7 +145,7 @@ class MosaicStage(Stage):
                 yield "update", self._failed(seq, f.stamp_ns, f.source,
                                              f"registration failed ({why}) and the frame does not match the canvas")
                 return
-        self._paste(img, H)
+        self._paste(seq, img, H)
         self.placed[seq] = H
         self.last = H
         if p.refine == "keyframe" and (self.key is None or anchored or overlap_fraction(
@@ -219,7 +223,7 @@ class MosaicStage(Stage):
             return None
         return refined
 
-    def _paste(self, img: np.ndarray, H: np.ndarray) -> None:
+    def _paste(self, seq: int, img: np.ndarray, H: np.ndarray) -> None:
         p: MosaicParams = self.params
         assert self.S is not None
         if self.canvas is None:
@@ -235,6 +239,17 @@ class MosaicStage(Stage):
             img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         elif img.ndim == 2 and self.canvas.channels == 3:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        if p.adjust and self.kept is not None:
+            if len(self.kept) < p.adjust_max_frames:
+                self.kept.append((seq, img, Hc))
+            else:
+                self.kept = None  # too long a flight to keep every frame: no adjustment, said in finish()
+        self._blend(img, Hc)
+
+    def _blend(self, img: np.ndarray, Hc: np.ndarray) -> None:
+        """Blend canvas-ready ``img`` (canvas scale and channels) in through ``Hc`` (its pixels -> canvas)."""
+        p: MosaicParams = self.params
+        assert self.canvas is not None
         key = img.shape[:2]
         if key not in self.weights:
             self.weights[key] = blend.weight_map(key, p.blend)
@@ -276,11 +291,45 @@ class MosaicStage(Stage):
         self.counters["canvas_kib"] = self.canvas.memory_bytes() // 1024
 
     def finish(self) -> Iterable[Output]:
+        if self.params.adjust:
+            self._adjust()
         if self.canvas is not None:
             self._gauges()
         if self.params.output_dir:
             self.write_outputs(Path(self.params.output_dir))
         return ()
+
+    def _adjust(self) -> None:
+        """Loop closure (``stages.mosaic.adjust``): match every overlapping pair of kept frames, solve one
+        small homography per frame, correct the placements and render the canvas again."""
+        if self.kept is None:
+            self.count("adjust_skipped")
+            self.ctx.log(f"mosaic.adjust: more than {self.params.adjust_max_frames} frames "
+                         "(mosaic.adjust_max_frames); the mosaic is not adjusted")
+            return
+        if len(self.kept) < 2 or self.S is None:
+            return
+        seqs, imgs, A = [k[0] for k in self.kept], [k[1] for k in self.kept], [k[2] for k in self.kept]
+        kps = [features.detect(grey(img)) for img in imgs]
+        found = []
+        for i, j in adjust.overlapping_pairs(A, imgs[0].shape[:2], 0.1):
+            pts = adjust.pair_points(kps[i], kps[j], A[i], A[j], imgs[0].shape[1])
+            if pts is not None:
+                found.append((i, j, *pts))
+        self.count("adjust_pairs", len(found))
+        C = adjust.solve_corrections(len(A), found)
+        self.canvas = TiledCanvas(channels=self.canvas.channels, tile=self.params.tile,
+                                  freeze_after=self.params.freeze_after) if self.canvas else None
+        moved = 0.0
+        for seq, img, a, c in zip(seqs, imgs, A, C):
+            self._blend(img, c @ a)
+            moved = max(moved, corner_shift(a, c @ a, img.shape[:2]))
+            H = np.linalg.inv(self.S) @ c @ self.S @ self.placed[seq]
+            self.placed[seq] = H / H[2, 2]
+        for r in self.records:
+            if r["H"] is not None:
+                r["H"] = self.placed[r["seq"]]
+        self.counters["adjust_moved_px"] = round(moved)
 
     def write_outputs(self, out: Path) -> None:
         """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major)."""
