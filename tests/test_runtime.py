@@ -282,6 +282,8 @@ def test_a_frame_lost_upstream_is_reported_and_the_stream_still_ends(router, bus
         assert report.seq == 1 and "never got its frame input" in report.error
         code, _, err = finish(proc)
         assert code == 0, err
+        # seq 2 was complete: it is not reported lost after seq 1 (it once was, with an empty list of inputs)
+        assert len(bus.messages(ns.instance_key("register", "0", "error"))) == 1
     finally:
         if proc.poll() is None:
             proc.kill()
