@@ -27,7 +27,7 @@ def _concrete(key_expr: str, leaf: str) -> str:
 class Tap:
     """Calls ``handle(key, payload)`` for every sample on ``key_expr``, in the order the session got them."""
 
-    def __init__(self, session: zenoh.Session, key_expr: str, handle: Handle, *, capacity: int = 4096) -> None:
+    def __init__(self, session: zenoh.Session, key_expr: str, handle: Handle, *, capacity: int = 1024) -> None:
         self._session = session
         self._handle = handle
         self._marker = _concrete(key_expr, f"tap-{uuid.uuid4().hex[:12]}")
