@@ -178,6 +178,10 @@ def cmd_replay(a: argparse.Namespace) -> int:
     print(f"replayed {summary['frames_in']} frames from {a.file}: placed {summary['frames_placed']} "
           f"({summary['frames_failed']} failed) in {summary['wall_s']:.1f} s")
     print(f"mosaic: {Path(a.out) / 'mosaic.png'}")
+    mosaic = summary["stages"].get("mosaic/0", {}).get("counters", {})
+    if (Path(a.out) / "compare.png").is_file() and "compare_moved" in mosaic:
+        print(f"compare: {Path(a.out) / 'compare.png'} ({mosaic['compare_moved']} frames placed more than 1 px "
+              f"from the recorded run, at most {mosaic['compare_max_px']} px)")
     if a.verify:
         v = summary["verify"]
         if not v["first_difference"]:

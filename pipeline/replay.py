@@ -59,6 +59,10 @@ def stage_values(rec: Recording, stages: list[str], sets: dict[str, dict[str, An
         vals.update(sets.get(stage, {}))
         if stage == "mosaic":
             vals["output_dir"] = str(out)
+            run = Path(rec.path).parent  # the recorded run's own outputs, if they are beside it: an A/B picture
+            if "compare_with" not in sets.get("mosaic", {}):
+                vals["compare_with"] = str(run) if (run / "transforms.jsonl").is_file() and \
+                    (run / "mosaic.png").is_file() and run.resolve() != out.resolve() else ""
         resolve(stage, load(stage)[0].Params, vals)
         values[stage] = vals
     return values

@@ -75,6 +75,7 @@ def test_replay_verify_reproduces_the_stitch_bit_for_bit(sample_run, tmp_path):
     assert code == 0, out + explain(sample_run, tmp_path / "max")
     assert "all identical" in out and summary["verify"]["compared"] > 400
     same_outputs(sample_run, tmp_path / "max")
+    assert summary["stages"]["mosaic/0"]["counters"]["compare_moved"] == 0  # the A/B picture: nothing moved
 
 
 def test_paced_and_unpaced_replays_give_identical_outputs(sample_run, tmp_path):
@@ -99,6 +100,11 @@ def test_a_changed_parameter_changes_only_what_depends_on_it(sample_run, tmp_pat
     assert any(t.endswith("register/registration") for t in differing)
     assert not any("/denoise/" in t for t in differing)
     assert "register/registration seq 1: field .H" in summary["verify"]["first_difference"]
+    # compare.png: the recorded run's mosaic beside this one, the frames placed furthest apart outlined
+    counters = summary["stages"]["mosaic/0"]["counters"]
+    assert counters["compare_moved"] > 0 and counters["compare_max_px"] >= 1 and "compare: " in out
+    pic = cv2.imread(str(tmp_path / "full" / "compare.png"))
+    assert pic is not None and pic.shape[0] == 720 and pic.shape[1] > 2 * 720
 
 
 def test_two_register_instances_give_the_same_outputs_as_one(sample_run, tmp_path):

@@ -25,7 +25,7 @@ from pipeline.stage import Input, Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message
 from stages.imagemsg import ImageError, from_array, grey, to_array
-from stages.mosaic import adjust, blend
+from stages.mosaic import adjust, blend, compare
 from stages.mosaic.canvas import TiledCanvas
 from stages.register import features
 from stages.register.core import RegisterConfig, overlap_fraction, register_pair, warm_up
@@ -46,6 +46,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     max_correction: float = 25.0    # px; a larger correction is not trusted
     adjust: bool = False            # at the end, close loops: align every overlapping pair, render again
     adjust_max_frames: int = 64     # frames kept for it (a survey, not a long video)
+    compare_with: str = ""          # an earlier run's folder: compare.png, A/B with its mosaic
     bands: int = 5                  # multiband levels
 
     def __post_init__(self) -> None:
@@ -78,6 +79,7 @@ class MosaicStage(Stage):
         self.records: list[dict] = []
         self.S: np.ndarray | None = None              # first-frame pixels -> canvas pixels
         self.scale = 1.0                              # canvas pixels per frame pixel
+        self.shape: tuple[int, int] | None = None     # the frames' size (the first placed one's)
         self.weights: dict[tuple[int, int], np.ndarray] = {}
         self.since_refine = 0
         self.key: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # grey, placement, rectifier
@@ -108,6 +110,7 @@ class MosaicStage(Stage):
             return
         P = None if reg.rectifier is None else np.asarray(reg.rectifier, np.float64).reshape(3, 3)
         if self.S is None:
+            self.shape = img.shape[:2]
             self.scale = self.params.scale or min(1.0, 1024.0 / img.shape[1])
             self.S = np.diag([self.scale, self.scale, 1.0])
             if P is not None and self.params.frame == "level":
@@ -331,8 +334,15 @@ class MosaicStage(Stage):
                 r["H"] = self.placed[r["seq"]]
         self.counters["adjust_moved_px"] = round(moved)
 
+    @classmethod
+    def preflight(cls, params: MosaicParams) -> None:
+        if params.compare_with and not (Path(params.compare_with) / "transforms.jsonl").is_file():
+            raise ValueError(f"mosaic.compare_with {params.compare_with}: no transforms.jsonl there; give the "
+                             "folder of an earlier run")
+
     def write_outputs(self, out: Path) -> None:
-        """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major)."""
+        """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major), and compare.png
+        with ``compare_with``."""
         out.mkdir(parents=True, exist_ok=True)
         box = self.canvas.box if self.canvas and self.canvas.box else (0, 0, 1, 1)
         S = self.S if self.S is not None else np.eye(3)
@@ -345,3 +355,28 @@ class MosaicStage(Stage):
         img = self.canvas.render() if self.canvas else np.zeros((1, 1, 3), np.uint8)
         if not cv2.imwrite(str(out / "mosaic.png"), img):
             raise OSError(f"cannot write {out / 'mosaic.png'}")
+        if self.params.compare_with and self.shape is not None:
+            self._write_comparison(out, img, {r["seq"]: T @ r["H"] for r in self.records if r["H"] is not None})
+
+    def _write_comparison(self, out: Path, img: np.ndarray, placed: compare.Placements) -> None:
+        """compare.png: the earlier run (A) and this one (B), the frames placed furthest apart outlined."""
+        other = Path(self.params.compare_with)
+        earlier = {}
+        for line in (other / "transforms.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            if rec["H"] is not None:
+                earlier[rec["seq"]] = np.reshape(rec["H"], (3, 3))
+        a_img = cv2.imread(str(other / "mosaic.png"))
+        if a_img is None:
+            self.ctx.log(f"mosaic.compare_with: cannot read {other / 'mosaic.png'}; no compare.png")
+            return
+        shifts = compare.placement_shifts(earlier, placed, self.shape)
+        moved = [s for s, d in shifts.items() if d > 1.0]
+        worst = sorted(moved, key=lambda s: -shifts[s])[:5]
+        self.counters["compare_moved"] = len(moved)
+        self.counters["compare_max_px"] = round(max(shifts.values(), default=0.0))
+        label_b = (f"B: this run; {len(moved)} of {len(shifts)} frames placed > 1 px apart"
+                   + (f", the {len(worst)} worst outlined (up to {shifts[worst[0]]:.1f} px)" if worst else ""))
+        pic = compare.side_by_side(a_img, img, earlier, placed, self.shape, worst, (f"A: {other}", label_b))
+        if not cv2.imwrite(str(out / "compare.png"), pic):
+            raise OSError(f"cannot write {out / 'compare.png'}")
