@@ -14,10 +14,10 @@ class ImageError(ValueError):
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's frame header, read without decoding; None if there is none."""
+def jpeg_frame(data: bytes) -> tuple[int, int, int] | None:
+    """(width, height, components) from a JPEG's frame header, read without decoding; None if there is none."""
     i = 2 if data[:2] == b"\xff\xd8" else len(data)
-    while i + 9 <= len(data):
+    while i + 10 <= len(data):
         if data[i] != 0xFF:
             return None
         marker = data[i + 1]
@@ -26,9 +26,15 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             continue
         length = int.from_bytes(data[i + 2: i + 4], "big")
         if marker in _SOF:
-            return int.from_bytes(data[i + 7: i + 9], "big"), int.from_bytes(data[i + 5: i + 7], "big")
+            return int.from_bytes(data[i + 7: i + 9], "big"), int.from_bytes(data[i + 5: i + 7], "big"), data[i + 9]
         i += 2 + length
     return None
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, read without decoding; None if there is none."""
+    frame = jpeg_frame(data)
+    return frame[:2] if frame else None
 
 
 def to_array(img: Image) -> np.ndarray:

@@ -181,3 +181,33 @@ def test_an_mcap_recording_is_a_source(tmp_path):
     r = run_cli("stitch", str(ROOT / "recordings" / "airplane01-120.mcap"), "-o", str(out), "--record", "off")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text())["frames_placed"] == 120
+
+
+def with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """The same JPEG with an EXIF segment saying ``orientation`` (6: turn 90 degrees clockwise to view)."""
+    le = lambda v, n: v.to_bytes(n, "little")  # noqa: E731
+    tiff = b"II*\x00" + le(8, 4) + le(1, 2) + le(0x0112, 2) + le(3, 2) + le(1, 4) + le(orientation, 2) + \
+        b"\x00\x00" + le(0, 4)
+    app1 = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + jpeg[2:]
+
+
+def test_a_folders_jpegs_travel_as_the_camera_wrote_them_unless_exif_turns_them(tmp_path, sample_frames):
+    """capture.encoding=source (the default): a JPEG file's own bytes go on the bus (lossless, a fraction of
+    the raw size) when they decode to the image the source meant; a photo that EXIF turns, or a PNG, goes
+    as pixels."""
+    from schemas import Image
+    from stages.capture import sources
+    from stages.imagemsg import to_array
+    colour = cv2.applyColorMap(sample_frames[0] if sample_frames[0].ndim == 2 else
+                               cv2.cvtColor(sample_frames[0], cv2.COLOR_BGR2GRAY), cv2.COLORMAP_JET)
+    data = cv2.imencode(".jpg", colour)[1].tobytes()
+    (tmp_path / "a.jpg").write_bytes(data)
+    (tmp_path / "b.jpg").write_bytes(with_exif_orientation(data, 6))
+    cv2.imwrite(str(tmp_path / "c.png"), colour)
+    cv2.imwrite(str(tmp_path / "d.jpg"), cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY))  # one component
+    a, b, c, d = sources.read_folder(tmp_path, 25.0)
+    assert a.jpeg == data and a.image.shape == (240, 320, 3)
+    assert np.array_equal(to_array(Image(width=320, height=240, encoding="jpeg", data=a.jpeg)), a.image)
+    assert b.jpeg is None and b.image.shape == (320, 240, 3)  # upright, as its EXIF says
+    assert c.jpeg is None and d.jpeg is None and d.image.shape == (240, 320, 3)

@@ -14,6 +14,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from stages.imagemsg import jpeg_frame
+
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 VIDEO_SUFFIXES = {".mjpeg", ".mjpg", ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
 
@@ -29,6 +31,7 @@ class RawFrame:
     image: np.ndarray | None
     reason: str = ""
     attitude: np.ndarray | None = None  # (w, x, y, z), when the source knows it
+    jpeg: bytes | None = None           # the file's own JPEG bytes, when they decode to exactly ``image``
 
 
 def folder_files(path: Path) -> list[Path]:
@@ -41,12 +44,25 @@ def folder_files(path: Path) -> list[Path]:
 def read_folder(path: Path, fps: float) -> Iterator[RawFrame]:
     """Images of a folder sorted by name, stamped at ``fps``."""
     for i, f in enumerate(folder_files(path)):
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        data = f.read_bytes()
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # as imread: EXIF orientation applied
         stamp = int(round(i * 1e9 / fps))
         if img is None:
             yield RawFrame(f.name, stamp, None, f"cannot decode image {f.name}")
         else:
-            yield RawFrame(f.name, stamp, img)
+            yield RawFrame(f.name, stamp, img, jpeg=data if _plain_colour_jpeg(data) else None)
+
+
+def _plain_colour_jpeg(data: bytes) -> bool:
+    """Whether ``data`` is a colour JPEG that decodes the same with and without its EXIF orientation (then a
+    consumer decoding the bytes as they are sees the image the source meant). Checked at 1/8 scale: cheap."""
+    frame = jpeg_frame(data)
+    if frame is None or frame[2] != 3:
+        return False
+    buf = np.frombuffer(data, np.uint8)
+    plain = cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8 | cv2.IMREAD_IGNORE_ORIENTATION)
+    turned = cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8)
+    return plain is not None and turned is not None and plain.shape == turned.shape and np.array_equal(plain, turned)
 
 
 def open_video(spec: str) -> cv2.VideoCapture:

@@ -11,7 +11,7 @@ import numpy as np
 
 from pipeline.recording import read
 from pipeline.stage import Output, Stage
-from schemas import Attitude, DecodeError, Frame, decode
+from schemas import Attitude, DecodeError, Frame, Image, decode
 from stages.capture import attitude, sources
 from stages.imagemsg import from_array
 
@@ -19,7 +19,7 @@ from stages.imagemsg import from_array
 class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
     source: str = ""
     fps: float = 25.0                # frame rate of folders (videos carry their own)
-    encoding: Literal["bgr8", "mono8", "jpeg"] = "bgr8"
+    encoding: Literal["source", "bgr8", "mono8", "jpeg"] = "source"  # source: a JPEG file's own bytes, else bgr8
     jpeg_quality: int = 90
     max_frames: int = 0
     stream: str = "cam0"
@@ -85,7 +85,11 @@ class CaptureStage(Stage):
                 yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source,
                                      status="unreadable", reason=raw.reason, attitude=q)
                 continue
-            img = from_array(sources.as_uint8(raw.image), p.encoding, p.jpeg_quality)
+            if p.encoding == "source" and raw.jpeg is not None:  # lossless and small: what the camera wrote
+                img = Image(width=raw.image.shape[1], height=raw.image.shape[0], encoding="jpeg", data=raw.jpeg)
+            else:
+                img = from_array(sources.as_uint8(raw.image), "bgr8" if p.encoding == "source" else p.encoding,
+                                 p.jpeg_quality)
             yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source, image=img,
                                  attitude=q)
 
