@@ -32,7 +32,6 @@ class Tap:
         self._handle = handle
         self._marker = _concrete(key_expr, f"tap-{uuid.uuid4().hex[:12]}")
         self._sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
-        self.failures = 0
         self._thread = threading.Thread(target=self._run, name=f"tap {key_expr}", daemon=True)
         self._thread.start()
 
@@ -48,7 +47,6 @@ class Tap:
             try:
                 self._handle(key, sample.payload.to_bytes())
             except Exception as exc:  # noqa: BLE001 - one bad message must not stop the tap
-                self.failures += 1
                 print(f"tap: handling a message on {key} failed: {exc}", file=sys.stderr, flush=True)
 
     def close(self, timeout_s: float = 60.0) -> None:

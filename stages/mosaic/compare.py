@@ -14,6 +14,14 @@ def _corners(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.perspectiveTransform(c, H)[0]
 
 
+def corner_shift(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> float:
+    """Largest distance between the frame corners mapped by ``A`` and by ``B``."""
+    h, w = shape
+    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
+    a, b = A @ c, B @ c
+    return float(np.linalg.norm(a[:2] / a[2] - b[:2] / b[2], axis=0).max())
+
+
 def placement_shifts(a: Placements, b: Placements, shape: tuple[int, int]) -> dict[int, float]:
     """Per frame placed in both runs: the largest corner distance between its two placements, each taken
     relative to its run's first common frame (the mosaics' own offsets and scales do not count)."""
@@ -21,8 +29,7 @@ def placement_shifts(a: Placements, b: Placements, shape: tuple[int, int]) -> di
     if not common:
         return {}
     a0, b0 = np.linalg.inv(a[common[0]]), np.linalg.inv(b[common[0]])
-    return {s: float(np.linalg.norm(_corners(a0 @ a[s], shape) - _corners(b0 @ b[s], shape), axis=1).max())
-            for s in common}
+    return {s: corner_shift(a0 @ a[s], b0 @ b[s], shape) for s in common}
 
 
 def side_by_side(a_img: np.ndarray, b_img: np.ndarray, a: Placements, b: Placements, shape: tuple[int, int],

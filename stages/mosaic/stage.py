@@ -26,6 +26,7 @@ from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message
 from stages.imagemsg import ImageError, from_array, grey, to_array
 from stages.mosaic import adjust, blend, compare
+from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.register import features
 from stages.register.core import RegisterConfig, overlap_fraction, register_pair, warm_up
@@ -54,14 +55,6 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("mosaic.scale must be in [0, 4] (0 = automatic)")
         if self.refine_every < 1 or self.tile < 32:
             raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
-
-
-def corner_shift(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> float:
-    """Largest distance between the frame corners mapped by ``A`` and by ``B``."""
-    h, w = shape
-    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
-    a, b = A @ c, B @ c
-    return float(np.linalg.norm(a[:2] / a[2] - b[:2] / b[2], axis=0).max())
 
 
 class MosaicStage(Stage):
@@ -321,8 +314,9 @@ class MosaicStage(Stage):
                 found.append((i, j, *pts))
         self.count("adjust_pairs", len(found))
         C = adjust.solve_corrections(len(A), found)
+        assert self.canvas is not None  # frames were kept, so they were pasted
         self.canvas = TiledCanvas(channels=self.canvas.channels, tile=self.params.tile,
-                                  freeze_after=self.params.freeze_after) if self.canvas else None
+                                  freeze_after=self.params.freeze_after)
         moved = 0.0
         for seq, img, a, c in zip(seqs, imgs, A, C):
             self._blend(img, c @ a)
