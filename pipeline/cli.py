@@ -9,7 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
-from pipeline.errors import UserError
+from pipeline.errors import RunFailed, UserError
 
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # our own messages say what is wrong, in one line
 
@@ -40,6 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "capture (lean: replay regenerates them), or nothing")
     p.add_argument("--instances", action="append", default=[], metavar="STAGE=N",
                    help="run N instances of a shardable stage (repeatable), e.g. register=2")
+    p.add_argument("--rate", default="max",
+                   help="pace the source at this factor of its own frame rate (1 = real time), or max (default)")
+    p.add_argument("--live", action="store_true",
+                   help="behave like a camera: frames the pipeline cannot take in time are dropped in capture, "
+                        "counted and recorded")
 
     p = sub.add_parser("replay", help="re-run stages on a recording's messages (optionally verify bit for bit)")
     p.add_argument("file", help="recording.mcap")
@@ -98,7 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-for", default="",
                    help="sources: comma-separated stages (any instance) or stage/i to wait for")
     p.add_argument("--resume", action="store_true",
-                   help="join a stream already under way: start at the first seq received (restarts)")
+                   help="a restart: rebuild state from the checkpoint or the upstream caches and go on")
+    p.add_argument("--state-dir", help="where this instance keeps its checkpoint (stateful stages)")
+    p.add_argument("--restarts", type=int, default=0, help="how often this instance was restarted (reported)")
+    p.add_argument("--rate", type=float, help="sources: pace by capture stamps at this factor (1 = real time)")
+    p.add_argument("--live", action="store_true",
+                   help="sources: behave like a camera (drop what the pipeline has no room for, never wait)")
     _sets(p)
 
     p = sub.add_parser("router", help="run a Zenoh router (what zenohd does)")
@@ -121,11 +131,25 @@ def _instances(items: list[str]) -> dict[str, int]:
     return out
 
 
+def _rate(text: str) -> float | None:
+    """``--rate``: a positive factor, or ``max`` (None: as fast as the pipeline takes it)."""
+    if text == "max":
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = -1.0
+    if not 0 < rate < float("inf"):
+        raise UserError(f"--rate {text}: give a positive factor (1 = the source's own frame rate) or max")
+    return rate
+
+
 def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
     sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps else []) + \
         ([f"capture.attitude={a.attitude}"] if a.attitude else [])
-    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances))
+    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances),
+                     rate=_rate(a.rate), live=a.live)
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
@@ -159,8 +183,8 @@ def cmd_stage(a: argparse.Namespace) -> int:
     ctx = StageContext(ns=ns, input_ns=ns.with_variant(a.input_variant or a.variant), instance=instance,
                        index=a.index, count=a.instances, log_prefix=f"{cls.name}[{instance}]: ")
     session = open_session("client", connect=[a.connect], config_file=a.zenoh_config)
-    runner = StageRunner(cls, params, session, ctx, impl=impl,
-                         wait_for=[s for s in a.wait_for.split(",") if s], resume=a.resume)
+    runner = StageRunner(cls, params, session, ctx, impl=impl, wait_for=[s for s in a.wait_for.split(",") if s],
+                         resume=a.resume, state_dir=a.state_dir, restarts=a.restarts, rate=a.rate, live=a.live)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: runner.stop.set())
     try:
@@ -258,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"flapstitch {a.command}: error: {exc}", file=sys.stderr)
         return 2
+    except RunFailed as exc:
+        print(f"flapstitch {a.command}: failed: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"flapstitch {a.command}: interrupted", file=sys.stderr)
         return 130

@@ -7,8 +7,9 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, IO
+from typing import Any, Callable, IO
 
 from pipeline.keys import Namespace
 
@@ -35,7 +36,8 @@ def set_items(stage: str, values: dict[str, Any]) -> list[str]:
 
 def stage_command(name: str, *, connect: str, ns: Namespace, input_variant: str | None = None,
                   instance: str = "0", index: int = 0, count: int = 1, values: dict[str, Any] | None = None,
-                  wait_for: list[str] | None = None, config: str | None = None) -> list[str]:
+                  wait_for: list[str] | None = None, config: str | None = None, state_dir: Path | None = None,
+                  rate: float | None = None, live: bool = False) -> list[str]:
     cmd = [sys.executable, "-m", "pipeline.cli", "stage", name, "--connect", connect, "--run", ns.run,
            "--variant", ns.variant, "--instance", instance, "--index", str(index), "--instances", str(count)]
     if input_variant:
@@ -44,6 +46,12 @@ def stage_command(name: str, *, connect: str, ns: Namespace, input_variant: str 
         cmd += ["--wait-for", ",".join(wait_for)]
     if config:
         cmd += ["--zenoh-config", config]
+    if state_dir:
+        cmd += ["--state-dir", str(state_dir)]
+    if rate:
+        cmd += ["--rate", str(rate)]
+    if live:
+        cmd += ["--live"]
     return cmd + set_items(name, values or {})
 
 
@@ -71,3 +79,88 @@ def tail(path: Path, lines: int = 6) -> str:
     except OSError:
         return ""
     return "\n".join(text[-lines:])
+
+
+@dataclass
+class Child:
+    """One supervised process: how to start it, the running process, and how often it was restarted. A
+    restarted stage gets ``--resume`` (it rebuilds its state and goes on losslessly) and its restart count."""
+
+    name: str
+    cmd: list[str]
+    log: Path | None
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    finished: bool = False
+    handle: IO[bytes] | None = None
+
+    @property
+    def is_stage(self) -> bool:
+        return "stage" in self.cmd[3:5]
+
+    def start(self) -> None:
+        if self.handle:
+            self.handle.close()
+        again = ["--resume", "--restarts", str(self.restarts)] if self.restarts and self.is_stage else []
+        self.proc, self.handle = spawn(self.cmd + again, self.log)
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+
+    def reap(self, timeout: float) -> None:
+        """Wait for the process (killing it after ``timeout``) and close its log."""
+        if self.proc:
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.handle:
+            self.handle.close()
+            self.handle = None
+
+
+class Supervisor:
+    """Restarts children that exit with an error, up to ``max_restarts`` each; ``poll`` says what changed."""
+
+    def __init__(self, max_restarts: int, say: Callable[[str], None]) -> None:
+        self.max_restarts = max_restarts
+        self.say = say
+        self.children: list[Child] = []
+
+    def start(self, child: Child) -> Child:
+        child.start()
+        self.children.append(child)
+        return child
+
+    def poll(self) -> list[Child]:
+        """Restart crashed children; returns those that exhausted their restarts (they stay down)."""
+        gave_up = []
+        for child in self.children:
+            code = None if child.finished else child.proc.poll()
+            if code is None:
+                continue
+            if code == 0:
+                child.finished = True
+            elif child.restarts < self.max_restarts:
+                child.restarts += 1
+                child.start()
+                self.say(f"{child.name} exited with code {code}; restarted (pid {child.proc.pid}, "
+                         f"restart {child.restarts} of {self.max_restarts})")
+            else:
+                child.finished = True
+                gave_up.append(child)
+                self.say(f"{child.name} exited with code {code} after {child.restarts} restarts; giving up on it"
+                         + (f" (log: {child.log}: {tail(child.log, 1)})" if child.log else ""))
+        return gave_up
+
+    def restarts(self) -> dict[str, int]:
+        return {c.name: c.restarts for c in self.children if c.restarts}
+
+    def stop_all(self, timeout: float = 20.0) -> None:
+        """SIGTERM to everyone (stages save their outputs), then wait; SIGKILL what does not exit."""
+        for child in self.children:
+            child.stop()
+        for child in self.children:
+            child.reap(timeout)

@@ -37,6 +37,15 @@ class Progress:
             return f"{self.label} [{bar}] {self.done}/{self.total} frames {rate:6.1f} fps"
         return f"{self.label} {self.done} frames {rate:6.1f} fps"
 
+    def say(self, text: str) -> None:
+        """A line of its own (a restart, a warning), above the bar."""
+        if self.tty:
+            sys.stderr.write("\r\033[K")
+        print(text, file=sys.stderr, flush=True)
+        if self.tty:
+            sys.stderr.write(self._line(time.monotonic()))
+            sys.stderr.flush()
+
     def close(self) -> None:
         if self.tty:
             sys.stderr.write("\n")

@@ -22,10 +22,12 @@ from pipeline.keys import Namespace
 from pipeline.params import resolve
 from pipeline.recording import Recorded, Recording, read
 from pipeline.stitch import Watch, run_pipeline
+from pipeline.transport import stream_publisher
 from schemas import DecodeError, EndOfStream, decode_any, encode
 from stages.registry import ORDER, load
 
 WINDOW = 128
+FEED_DEPTH = 512  # the recorded messages kept for recovery: deeper than WINDOW plus a stage's memory
 
 
 def _parse_topic(topic: str) -> tuple[str, str, str, str] | None:
@@ -97,13 +99,16 @@ def make_feed(msgs: list[Recorded], n: int, upstream: list[str], ns: Namespace, 
                 if delay > 0:
                     time.sleep(delay)
             pub = pubs.get(m.topic)
-            if pub is None:
-                pub = pubs[m.topic] = session.declare_publisher(
-                    m.topic, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            if pub is None:  # a cache as deep as a stage's: a restarted stage gets its inputs again
+                pub = pubs[m.topic] = stream_publisher(session, m.topic, FEED_DEPTH)
             pub.put(m.data)
         for stage in upstream:
-            session.put(ns.key(stage, "eos"), encode(EndOfStream(stage=stage, instance="replay", count=n)),
-                        congestion_control=zenoh.CongestionControl.BLOCK)
+            key = ns.key(stage, "eos")
+            pubs[key] = stream_publisher(session, key, FEED_DEPTH)
+            pubs[key].put(encode(EndOfStream(stage=stage, instance="replay", count=n)))
+        watch.done.wait()  # the caches must outlive any restart until the run ends
+        for pub in pubs.values():
+            pub.undeclare()
     return feed
 
 

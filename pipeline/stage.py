@@ -4,14 +4,22 @@ The runner subscribes to the stage's inputs, decodes and validates every message
 (a bounded buffer), hands each complete seq to the adapter in order, publishes what the adapter returns, and
 ends the stream with an EndOfStream once it has seen every seq its inputs announced. It also holds a
 liveliness token, publishes a heartbeat and turns bad messages into error reports without stopping.
+
+Recovery: stream outputs go through publication caches (``pipeline.transport``) deeper than the credit
+window, so a restarted instance (``resume``) gets what it needs again as history. A stage whose output for
+seq k depends on the ``memory`` seqs before it re-observes that many before it publishes again; a stage that
+depends on everything before (the mosaic) is checkpointed every ``checkpoint_every`` seqs and restored.
+Downstream drops what it already has, so a run with a crash gives the outputs of a clean run.
 """
 from __future__ import annotations
 
 import os
+import pickle
 import queue
 import sys
 import threading
 import time
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Iterable, Iterator
 
@@ -23,6 +31,7 @@ from pipeline import __version__
 from pipeline.keys import Namespace, barrier_wildcard
 from pipeline.params import config_hash, to_json
 from pipeline.session import declare_barrier, flush
+from pipeline.transport import StreamSubscriber, stream_publisher
 from schemas import DecodeError, EndOfStream, ErrorReport, StageStatus, decode, encode, peek
 from schemas.messages import Message
 
@@ -71,6 +80,7 @@ class Stage:
     outputs: ClassVar[dict[str, type[Message]]] = {}
     stream_output: ClassVar[str] = ""
     shardable: ClassVar[bool] = False
+    live: bool = False  # a source that cannot wait (a camera): the runner drops what has no room, via dropped()
 
     def __init__(self, params: Any, ctx: StageContext) -> None:
         self.params = params
@@ -83,6 +93,24 @@ class Stage:
         a source returns how many frames it expects, if it knows."""
         return None
 
+    @classmethod
+    def memory(cls, params: Any) -> int | None:
+        """How many seqs before k the output for seq k depends on (0: none); None: all of them (the
+        runner then checkpoints the adapter's state, see ``snapshot``)."""
+        return 0
+
+    def snapshot(self) -> dict[str, Any]:
+        """The adapter's state, picklable (a checkpoint); by default every attribute but params and ctx."""
+        return {k: v for k, v in vars(self).items() if k not in ("params", "ctx")}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take back a ``snapshot`` (a restarted instance continues where the checkpoint was taken)."""
+        vars(self).update(state)
+
+    def save(self, ended: str) -> None:
+        """Write the outputs a person reads (files), as they stand: called at every checkpoint with
+        ``ended="running"``, and once when the instance is stopped (``"interrupted"``)."""
+
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
 
@@ -91,6 +119,10 @@ class Stage:
 
     def produce(self, stop: threading.Event) -> Iterator[Output]:
         raise TypeError(f"{type(self).__name__} is not a source; it has no produce()")
+
+    def dropped(self, msg: Message) -> Message:
+        """What a live source publishes instead of ``msg`` when the pipeline has no room for it."""
+        raise TypeError(f"{type(self).__name__} cannot drop messages")
 
     def finish(self) -> Iterable[Output]:
         return ()
@@ -118,8 +150,9 @@ class StageRunner:
 
     def __init__(self, adapter_cls: type[Stage], params: Any, session: zenoh.Session, ctx: StageContext, *,
                  impl: str, wait_for: list[str] | None = None, heartbeat_s: float = 1.0,
-                 queue_size: int = 64, max_pending: int = 512, wait_timeout_s: float = 60.0,
-                 resume: bool = False, window: int = 128) -> None:
+                 queue_size: int = 64, max_pending: int = 4096, resume: bool = False, window: int = 128,
+                 state_dir: str | None = None, checkpoint_every: int = 64, restarts: int = 0,
+                 rate: float | None = None, live: bool = False) -> None:
         self.cls = adapter_cls
         self.params = params
         self.session = session
@@ -128,35 +161,46 @@ class StageRunner:
         self.wait_for = wait_for or []
         self.heartbeat_s = heartbeat_s
         self.max_pending = max_pending
-        self.wait_timeout_s = wait_timeout_s
         self.resume = resume
         self.window = window
-        self.drain_s = 2.0  # after every input's end of stream, how long to wait for stragglers
+        self.memory = adapter_cls.memory(params)
+        self.checkpoint_every = checkpoint_every
+        # every cache reaches further back than anything a consumer can still lack: the credit window, plus
+        # what a restarted consumer re-observes or replays from its last checkpoint, plus a margin
+        self.depth = window + max(self.memory or 0, checkpoint_every) + 64
+        self.state_file = Path(state_dir) / f"{ctx.ns.run}.{ctx.ns.variant}.{adapter_cls.name}.{ctx.instance}.state" \
+            if state_dir else None
+        self.rate = rate
+        self.live = live
+        self.restart_grace_s = 8.0  # how long a missing seq's dead producers get to come back
         self._sink_seq = -1
         self._sink_cv = threading.Condition()
+        self._missed = 0
         self.stop = threading.Event()
         self.queue: queue.Queue[tuple[str, Input | None, str, bytes]] = queue.Queue(maxsize=queue_size)
         self.hash = config_hash(adapter_cls.name, impl, params)
         self.counters = {"received": 0, "processed": 0, "published": 0, "rejected": 0, "duplicates": 0,
                          "missing": 0}
+        if restarts:
+            self.counters["restarts"] = restarts
         self.timing = _Timing()
         self.state = "starting"
-        self.emitted = 0
+        self.next_seq = 0  # the stream position: seqs below it are done (delivered, or produced)
         self.adapter: Stage | None = None
-        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
 
     # ---- bus helpers -------------------------------------------------------------------------------
-    def _publisher(self, key: str) -> zenoh.Publisher:
+    def _publisher(self, key: str, stream: bool = False):
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 reliability=zenoh.Reliability.RELIABLE)
+            pub = stream_publisher(self.session, key, self.depth) if stream else self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
             self._pubs[key] = pub
         return pub
 
     def publish(self, output: str, msg: Message) -> None:
-        self._publisher(self.ctx.ns.key(self.cls.name, output)).put(encode(msg))
+        self._publisher(self.ctx.ns.key(self.cls.name, output), stream=True).put(encode(msg))
         self.counters["published"] += 1
 
     def report_error(self, key: str, error: str, seq: int | None = None) -> None:
@@ -168,7 +212,7 @@ class StageRunner:
 
     def status(self) -> StageStatus:
         p50, p95 = self.timing.percentiles()
-        counters = dict(self.counters)
+        counters = dict(self.counters, position=self.next_seq)
         if self.adapter is not None:
             counters.update(self.adapter.counters)
         return StageStatus(stage=self.cls.name, instance=self.ctx.instance, pid=os.getpid(), state=self.state,
@@ -184,15 +228,24 @@ class StageRunner:
         while not self.stop.wait(self.heartbeat_s):
             self._publish_status()
 
+    def _on_miss(self, n: int) -> None:
+        """Samples no publication cache holds any more: a real loss (the holes are declared, not waited for)."""
+        self._missed += n
+        self.counters["unrecoverable"] = self._missed
+        self.ctx.log(f"{n} samples were lost beyond recovery")
+
     # ---- lifecycle ---------------------------------------------------------------------------------
     def run(self) -> int:
         """Run to end of stream (exit code 0) or until stopped (0 too); raises on an adapter failure."""
         self.adapter = self.cls(self.params, self.ctx)  # first: alive means ready (kernels loaded, files open)
+        if self.state_file and not self.resume:
+            self.state_file.unlink(missing_ok=True)  # a fresh start: an earlier run's checkpoint is not ours
         subs = self._subscribe()
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
                                                                                   self.ctx.instance))
         barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
         beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
+        finished = False
         try:
             self._publish_status()
             beat.start()
@@ -201,30 +254,35 @@ class StageRunner:
             if finished:
                 for out in self.adapter.finish():
                     self.publish(*out)
-                # the stream's length (seqs 0..count-1), also when this instance joined late
-                count = self.emitted + self.counters.get("skipped", 0)
-                self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance, count=count))
+                self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance,
+                                                count=self.next_seq))
             self.state = "finished" if finished else "stopped"
         finally:
             self.stop.set()
+            if not finished:
+                self.adapter.save("interrupted")
             self.adapter.close()
             self._publish_status()
             flush(self.session, barrier_wildcard(self.ctx.ns.run))  # the end of stream must not die with us
+            if finished and self.state_file:
+                self.state_file.unlink(missing_ok=True)
             barrier.undeclare()
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
+            for pub in self._pubs.values():
+                pub.undeclare()
         return 0
 
     def _subscribe(self) -> list[Any]:
-        """One subscriber per upstream stage, on all its outputs and its end of stream: Zenoh keeps one
-        publisher session's messages in order, and one subscriber's callbacks run in that order, so an end
-        of stream never overtakes the data before it (with one subscriber per key it could)."""
+        """One subscriber per upstream stage, on all its outputs and its end of stream: one publisher
+        session's messages stay in order, and one subscriber's callbacks run in that order, so an end of
+        stream never overtakes the data before it (with one subscriber per key it could)."""
         by_stage: dict[str, dict[str, Input]] = {}
         for inp in self.cls.inputs:
             by_stage.setdefault(inp.stage, {})[inp.output] = inp
-        return [self.session.declare_subscriber(self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted))
-                for stage, wanted in by_stage.items()]
+        return [StreamSubscriber(self.session, self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted),
+                                 self._on_miss) for stage, wanted in by_stage.items()]
 
     def _enqueue(self, wanted: dict[str, Input]):
         def callback(sample: zenoh.Sample) -> None:
@@ -242,26 +300,26 @@ class StageRunner:
                     continue
         return callback
 
+    def _alive(self, stage: str = "*") -> set[str]:
+        """The instances ("stage/i") holding a liveliness token in this pipeline."""
+        replies = self.session.liveliness().get(self.ctx.ns.liveliness_key(stage, "*"), timeout=1.0)
+        return {"/".join(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
+
     def _wait_for_peers(self) -> None:
-        """Sources wait until the named stages ("stage": any instance, "stage/i": that one) are alive and
-        someone subscribes to the main output."""
-        deadline = time.monotonic() + self.wait_timeout_s
+        """Sources wait until the named stages ("stage": any instance, "stage/i": that one) are alive (their
+        subscribers are declared by then, and fetch from the cache whatever reached the router before them);
+        what is missing is said once, and the wait goes on."""
         missing = set(self.wait_for)
+        said = ""
         while missing and not self.stop.is_set():
-            replies = self.session.liveliness().get(self.ctx.ns.liveliness_key("*", "*"), timeout=1.0)
-            for stage, instance in (str(r.ok.key_expr).split("/")[-2:] for r in replies if r.ok is not None):
-                missing -= {stage, f"{stage}/{instance}"}
-            if missing and time.monotonic() > deadline:
-                raise TimeoutError(f"stages {', '.join(sorted(missing))} did not come up in "
-                                   f"{self.wait_timeout_s:.0f} s")
+            alive = self._alive()
+            missing -= alive | {a.split("/")[0] for a in alive}
             if missing:
+                now = ", ".join(sorted(missing))
+                if now != said:
+                    self.ctx.log(f"waiting for {now} to come up (is the other side started?)")
+                    said = now
                 time.sleep(0.05)
-        if self.wait_for and self.cls.stream_output:
-            pub = self._publisher(self.ctx.ns.key(self.cls.name, self.cls.stream_output))
-            while not pub.matching_status.matching and not self.stop.is_set():
-                if time.monotonic() > deadline:
-                    raise TimeoutError("no subscriber for the stream output appeared")
-                time.sleep(0.02)
 
     def _on_sink(self, sample: zenoh.Sample) -> None:
         try:
@@ -280,97 +338,243 @@ class StageRunner:
             while seq - self._sink_seq > self.window and not self.stop.is_set():
                 self._sink_cv.wait(0.1)
 
+    # ---- sources -----------------------------------------------------------------------------------
     def _run_source(self) -> bool:
         sink = None
         if self.wait_for and self.window > 0:
-            sink = self.session.declare_subscriber(self.ctx.ns.key(self.wait_for[-1], "*"), self._on_sink)
+            sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
+                                    self._on_sink)
         try:
             return self._produce_all(sink is not None)
         finally:
             if sink is not None:
                 sink.undeclare()
 
+    def _resume_point(self) -> tuple[int, int]:
+        """After a restart: (seqs a replayable source skips, the seq offset of a live one). The skipped
+        ones every stage has already; a live source's frames go on after the highest seq any stage holds."""
+        time.sleep(0.5)  # the sink's cache arrives as history
+        if not self.live:
+            return self._sink_seq + 1, 0
+        seen = [self._sink_seq]
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                head = peek(sample.payload.to_bytes())
+                seen.append(head.seq)
+            except DecodeError:
+                pass
+        subs = [StreamSubscriber(self.session, self.ctx.ns.key(s.split("/")[0], "*"), on_sample)
+                for s in dict.fromkeys(self.wait_for)]
+        time.sleep(1.0)
+        for sub in subs:
+            sub.undeclare()
+        offset = max(seen) + 1
+        self.report_error(self.ctx.ns.key(self.cls.name, self.cls.stream_output),
+                          f"restarted during a live capture: the frames of the outage are lost; seqs go on at {offset}",
+                          offset)
+        return 0, offset
+
     def _produce_all(self, paced: bool) -> bool:
         self._wait_for_peers()
         assert self.adapter is not None
+        self.live = self.live or self.adapter.live
+        skip, offset = self._resume_point() if self.resume else (0, 0)
+        if skip:
+            self.ctx.log(f"resuming: seqs below {skip} are downstream already")
         produced = self.adapter.produce(self.stop)
+        t_start, stamp0 = time.monotonic(), None
         while True:
             t0 = time.perf_counter()
             try:
                 out = next(produced)
             except StopIteration:
                 return not self.stop.is_set()
-            if paced and out[0] == self.cls.stream_output:
-                seq = getattr(out[1], "seq", 0)
-                if getattr(self.adapter, "live", False):  # a live source never waits: it drops, once
+            seq = getattr(out[1], "seq", 0)
+            if offset:
+                out = (out[0], msgspec.structs.replace(out[1], seq=seq + offset))  # type: ignore[type-var]
+                seq += offset
+            main = out[0] == self.cls.stream_output
+            if seq < skip:
+                self.next_seq = max(self.next_seq, seq + 1)
+                continue
+            if main and self.rate:
+                stamp = getattr(out[1], "stamp_ns", 0)
+                stamp0 = stamp if stamp0 is None else stamp0
+                delay = (stamp - stamp0) / 1e9 / self.rate - (time.monotonic() - t_start)
+                if delay > 0 and self.stop.wait(delay):
+                    return False
+                t0 = time.perf_counter()
+            if paced and main:
+                if self.live:  # a live source never waits: it drops, once
                     if seq - self._sink_seq > self.window:
-                        out = (out[0], self.adapter.dropped(out[1]))  # type: ignore[attr-defined]
+                        out = (out[0], self.adapter.dropped(out[1]))
                 else:
                     waited = time.perf_counter()
                     self._await_credit(seq)
                     t0 += time.perf_counter() - waited  # time spent waiting for credit is not work
             with self._lock:
                 self.publish(*out)
-                if out[0] == self.cls.stream_output:
-                    self.emitted += 1
+                if main:
+                    self.next_seq = max(self.next_seq, seq + 1)
                     self.counters["processed"] += 1
                     self.timing.add(time.perf_counter() - t0)
             if self.stop.is_set():
                 return False
 
+    # ---- transforms --------------------------------------------------------------------------------
     def _run_transform(self) -> bool:
         assert self.adapter is not None
         names = {inp.name for inp in self.cls.inputs}
         by_stage = {inp.stage for inp in self.cls.inputs}
         totals: dict[str, int] = {}
         pending: dict[int, dict[str, Message]] = {}
-        next_seq = 0
-        idle_since: float | None = None  # since when the queue has stayed empty (time spent working is not idle)
+        observe_until = 0  # seqs below it only rebuild the adapter's memory (a restart), nothing is published
+        if self.resume:
+            observe_until = self._resume(pending, totals, names)
+        next_seq = self._deliver_ready(self.next_seq, pending, names, observe_until)
+        waiting_since: float | None = None  # since when the stream has stood still at a hole
         while not self.stop.is_set():
             if len(totals) == len(by_stage) and next_seq >= min(totals.values()):
                 return True
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.2)
-                idle_since = None
             except queue.Empty:
-                now = time.monotonic()
-                idle_since = idle_since or now - 0.2
-                if len(totals) == len(by_stage) and now - idle_since > self.drain_s:
-                    # every input has ended and nothing more comes: what is still missing is lost
-                    self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, "its inputs ended")
-                    next_seq = self._deliver_ready(next_seq + 1, pending, names)
+                if self._hole(next_seq, pending, totals, by_stage, names):
+                    now = time.monotonic()
+                    waiting_since = waiting_since or now
+                    if now - waiting_since > self.restart_grace_s or self._missed:
+                        self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names,
+                                                 "its producers ended or lost it")
+                        next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
+                        waiting_since = None
                 continue
+            waiting_since = None
             if kind == "eos":
-                try:
-                    eos = decode(payload, EndOfStream)
-                except DecodeError as exc:
-                    self.report_error(key, str(exc))
-                    continue
-                if eos.stage in totals and totals[eos.stage] != eos.count:
-                    self.report_error(key, f"end of stream says {eos.count} frames, earlier {totals[eos.stage]}")
-                totals[eos.stage] = min(eos.count, totals.get(eos.stage, eos.count))
+                self._take_eos(key, payload, totals)
                 continue
-            assert inp is not None
-            self.counters["received"] += 1
-            try:
-                msg = decode(payload, inp.type)
-            except DecodeError as exc:
-                self.report_error(key, str(exc))
+            msg = self._decode(inp, key, payload)
+            if msg is None:
                 continue
             seq = msg.seq  # type: ignore[attr-defined]
-            if self.resume and next_seq == 0 and not pending and seq > 0:
-                self.counters["skipped"] = seq  # joined late (a restart): earlier seqs are gone
-                self.ctx.log(f"resuming at seq {seq}")
-                next_seq = seq
             slot = pending.get(seq)
             if seq < next_seq or (slot is not None and inp.name in slot):
                 self.counters["duplicates"] += 1
                 continue
             pending.setdefault(seq, {})[inp.name] = msg
-            next_seq = self._deliver_ready(next_seq, pending, names)
+            next_seq = self._deliver_ready(next_seq, pending, names, observe_until)
         return False
 
-    def _deliver_ready(self, next_seq: int, pending: dict[int, dict[str, Message]], names: set[str]) -> int:
+    def _take_eos(self, key: str, payload: bytes, totals: dict[str, int]) -> None:
+        try:
+            eos = decode(payload, EndOfStream)
+        except DecodeError as exc:
+            self.report_error(key, str(exc))
+            return
+        if eos.stage in totals and totals[eos.stage] != eos.count:
+            self.report_error(key, f"end of stream says {eos.count} frames, earlier {totals[eos.stage]}")
+        totals[eos.stage] = min(eos.count, totals.get(eos.stage, eos.count))
+
+    def _decode(self, inp: Input | None, key: str, payload: bytes) -> Message | None:
+        assert inp is not None
+        self.counters["received"] += 1
+        try:
+            return decode(payload, inp.type)
+        except DecodeError as exc:
+            self.report_error(key, str(exc))
+            return None
+
+    def _hole(self, next_seq: int, pending: dict[int, dict[str, Message]], totals: dict[str, int],
+              by_stage: set[str], names: set[str]) -> bool:
+        """Whether the stream stands at a seq that may never come: later seqs (or every end of stream) are
+        here, and no producer of the missing input is alive to send it (a restart gets its grace)."""
+        ended = len(totals) == len(by_stage)
+        if not ended and not (self._missed and any(s > next_seq for s in pending)):
+            return False
+        got = pending.get(next_seq, {})
+        missing = {inp.stage for inp in self.cls.inputs if inp.name not in got}
+        return bool(self._missed) or not any(self._alive(stage) for stage in missing)
+
+    def _resume(self, pending: dict[int, dict[str, Message]], totals: dict[str, int], names: set[str]) -> int:
+        """A restart: restore the checkpoint (a stage with whole-stream memory) or collect the upstream
+        caches and re-observe ``memory`` seqs before publishing again; returns the first seq to publish."""
+        if self.memory is None:
+            state = self._load_checkpoint()
+            if state is not None:
+                self.next_seq = state["next_seq"]
+                assert self.adapter is not None
+                self.adapter.restore(state["adapter"])
+                self.ctx.log(f"resuming from the checkpoint at seq {self.next_seq}")
+            return 0
+        first: dict[str, int] = {}
+        positions: dict[str, int] = {}
+
+        def on_status(sample: zenoh.Sample) -> None:
+            try:
+                st = decode(sample.payload.to_bytes(), StageStatus)
+            except DecodeError:
+                return
+            if st.stage != self.cls.name and "position" in st.counters:
+                positions[f"{st.stage}/{st.instance}"] = st.counters["position"]
+        statuses = self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status)
+        t_start = time.monotonic()
+        quiet_since = None
+        while not self.stop.is_set():  # the caches arrive as history; collect them before deciding
+            try:
+                kind, inp, key, payload = self.queue.get(timeout=0.1)
+            except queue.Empty:
+                quiet_since = quiet_since or time.monotonic()
+                waited = time.monotonic() - t_start > 1.5  # a heartbeat of every other stage has come by
+                if waited and (first and time.monotonic() - quiet_since > 0.3 or time.monotonic() - quiet_since > 3):
+                    break
+                continue
+            quiet_since = None
+            if kind == "eos":
+                self._take_eos(key, payload, totals)
+                continue
+            msg = self._decode(inp, key, payload)
+            if msg is not None:
+                seq = msg.seq  # type: ignore[attr-defined]
+                assert inp is not None
+                first[inp.name] = min(first.get(inp.name, seq), seq)
+                pending.setdefault(seq, {})[inp.name] = msg
+        statuses.undeclare()
+        base = max(first.values()) if len(first) == len(names) else 0
+        for seq in [s for s in pending if s < base]:
+            del pending[seq]
+        self.next_seq = base
+        # below every other stage's position, every consumer has its input already: only observe those
+        done = min(positions.values()) if positions else 0
+        start = max(base + (self.memory if base else 0), done)
+        self.ctx.log(f"resuming at seq {base}" + (f", publishing from seq {start}" if start > base else ""))
+        return start
+
+    def _load_checkpoint(self) -> dict[str, Any] | None:
+        if self.state_file is None or not self.state_file.is_file():
+            return None
+        try:
+            state = pickle.loads(self.state_file.read_bytes())
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
+            self.ctx.log(f"checkpoint {self.state_file} is unreadable ({exc}); starting from seq 0")
+            return None
+        if state.get("config_hash") != self.hash:
+            self.ctx.log(f"checkpoint {self.state_file} is of another configuration; starting from seq 0")
+            return None
+        return state
+
+    def _checkpoint(self) -> None:
+        """The adapter's state after seq ``next_seq - 1``, replaced atomically, and the readable outputs."""
+        assert self.adapter is not None and self.state_file is not None
+        data = pickle.dumps({"next_seq": self.next_seq, "config_hash": self.hash,
+                             "adapter": self.adapter.snapshot()}, protocol=pickle.HIGHEST_PROTOCOL)
+        self.state_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_file.with_suffix(".tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, self.state_file)
+        self.adapter.save("running")
+
+    def _deliver_ready(self, next_seq: int, pending: dict[int, dict[str, Message]], names: set[str],
+                       observe_until: int = 0) -> int:
         """Deliver seqs from ``next_seq`` on while they are complete, or while the buffer is over full (then
         the oldest seq goes as it is, even if nothing of it came); returns the next seq to deliver."""
         while (next_seq in pending and len(pending[next_seq]) == len(names)) or len(pending) > self.max_pending:
@@ -378,7 +582,7 @@ class StageRunner:
             if len(got) < len(names):
                 self._deliver_incomplete(next_seq, got, names, f"{self.max_pending} later seqs arrived first")
             else:
-                self._deliver(next_seq, got)
+                self._deliver(next_seq, got, next_seq < observe_until)
             next_seq += 1
         return next_seq
 
@@ -389,15 +593,18 @@ class StageRunner:
         self.report_error(self.ctx.input_ns.key("*", "*"), f"seq {seq} never got its {lost} input; {why}", seq)
         self._deliver(seq, got)
 
-    def _deliver(self, seq: int, inputs: dict[str, Message]) -> None:
+    def _deliver(self, seq: int, inputs: dict[str, Message], observe: bool = False) -> None:
         assert self.adapter is not None
-        owned = self.ctx.owns(seq)
+        owned = self.ctx.owns(seq) and not observe
         t0 = time.perf_counter()
         outs = list(self.adapter.process(seq, inputs, owned))
         with self._lock:
-            for out in outs:
-                self.publish(*out)
+            if not observe:
+                for out in outs:
+                    self.publish(*out)
             if owned:
                 self.timing.add(time.perf_counter() - t0)
                 self.counters["processed"] += 1
-            self.emitted += 1
+            self.next_seq = seq + 1
+        if self.memory is None and self.state_file and self.next_seq % self.checkpoint_every == 0:
+            self._checkpoint()

@@ -3,6 +3,8 @@ outputs of a run (mosaic.png, transforms.jsonl, summary.json, recording.mcap).""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import threading
 import time
@@ -11,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.errors import UserError
+from pipeline.errors import RunFailed, UserError
 from pipeline.keys import Namespace, run_wildcard
 from pipeline.params import parse_sets, resolve
-from pipeline.processes import spawn, stage_command, tail
+from pipeline.processes import Child, Supervisor, stage_command, tail
 from pipeline.progress import Progress
 from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
@@ -32,11 +34,12 @@ class Watch:
 
     ns: Namespace
     statuses: dict[str, StageStatus] = field(default_factory=dict)
-    updates: int = 0
+    updates: int = 0            # distinct frames the mosaic has reported (a restarted mosaic repeats some)
     first_frame: float = 0.0    # monotonic time of the source's first frame
     last_update: float = 0.0    # and of the latest mosaic update
     done: threading.Event = field(default_factory=threading.Event)
     errors: int = 0
+    _seen: set[int] = field(default_factory=set)
 
     def on_message(self, key: str, payload: bytes) -> None:
         """One message of the pipeline's namespace (the rest of the run is ignored)."""
@@ -53,9 +56,11 @@ class Watch:
             elif parts == ["capture", "frame"]:
                 self.first_frame = self.first_frame or time.monotonic()
             elif parts == ["mosaic", "update"]:
-                decode(payload, MosaicUpdate)
-                self.last_update = time.monotonic()
-                self.updates += 1
+                seq = decode(payload, MosaicUpdate).seq
+                if seq not in self._seen:
+                    self._seen.add(seq)
+                    self.last_update = time.monotonic()
+                    self.updates += 1
             elif parts == ["mosaic", "eos"]:
                 decode(payload, EndOfStream)
                 self.done.set()
@@ -90,15 +95,22 @@ def preflight(values: dict[str, dict[str, Any]]) -> int | None:
 
 def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace, label: str,
                  expected: int | None, record: str = "full", instances: dict[str, int] | None = None,
-                 feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+                 feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None,
+                 extra: dict[str, Any] | None = None, max_restarts: int = 5, rate: float | None = None,
+                 live: bool = False) -> dict[str, Any]:
     """Run the stages listed in ``values`` (in pipeline order) on an embedded router until the mosaic's end
     of stream; ``feed`` (if given) replaces capture: it is called (on its own thread) with the router session
-    and the Watch once the stages are up, and must publish the source messages."""
+    and the Watch once the stages are up, and must publish the source messages.
+
+    A stage that crashes is restarted and resumes losslessly (``pipeline.stage``). ``summary.json`` is
+    written every few seconds and at every ending, saying how the run ended (``ended``: ``eos``,
+    ``interrupted`` or ``failed: ...``); the mosaic stage writes its outputs progressively and when stopped."""
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     for old in logs.glob("*.log"):
         old.unlink()
+    state = out / ".state"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     t0 = time.monotonic()
     router = open_session("router", listen=[endpoint])
@@ -117,30 +129,37 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     # update before the end of stream, and the statuses are the final ones
     tap = Tap(router, run_wildcard(ns.run), on_message)
     barrier = declare_barrier(router, ns.barrier_key("stitch"))  # stages flush to the tap before exiting
-    procs: dict[str, tuple[subprocess.Popen, Path]] = {}
-    handles = []
+    progress = Progress(label, expected)
+    sup = Supervisor(max_restarts, lambda text: progress.say(f"{label}: {text}"))
     stages = [s for s in ORDER if s in values and (feed is None or s != "capture")]
     downstream = [s for s in stages if s != "capture"]
-    progress = Progress(label, expected)
+    ended = "running"
+
+    def write_summary() -> dict[str, Any]:
+        summary = summarise(watch, time.monotonic() - t0, sup, recorder)
+        summary.update(extra or {}, ended=ended)
+        if watch.updates and watch.first_frame:  # throughput once frames flow, without process start-up
+            stream = watch.last_update - watch.first_frame  # from the first frame in to the last placement out
+            summary["startup_s"] = round(watch.first_frame - t0, 3)
+            summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
+        if ended.startswith("failed") and recorder:
+            summary["rebuild"] = f"flapstitch replay {recorder.path} -o {out}-replay"
+        _write_json(out / "summary.json", summary)
+        return summary
+
     try:
         for name in downstream:
             n = (instances or {}).get(name, 1)
             for i in range(n):
-                log = logs / f"{name}-{i}.log"
                 cmd = stage_command(name, connect=endpoint, ns=ns, instance=str(i), index=i, count=n,
-                                    values=values.get(name, {}))
-                proc, fh = spawn(cmd, log)
-                procs[f"{name}/{i}"] = (proc, log)
-                handles.append(fh)
-        _wait_alive(router, ns, list(procs), procs, time.monotonic() + 120)
+                                    values=values.get(name, {}), state_dir=state)
+                sup.start(Child(f"{name}/{i}", cmd, logs / f"{name}-{i}.log"))
+        _wait_alive(router, ns, [c.name for c in sup.children], sup, time.monotonic() + 120)
         feeder_error: list[BaseException] = []
         if feed is None:
-            log = logs / "capture-0.log"
             cmd = stage_command("capture", connect=endpoint, ns=ns, values=values.get("capture", {}),
-                                wait_for=downstream)
-            proc, fh = spawn(cmd, log)
-            procs["capture/0"] = (proc, log)
-            handles.append(fh)
+                                wait_for=[c.name for c in sup.children], state_dir=state, rate=rate, live=live)
+            sup.start(Child("capture/0", cmd, logs / "capture-0.log"))
         else:
             def run_feed() -> None:
                 try:
@@ -148,90 +167,104 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 except BaseException as exc:  # noqa: BLE001 - reported by the main loop
                     feeder_error.append(exc)
             threading.Thread(target=run_feed, name="feed", daemon=True).start()
-        last, last_change = -1, time.monotonic()
+        last, last_change, last_summary = -1, time.monotonic(), time.monotonic()
         while not watch.done.is_set():
-            _check_processes(procs)
+            gave_up = sup.poll()
+            if gave_up:
+                raise RunFailed(f"stage {gave_up[0].name} kept crashing ({gave_up[0].restarts} restarts): "
+                                f"{tail(gave_up[0].log, 1) or 'no output'} (log: {gave_up[0].log})")
             if feeder_error:
                 raise feeder_error[0]
+            now = time.monotonic()
             if watch.updates != last:
-                last, last_change = watch.updates, time.monotonic()
+                last, last_change = watch.updates, now
                 progress.update(last)
-            elif time.monotonic() - last_change > timeout_s:
-                raise UserError(f"no progress for {timeout_s:.0f} s; stage logs are in {logs}")
+            elif now - last_change > timeout_s:
+                raise RunFailed(f"no progress for {timeout_s:.0f} s; stage logs are in {logs}")
+            if now - last_summary > 2.0:
+                write_summary()
+                last_summary = now
             watch.done.wait(0.1)
         progress.update(watch.updates)
-        _join(procs, 30.0)
+        _join(sup, 30.0)
+        ended = "eos"
+    except KeyboardInterrupt:
+        ended = "interrupted"
+        raise
+    except (RunFailed, UserError) as exc:
+        ended = f"failed: {exc}"
+        raise
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the outputs short
         progress.close()
-        for proc, _ in procs.values():
-            if proc.poll() is None:
-                proc.terminate()
-        for proc, _ in procs.values():
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        for fh in handles:
-            if fh:
-                fh.close()
+        sup.stop_all()
         tap.close()
         barrier.undeclare()
         if recorder:
             recorder.close()
         router.close()
-    wall = time.monotonic() - t0
-    summary = summarise(watch, wall, procs, recorder)
-    if watch.updates and watch.first_frame:  # throughput once frames flow, without process start-up
-        stream = watch.last_update - watch.first_frame  # from the first frame in to the last placement out
-        summary["startup_s"] = round(watch.first_frame - t0, 3)
-        summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
+        if state.is_dir() and not any(state.iterdir()):
+            state.rmdir()
+        summary = write_summary()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     return summary
 
 
-def _wait_alive(router, ns: Namespace, instances: list[str], procs, deadline: float) -> None:
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    """Replace ``path`` atomically with ``doc`` as indented JSON."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _wait_alive(router, ns: Namespace, instances: list[str], sup: Supervisor, deadline: float) -> None:
     """Wait until every stage instance ("stage/i") holds its liveliness token: the source must not start
     while one instance of a stage could still miss the first frames."""
     missing = set(instances)
     while missing:
-        _check_processes(procs)
+        gave_up = sup.poll()
+        if gave_up:
+            raise RunFailed(f"stage {gave_up[0].name} cannot start: {tail(gave_up[0].log, 1) or 'no output'} "
+                            f"(log: {gave_up[0].log})")
         replies = router.liveliness().get(ns.liveliness_key("*", "*"), timeout=1.0)
         missing -= {"/".join(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
         if missing and time.monotonic() > deadline:
-            raise UserError(f"stage instances {', '.join(sorted(missing))} did not start; see their logs")
+            raise RunFailed(f"stage instances {', '.join(sorted(missing))} did not start; see their logs")
         if missing:
             time.sleep(0.05)
 
 
-def _check_processes(procs) -> None:
-    for name, (proc, log) in procs.items():
-        code = proc.poll()
-        if code not in (None, 0):
-            raise UserError(f"stage {name} exited with code {code}: {tail(log, 3) or 'no output'} (log: {log})")
-
-
-def _join(procs, timeout: float) -> None:
+def _join(sup: Supervisor, timeout: float) -> None:
     """Wait (up to ``timeout`` in all) for the stage processes to exit after their end of stream."""
     deadline = time.monotonic() + timeout
-    for proc, _ in procs.values():
+    for child in sup.children:
         try:
-            proc.wait(max(0.1, deadline - time.monotonic()))
+            child.proc.wait(max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             pass
 
 
-def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> dict[str, Any]:
+def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | None) -> dict[str, Any]:
     st = watch.statuses
     cap = next((v for k, v in st.items() if k.startswith("capture/")), None)
     mos = next((v for k, v in st.items() if k.startswith("mosaic/")), None)
-    frames_in = cap.counters.get("processed", 0) if cap else (mos.counters.get("received", 0) if mos else 0)
+    frames_in = cap.counters.get("position", 0) if cap else (mos.counters.get("position", 0) if mos else 0)
     placed = mos.counters.get("placed", 0) if mos else 0
     failed = mos.counters.get("failed", 0) if mos else 0
+    rejected: dict[str, int] = {}
+    for v in st.values():
+        for name, n in v.counters.items():
+            if name.startswith("rejected_") and n:
+                rejected[name[len("rejected_"):]] = rejected.get(name[len("rejected_"):], 0) + n
     return {
         "frames_in": frames_in,
         "frames_placed": placed,
         "frames_failed": failed,
         "frames_dropped": cap.counters.get("dropped", 0) if cap else 0,
         "frames_unreadable": cap.counters.get("unreadable", 0) if cap else 0,
+        "rejected_implausible": rejected,
+        "lost": {k: v.counters["missing"] for k, v in st.items() if v.counters.get("missing")},
+        "restarts": sup.restarts(),
         "errors_reported": watch.errors,
         "wall_s": round(wall, 3),
         "fps": round(frames_in / wall, 2) if wall > 0 else 0.0,
@@ -243,7 +276,8 @@ def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> di
 
 
 def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch", record: str = "full",
-           instances: dict[str, int] | None = None) -> dict[str, Any]:
+           instances: dict[str, int] | None = None, rate: float | None = None, live: bool = False
+           ) -> dict[str, Any]:
     """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
     out_dir = Path(out).resolve()
     values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
@@ -251,9 +285,6 @@ def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch"
         values["mosaic"].setdefault("adjust", True)
     expected = preflight(values)
     ns = Namespace(run, "main")
-    summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
-                           instances=instances, meta={"command": "stitch", "source": source, "sets": sets or [],
-                                                      "version": __version__})
-    summary["source"] = source
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+    return run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
+                        instances=instances, rate=rate, live=live, extra={"source": source},
+                        meta={"command": "stitch", "source": source, "sets": sets or [], "version": __version__})

@@ -72,6 +72,11 @@ class FuseStage(Stage):
         self.frames: OrderedDict[int, tuple[np.ndarray, float]] = OrderedDict()
         self.regs: OrderedDict[int, Registration] = OrderedDict()
 
+    @classmethod
+    def memory(cls, params: FuseParams) -> int:
+        """What ``_remember`` keeps: the neighbours' frames and registrations."""
+        return 4 * (params.window + 1)
+
     def _remember(self, seq: int, img: np.ndarray | None, sharp: float, reg: Registration) -> None:
         keep = self.params.window + 1
         self.regs[seq] = reg

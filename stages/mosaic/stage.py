@@ -14,6 +14,7 @@ level camera with the world's heading sees it, a map rather than frame 0's banke
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Iterable, Literal
 
@@ -81,6 +82,16 @@ class MosaicStage(Stage):
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
         self.kept: list[tuple[int, np.ndarray, np.ndarray]] | None = []  # (seq, canvas-ready image, Hc)
         warm_up(self.refine_cfg)
+
+    @classmethod
+    def memory(cls, params: MosaicParams) -> None:
+        """The canvas holds every frame so far: the runner checkpoints this stage."""
+        return None
+
+    def save(self, ended: str) -> None:
+        """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop)."""
+        if self.params.output_dir:
+            self.write_outputs(Path(self.params.output_dir), compare_too=False)
 
     def _failed(self, seq: int, stamp: int, source: str, reason: str) -> MosaicUpdate:
         self.count("failed")
@@ -334,22 +345,24 @@ class MosaicStage(Stage):
             raise ValueError(f"mosaic.compare_with {params.compare_with}: no transforms.jsonl there; give the "
                              "folder of an earlier run")
 
-    def write_outputs(self, out: Path) -> None:
-        """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major), and compare.png
-        with ``compare_with``."""
+    def write_outputs(self, out: Path, compare_too: bool = True) -> None:
+        """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major), each replaced
+        atomically (a reader never sees half a file), and compare.png with ``compare_with``."""
         out.mkdir(parents=True, exist_ok=True)
         box = self.canvas.box if self.canvas and self.canvas.box else (0, 0, 1, 1)
         S = self.S if self.S is not None else np.eye(3)
         T = np.array([[1, 0, -box[0]], [0, 1, -box[1]], [0, 0, 1]], np.float64) @ S
-        with open(out / "transforms.jsonl", "w") as fh:
-            for r in self.records:
-                H = None if r["H"] is None else [round(float(v), 9) for v in (T @ r["H"]).ravel()]
-                fh.write(json.dumps({"seq": r["seq"], "source": r["source"], "H": H, "status": r["status"],
+        lines = []
+        for r in self.records:
+            H = None if r["H"] is None else [round(float(v), 9) for v in (T @ r["H"]).ravel()]
+            lines.append(json.dumps({"seq": r["seq"], "source": r["source"], "H": H, "status": r["status"],
                                      "reason": r["reason"]}) + "\n")
         img = self.canvas.render() if self.canvas else np.zeros((1, 1, 3), np.uint8)
-        if not cv2.imwrite(str(out / "mosaic.png"), img):
-            raise OSError(f"cannot write {out / 'mosaic.png'}")
-        if self.params.compare_with and self.shape is not None:
+        _write_png(out / "mosaic.png", img)
+        tmp = out / ".transforms.jsonl.tmp"
+        tmp.write_text("".join(lines))
+        os.replace(tmp, out / "transforms.jsonl")
+        if compare_too and self.params.compare_with and self.shape is not None:
             self._write_comparison(out, img, {r["seq"]: T @ r["H"] for r in self.records if r["H"] is not None})
 
     def _write_comparison(self, out: Path, img: np.ndarray, placed: compare.Placements) -> None:
@@ -372,5 +385,12 @@ class MosaicStage(Stage):
         label_b = (f"B: this run; {len(moved)} of {len(shifts)} frames placed > 1 px apart"
                    + (f", the {len(worst)} worst outlined (up to {shifts[worst[0]]:.1f} px)" if worst else ""))
         pic = compare.side_by_side(a_img, img, earlier, placed, self.shape, worst, (f"A: {other}", label_b))
-        if not cv2.imwrite(str(out / "compare.png"), pic):
-            raise OSError(f"cannot write {out / 'compare.png'}")
+        _write_png(out / "compare.png", pic)
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    """Write a PNG atomically: to a temporary name beside it, then rename."""
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    if not cv2.imwrite(str(tmp), img):
+        raise OSError(f"cannot write {path}")
+    os.replace(tmp, path)

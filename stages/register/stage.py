@@ -88,6 +88,11 @@ class RegisterStage(Stage):
         warm_up(self.cfg)
         self.history: deque[tuple[int, np.ndarray, list[float] | None]] = deque(maxlen=1 + params.fallback)
 
+    @classmethod
+    def memory(cls, params: RegisterParams) -> int:
+        """The pair and its fallbacks reach back over the last readable frames: a generous bound."""
+        return 8 * (1 + params.fallback)
+
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
         frame = inputs.get("frame")
         stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
