@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 from pipeline.errors import RunFailed, UserError
@@ -165,7 +166,7 @@ def cmd_stage(a: argparse.Namespace) -> int:
 
     from pipeline.keys import Namespace
     from pipeline.params import parse_sets, resolve
-    from pipeline.session import open_session
+    from pipeline.session import open_when_up
     from pipeline.stage import StageContext, StageRunner
     from stages.registry import load
 
@@ -182,11 +183,15 @@ def cmd_stage(a: argparse.Namespace) -> int:
     instance = a.instance or str(a.index)
     ctx = StageContext(ns=ns, input_ns=ns.with_variant(a.input_variant or a.variant), instance=instance,
                        index=a.index, count=a.instances, log_prefix=f"{cls.name}[{instance}]: ")
-    session = open_session("client", connect=[a.connect], config_file=a.zenoh_config)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_when_up("client", [a.connect], ctx.log, stop, config_file=a.zenoh_config)
+    if session is None:
+        return 0
     runner = StageRunner(cls, params, session, ctx, impl=impl, wait_for=[s for s in a.wait_for.split(",") if s],
                          resume=a.resume, state_dir=a.state_dir, restarts=a.restarts, rate=a.rate, live=a.live)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: runner.stop.set())
+    runner.stop = stop
     try:
         return runner.run()
     finally:

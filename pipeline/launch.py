@@ -1,14 +1,18 @@
 """``flapstitch launch FILE.toml``: start a router (optionally) and the stages a launch file lists, restart
-stages that crash, and stop everything on Ctrl-C.
+whatever crashes (stages resume losslessly, a router comes back and everyone reconnects), and stop
+everything on Ctrl-C.
 
 A launch file::
 
     [pipeline]
-    run = "flight01"               # key space fs/<run>/<variant>/...
+    run = "flight01"               # key space fs/<run>/<variant>/...; "*": serve every run that appears on
+                                   # the router (a ground station, flight after flight); "auto": a new run id
     variant = "main"
     connect = "tcp/127.0.0.1:7447" # router the stages join
     zenoh_config = "deploy/ground-client.json5"   # optional: credentials, TLS, ...
-    max_restarts = 5               # per stage instance
+    max_restarts = 5               # per stage instance (and for the router)
+    out = "out/ground"             # optional: per run, out/<run>/ gets logs, recording.mcap, summary.json
+    record = "full"                # with out: what the recording holds (full, lean, off)
 
     [router]                       # optional: run a router here too
     config = "deploy/ground-router.json5"         # and/or listen = ["tcp/0.0.0.0:7447"]
@@ -16,7 +20,7 @@ A launch file::
     [stages.register]
     instances = 2                  # shardable stages only
     impl = "stages.register.stage:RegisterStage"  # optional: another implementation (A/B)
-    set = { search = "diamond", block = 16 }
+    set = { search = "diamond", block = 16 }      # "{out}" in a value is the run's output folder
 """
 from __future__ import annotations
 
@@ -28,48 +32,85 @@ import threading
 import time
 import tomllib
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pipeline.errors import UserError
-from pipeline.keys import Namespace
+from pipeline.keys import Namespace, check_chunk, run_wildcard
 from pipeline.params import parse_sets, resolve
-from pipeline.processes import spawn, stage_command
+from pipeline.processes import Child, Supervisor, stage_command
+from pipeline.recorder import Recorder
+from pipeline.session import open_when_up
+from pipeline.tap import Tap
 from stages.registry import ORDER, load
 
 SECTIONS = {"pipeline", "router", "stages"}
-PIPELINE_KEYS = {"run", "variant", "input_variant", "connect", "zenoh_config", "max_restarts", "log_dir"}
+PIPELINE_KEYS = {"run", "variant", "input_variant", "connect", "zenoh_config", "max_restarts", "log_dir", "out",
+                 "record", "stall_s"}
 ROUTER_KEYS = {"config", "listen"}
 STAGE_KEYS = {"instances", "impl", "set", "wait_for", "connect"}
+LEAN_SKIP = ("/denoise/frame", "/fuse/frame")
 
 
 @dataclass
-class Child:
-    """One supervised process: how to start it, the running process, and how often it was restarted."""
+class StageSpec:
+    """One stage of a launch file: what to start for a run, ``instances`` times."""
 
     name: str
-    cmd: list[str]
-    log: Path | None
-    proc: subprocess.Popen | None = None
-    restarts: int = 0
-    finished: bool = False
-    handle: Any = None
-
-    def start(self) -> None:
-        """Start (or restart: a restarted stage resumes at the first seq it sees, see ``--resume``)."""
-        if self.handle:
-            self.handle.close()
-        cmd = self.cmd + (["--resume"] if self.restarts and "stage" in self.cmd else [])
-        self.proc, self.handle = spawn(cmd, self.log)
+    impl: str
+    values: dict[str, Any]
+    instances: int
+    wait_for: list[str] | None
+    connect: str
+    config: str | None
 
 
 @dataclass
 class Plan:
-    ns: Namespace
+    run: str
+    variant: str
     connect: str
     max_restarts: int
+    input_variant: str | None = None
     router: list[str] | None = None
-    stages: list[Child] = field(default_factory=list)
+    specs: list[StageSpec] = field(default_factory=list)
+    log_dir: Path | None = None
+    out: Path | None = None
+    record: str = "full"
+    stall_s: float = 20.0
+
+    @property
+    def serves(self) -> bool:
+        """A ground station: every run that appears on the router gets its stages."""
+        return self.run == "*"
+
+    def children(self, run: str) -> list[Child]:
+        """The stage processes of one run, ``{out}`` in parameter values replaced by its output folder."""
+        ns = Namespace(run, self.variant)
+        out = self.run_dir(run)
+        logs = (out / "logs") if out else self.log_dir
+        if logs:
+            logs.mkdir(parents=True, exist_ok=True)
+        kids = []
+        for spec in self.specs:
+            values = {k: v.replace("{out}", str(out or ".")) if isinstance(v, str) else v
+                      for k, v in spec.values.items()}
+            for i in range(spec.instances):
+                cmd = stage_command(spec.impl, connect=spec.connect, ns=ns, input_variant=self.input_variant,
+                                    instance=str(i), index=i, count=spec.instances, values=values,
+                                    wait_for=spec.wait_for, config=spec.config,
+                                    state_dir=(out or logs or Path(".")) / ".state")
+                kids.append(Child(f"{spec.name}/{i}", cmd, logs / f"{spec.name}-{i}.log" if logs else None))
+        return kids
+
+    def run_dir(self, run: str) -> Path | None:
+        return self.out / run if self.out and self.serves else self.out
+
+    @property
+    def stages(self) -> list[Child]:
+        """The stage processes of a launch file with a fixed run (what ``--check`` and tests look at)."""
+        return self.children(self.run if not self.serves else "check")
 
 
 def _check_keys(where: str, table: Any, valid: set[str]) -> dict[str, Any]:
@@ -92,12 +133,20 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
         raise UserError(f"launch file {file} is not valid TOML: {exc}") from None
     _check_keys("launch file", doc, SECTIONS)
     pipe = _check_keys("pipeline", doc.get("pipeline", {}), PIPELINE_KEYS)
-    ns = Namespace(str(pipe.get("run", "demo")), str(pipe.get("variant", "main")))
+    run = str(pipe.get("run", "demo"))
+    if run == "auto":
+        run = datetime.now(timezone.utc).strftime("flight-%Y%m%d-%H%M%S")
+    if run != "*":
+        check_chunk("run", run)
     connect = str(pipe.get("connect", "tcp/127.0.0.1:7447"))
-    log_dir = Path(pipe["log_dir"]) if "log_dir" in pipe else None
-    if log_dir:
-        log_dir.mkdir(parents=True, exist_ok=True)
-    plan = Plan(ns=ns, connect=connect, max_restarts=int(pipe.get("max_restarts", 5)))
+    record = str(pipe.get("record", "full"))
+    if record not in ("full", "lean", "off"):
+        raise UserError(f"pipeline.record = {record!r}: one of full, lean, off")
+    plan = Plan(run=run, variant=check_chunk("variant", str(pipe.get("variant", "main"))), connect=connect,
+                max_restarts=int(pipe.get("max_restarts", 5)), input_variant=pipe.get("input_variant"),
+                log_dir=Path(pipe["log_dir"]) if "log_dir" in pipe else None,
+                out=Path(pipe["out"]) if "out" in pipe else None, record=record,
+                stall_s=float(pipe.get("stall_s", 20.0)))
     if "router" in doc:
         r = _check_keys("router", doc["router"], ROUTER_KEYS)
         plan.router = [sys.executable, "-m", "pipeline.cli", "router"]
@@ -110,24 +159,21 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
     overrides = parse_sets(sets, list(stages))
     names = [s for s in ORDER if s in stages]
     counts = {s: _instances(s, _check_keys(f"stages.{s}", stages[s], STAGE_KEYS)) for s in names}
+    config = _beside(path, pipe["zenoh_config"]) if "zenoh_config" in pipe else None
     for name in names:
-        spec = _check_keys(f"stages.{name}", stages[name], STAGE_KEYS)
+        spec = stages[name]
         cls, impl = load(str(spec.get("impl", name)))
         values = dict(spec.get("set", {}))
         values.update(overrides.get(name, {}))
-        resolve(name, cls.Params, values)
+        resolve(name, cls.Params, {k: v.replace("{out}", ".") if isinstance(v, str) else v for k, v in values.items()})
         n = counts[name]
         if n > 1 and not cls.shardable:
             raise UserError(f"stages.{name}.instances = {n}: stage {name} is sequential, run one instance")
         wait_for = spec.get("wait_for", [f"{s}/{i}" for s in names if s != name for i in range(counts[s])]
                             if not cls.inputs else None)  # every instance, so none misses the first frames
-        for i in range(n):
-            cmd = stage_command(spec.get("impl", name), connect=str(spec.get("connect", connect)), ns=ns,
-                                input_variant=pipe.get("input_variant"), instance=str(i), index=i, count=n,
-                                values=values, wait_for=wait_for,
-                                config=_beside(path, pipe["zenoh_config"]) if "zenoh_config" in pipe else None)
-            plan.stages.append(Child(f"{name}/{i}", cmd, log_dir / f"{name}-{i}.log" if log_dir else None))
-    if not plan.stages and not plan.router:
+        plan.specs.append(StageSpec(name, str(spec.get("impl", name)), values, n, wait_for,
+                                    str(spec.get("connect", connect)), config))
+    if not plan.specs and not plan.router:
         raise UserError(f"launch file {file} starts nothing: add a [router] or [stages.<name>] table")
     return plan
 
@@ -164,56 +210,161 @@ def _wait_port(endpoint: str, proc: subprocess.Popen, timeout: float = 20.0) -> 
     raise UserError(f"the router did not open {endpoint} within {timeout:.0f} s")
 
 
+class Flight:
+    """One run's stages, supervised; with ``out``, also its recording, progress and summary.json."""
+
+    def __init__(self, plan: Plan, run: str, session, say: Callable[[str], None]) -> None:
+        from pipeline.stitch import Watch  # the orchestrator's view of a run: statuses, progress, the end
+        self.run = run
+        self.say = say
+        self.ns = Namespace(run, plan.variant)
+        self.out = plan.run_dir(run)
+        self.stall_s = plan.stall_s
+        self.t0 = time.monotonic()
+        self.sup = Supervisor(plan.max_restarts, lambda text: say(f"{self._label}{text}"))
+        self.watch = Watch(self.ns)
+        self.recorder = Recorder(self.out / "recording.mcap", skip=LEAN_SKIP if plan.record == "lean" else ()) \
+            if self.out and plan.record != "off" else None
+        self.tap = Tap(session, run_wildcard(run), self._on_message) if session is not None else None
+        self.failed = False
+        self._shown = -1
+        self._progress_at = self._summary_at = self._moved_at = time.monotonic()
+        for child in plan.children(run):
+            self.sup.start(child)
+            say(f"{self._label}started {child.name} (pid {child.proc.pid})")
+
+    @property
+    def _label(self) -> str:
+        return f"{self.run}: " if self.out and self.out.name == self.run else ""
+
+    def _on_message(self, key: str, payload: bytes) -> None:
+        if self.recorder:
+            self.recorder.write(key, payload)
+        self.watch.on_message(key, payload)
+
+    def poll(self) -> bool:
+        """Restart what crashed, show progress, say what is stuck; True once every stage has finished."""
+        for child in self.sup.poll():
+            self.failed = True
+        now = time.monotonic()
+        if self.watch.updates != self._shown:
+            self._shown, self._moved_at = self.watch.updates, now
+        if now - self._progress_at > 2.0 and self.watch.updates:
+            self._progress_at = now
+            self.say(f"{self._label}{self.watch.updates} frames placed")
+        if now - self._moved_at > self.stall_s and self.watch.statuses:
+            self._moved_at = now
+            self.say(f"{self._label}no progress for {self.stall_s:.0f} s: {self._stuck()}")
+        if self.out and now - self._summary_at > 2.0:
+            self._summary_at = now
+            self.write_summary("running")
+        return bool(self.sup.children) and all(c.finished for c in self.sup.children)
+
+    def _stuck(self) -> str:
+        """The instance furthest behind and what it waits for (from the heartbeats)."""
+        st = self.watch.statuses
+        running = {k: v for k, v in st.items() if v.state in ("starting", "running")}
+        if not running:
+            return "no stage is running"
+        name, behind = min(running.items(), key=lambda kv: kv[1].counters.get("position", 0))
+        ahead = max(v.counters.get("position", 0) for v in running.values())
+        return (f"{name} waits at seq {behind.counters.get('position', 0)} while the furthest stage is at {ahead}"
+                if ahead > behind.counters.get("position", 0) else f"every stage waits at seq {ahead} for input")
+
+    def write_summary(self, ended: str) -> None:
+        from pipeline.stitch import summarise, write_json
+        summary = summarise(self.watch, time.monotonic() - self.t0, self.sup, self.recorder)
+        summary.update(run=self.run, ended=ended)
+        if self.out:
+            self.out.mkdir(parents=True, exist_ok=True)
+            write_json(self.out / "summary.json", summary)
+
+    def close(self, ended: str) -> None:
+        self.sup.stop_all()
+        if self.tap:
+            self.tap.close()
+        if self.recorder:
+            self.recorder.close()
+        if self.out:
+            self.write_summary(ended)
+        restarts = self.sup.restarts()
+        self.say(f"run {self.run} ended: {ended}" + (f"; restarts: {restarts}" if restarts else ""))
+
+
+def _runs_appearing(session, plan: Plan, known: set[str]) -> list[str]:
+    """Runs on the router with a live stage that is not one of ours (the airborne capture)."""
+    ours = {spec.name for spec in plan.specs}
+    replies = session.liveliness().get(f"fs/*/{plan.variant}/alive/*/*", timeout=1.0)
+    runs = []
+    for r in replies:
+        if r.ok is None:
+            continue
+        parts = str(r.ok.key_expr).split("/")
+        if parts[4] not in ours and parts[1] not in known and parts[1] not in runs:
+            runs.append(parts[1])
+    return sorted(runs)
+
+
 def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
-    """Start everything, restart crashed stages (up to ``max_restarts`` each), return when every stage has
-    finished its stream or ``stop`` is set. Exit code 0, or 1 when a stage gave up."""
-    router = None
+    """Start everything, restart what crashes, return when every stage has finished its stream (a fixed
+    run) or ``stop`` is set. Exit code 0, or 1 when a stage gave up."""
+    def say(text: str) -> None:
+        print(f"launch: {text}", file=out, flush=True)
+
+    router: Child | None = None
+    router_restarts = 0
+    flights: dict[str, Flight] = {}
+    done: set[str] = set()
     failed = False
+    session = None
     try:
         if plan.router:
             router = Child("router", plan.router, None)
             router.start()
             _wait_port(plan.connect, router.proc)
-            print(f"launch: router up on {plan.connect}", file=out, flush=True)
-        for child in plan.stages:
-            child.start()
-            print(f"launch: started {child.name} (pid {child.proc.pid})", file=out, flush=True)
+            say(f"router up on {plan.connect}")
+        session = open_when_up("client", [plan.connect], say, stop)
+        if session is None:
+            return 0
+        if not plan.serves and plan.specs:
+            flights[plan.run] = Flight(plan, plan.run, session, say)
+        elif plan.serves:
+            say(f"serving every run on {plan.connect}; waiting for a flight (start the airborne side)")
+        last_look = 0.0
         while not stop.wait(0.2):
             if router and router.proc.poll() is not None:
-                print(f"launch: the router exited with code {router.proc.returncode}; stopping", file=out)
-                return 1
-            for child in plan.stages:
-                code = None if child.finished else child.proc.poll()
-                if code is None:
-                    continue
-                if code == 0:
-                    child.finished = True
-                    print(f"launch: {child.name} finished", file=out, flush=True)
-                elif child.restarts < plan.max_restarts:
-                    child.restarts += 1
-                    child.start()
-                    print(f"launch: {child.name} exited with code {code}; restarted (pid {child.proc.pid}, "
-                          f"restart {child.restarts} of {plan.max_restarts})", file=out, flush=True)
-                else:
-                    child.finished, failed = True, True
-                    print(f"launch: {child.name} exited with code {code} after {child.restarts} restarts; "
-                          "giving up on it", file=out, flush=True)
-            if plan.stages and all(c.finished for c in plan.stages):
+                if router_restarts >= plan.max_restarts:
+                    say(f"the router exited with code {router.proc.returncode} after {router_restarts} "
+                        "restarts; stopping")
+                    return 1
+                router_restarts += 1
+                code = router.proc.returncode
+                router.start()
+                say(f"the router exited with code {code}; restarted (pid {router.proc.pid}); the stages reconnect")
+            if plan.serves and time.monotonic() - last_look > 0.5:
+                last_look = time.monotonic()
+                for run in _runs_appearing(session, plan, done | set(flights)):
+                    say(f"flight {run} appeared; starting its stages")
+                    flights[run] = Flight(plan, run, session, say)
+            for run, flight in list(flights.items()):
+                if flight.poll():
+                    failed |= flight.failed
+                    flight.close("eos" if not flight.failed else "failed: a stage gave up")
+                    done.add(run)
+                    del flights[run]
+            if not plan.serves and not flights and plan.specs:
                 break
     finally:
-        for child in plan.stages + ([router] if router else []):
-            if child.proc and child.proc.poll() is None:
-                child.proc.terminate()
-        for child in plan.stages + ([router] if router else []):
-            if child.proc:
-                try:
-                    child.proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    child.proc.kill()
-            if child.handle:
-                child.handle.close()
-        restarts = {c.name: c.restarts for c in plan.stages if c.restarts}
-        print("launch: stopped" + (f"; restarts: {restarts}" if restarts else ""), file=out, flush=True)
+        for flight in flights.values():
+            flight.close("interrupted")
+        if router:
+            router.stop()
+            router.reap(10)
+        if session is not None:
+            session.close()
+        if router_restarts:
+            say(f"router restarts: {router_restarts}")
+        say("stopped")
     return 1 if failed else 0
 
 

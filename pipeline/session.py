@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 from pathlib import Path
 
 import zenoh
@@ -59,6 +60,26 @@ def open_session(mode: str = "client", *, connect: list[str] | None = None, list
                             "already in use; stop the other router or pick another port with --listen") from None
         target = ", ".join(connect or listen or ["the configured endpoints"])
         raise UserError(f"cannot open a Zenoh {mode} session on {target}: {msg}") from None
+
+
+def open_when_up(mode: str, connect: list[str], say, stop=None, *, config_file: str | None = None
+                 ) -> zenoh.Session | None:
+    """Open a session to a router that may not be up yet: say once what it waits for, and keep trying
+    (None if ``stop`` is set first)."""
+    said = False
+    while True:
+        try:
+            return open_session(mode, connect=connect, config_file=config_file)
+        except UserError as exc:
+            if "cannot open" not in str(exc):
+                raise
+            if not said:
+                say(f"waiting for the router at {', '.join(connect)} (is it started?)")
+                said = True
+        if stop is None:
+            time.sleep(1.0)
+        elif stop.wait(1.0):
+            return None
 
 
 def declare_barrier(session: zenoh.Session, key: str) -> zenoh.Queryable:

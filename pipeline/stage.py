@@ -250,7 +250,12 @@ class StageRunner:
             self._publish_status()
             beat.start()
             self.state = "running"
-            finished = self._run_source() if not self.cls.inputs else self._run_transform()
+            if self.cls.inputs:
+                finished = self._run_transform()
+            else:  # a source's stream ends where it stops, also when it is told to (a camera flight's end)
+                finished = self._run_source() or self.next_seq > 0
+                if self.stop.is_set():
+                    self.ctx.log(f"stopped: the stream ends after {self.next_seq} frames")
             if finished:
                 for out in self.adapter.finish():
                     self.publish(*out)

@@ -144,7 +144,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
         if ended.startswith("failed") and recorder:
             summary["rebuild"] = f"flapstitch replay {recorder.path} -o {out}-replay"
-        _write_json(out / "summary.json", summary)
+        write_json(out / "summary.json", summary)
         return summary
 
     try:
@@ -210,7 +210,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     return summary
 
 
-def _write_json(path: Path, doc: dict[str, Any]) -> None:
+def write_json(path: Path, doc: dict[str, Any]) -> None:
     """Replace ``path`` atomically with ``doc`` as indented JSON."""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")

@@ -31,26 +31,43 @@ def test_launch_files_are_valid(name):
     assert plan.stages and plan.router
 
 
-def test_ground_and_airborne_launch_files_stitch_the_sample(tmp_path):
+def test_one_ground_station_serves_two_flights_of_the_airborne_launch_file_in_a_row(tmp_path):
+    """The shipped files as they are (ports moved to free ones): the ground side stays up and gives each
+    flight its own folder with complete outputs; the airborne side may start first and waits."""
     ground_port, air_port = free_tcp_port(), free_tcp_port()
     for p in DEPLOY.iterdir():
         text = p.read_text().replace("7447", str(ground_port)).replace("7448", str(air_port))
         text = text.replace('"out/ground"', json.dumps(str(tmp_path / "ground")))
         text = text.replace('"recordings/', '"' + str(ROOT / "recordings") + "/")
         (tmp_path / p.name).write_text(text)
-    ground = flapstitch("launch", str(tmp_path / "ground.toml"))
-    air = None
+    air = flapstitch("launch", str(tmp_path / "airborne.toml"))  # first: it waits for the ground
+    ground = None
     try:
         time.sleep(2.0)
+        ground = flapstitch("launch", str(tmp_path / "ground.toml"))
+        _, air_err = air.communicate(timeout=120)
+        assert air.returncode == 0, air_err
+        assert "waiting for" in air_err
+        time.sleep(1.5)  # a new run id: the clock's second has changed
         air = flapstitch("launch", str(tmp_path / "airborne.toml"))
         _, air_err = air.communicate(timeout=120)
         assert air.returncode == 0, air_err
-        _, ground_err = ground.communicate(timeout=120)
+        deadline = time.monotonic() + 60
+        while len(list((tmp_path / "ground").glob("*/summary.json"))) < 2 or not all(
+                json.loads(s.read_text())["ended"] == "eos" for s in (tmp_path / "ground").glob("*/summary.json")):
+            assert time.monotonic() < deadline, list((tmp_path / "ground").glob("*/*"))
+            time.sleep(0.2)
+        flights = sorted((tmp_path / "ground").iterdir())
+        assert len(flights) == 2 and all(f.name.startswith("flight-") for f in flights)
+        for flight in flights:
+            records = (flight / "transforms.jsonl").read_text().splitlines()
+            assert len(records) == 120 and all(json.loads(r)["status"] == "ok" for r in records)
+            assert (flight / "recording.mcap").stat().st_size > 0 and list((flight / "logs").glob("*.log"))
+        assert ground.poll() is None  # still serving
+        ground.send_signal(2)
+        _, ground_err = ground.communicate(timeout=60)
         assert ground.returncode == 0, ground_err
         assert re.search(r"started register/1", ground_err)
-        records = (tmp_path / "ground" / "transforms.jsonl").read_text().splitlines()
-        assert len(records) == 120
-        assert all(json.loads(r)["status"] == "ok" for r in records)
     finally:
         for proc in (ground, air):
             if proc is not None and proc.poll() is None:

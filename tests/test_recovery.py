@@ -1,0 +1,228 @@
+"""Faults on the real path: stage processes, the router and the orchestrator SIGKILLed mid-run, Ctrl-C. A
+run with crashes gives the outputs of a clean run; every ending leaves a valid map of what was placed."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import AIRPLANE, flapstitch, need
+from pipeline.keys import Namespace
+from pipeline.session import free_tcp_port, open_session
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> Path:
+    """A clean stitch of airplane01: what every faulty run must reproduce."""
+    out = tmp_path_factory.mktemp("clean") / "run"
+    proc = flapstitch("stitch", str(need(AIRPLANE)), "-o", str(out), "--record", "off", "--run", "clean")
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    return out
+
+
+def stage_pid(run: str, name: str, instance: str = "0", timeout: float = 30.0) -> int:
+    """The pid of stage instance ``name/instance`` of run ``run`` (found in /proc, as an operator would)."""
+    deadline = time.monotonic() + timeout
+    pattern = re.compile(rf"pipeline\.cli stage {name} .*--run {run} .*--instance {instance} ")
+    while time.monotonic() < deadline:
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if pattern.search(cmd + " "):
+                return int(pid)
+        time.sleep(0.05)
+    raise AssertionError(f"no process for {name}/{instance} of run {run}")
+
+
+class Lines:
+    """The stderr lines of a process, collected on a thread."""
+
+    def __init__(self, proc) -> None:
+        self.lines: list[str] = []
+        self.thread = threading.Thread(target=lambda: self.lines.extend(iter(proc.stderr.readline, "")),
+                                       daemon=True)
+        self.thread.start()
+
+    def placed(self) -> int:
+        found = [int(m.group(1)) for line in list(self.lines) if (m := re.search(r"\] (\d+)/\d+ frames", line))]
+        return max(found, default=0)
+
+    def wait_placed(self, n: int, timeout: float = 120.0) -> int:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.placed() >= n:
+                return self.placed()
+            time.sleep(0.02)
+        raise AssertionError(f"never placed {n} frames: {self.lines[-5:]}")
+
+
+def assert_same_outputs(a: Path, b: Path) -> None:
+    assert (a / "transforms.jsonl").read_text() == (b / "transforms.jsonl").read_text()
+    ma, mb = cv2.imread(str(a / "mosaic.png")), cv2.imread(str(b / "mosaic.png"))
+    assert ma.shape == mb.shape and np.array_equal(ma, mb)
+
+
+KILLS = [("capture", "0", 1), ("denoise", "0", 1), ("register", "0", 1), ("register", "1", 2), ("fuse", "0", 1),
+         ("mosaic", "0", 1)]
+
+
+@pytest.mark.parametrize("stage,instance,instances", KILLS, ids=[f"{s}{i}of{n}" for s, i, n in KILLS])
+def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(clean, tmp_path, stage, instance,
+                                                                             instances):
+    run = f"kill-{stage}-{instance}"
+    out = tmp_path / "run"
+    proc = flapstitch("stitch", str(AIRPLANE), "-o", str(out), "--record", "off", "--run", run,
+                      "--instances", f"register={instances}")
+    lines = Lines(proc)
+    try:
+        for point in (30, 120, 210):  # frames placed (of 300) when the stage is killed
+            lines.wait_placed(point)
+            os.kill(stage_pid(run, stage, instance), signal.SIGKILL)
+            time.sleep(0.3)  # the next kill hits the restarted process, not the dying one
+        proc.wait(240)
+        lines.thread.join(5)
+        assert proc.returncode == 0, lines.lines[-5:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"] == "eos" and summary["frames_placed"] == 300
+    assert summary["restarts"] == {f"{stage}/{instance}": 3}
+    assert summary["lost"] == {}
+    assert_same_outputs(clean, out)
+
+
+def launch_file(tmp_path: Path, port: int, run: str, out: Path, instances: int = 1) -> Path:
+    f = tmp_path / "flight.toml"
+    f.write_text(f"""
+[pipeline]
+run = "{run}"
+connect = "tcp/127.0.0.1:{port}"
+max_restarts = 5
+out = "{out}"
+record = "off"
+
+[router]
+listen = ["tcp/127.0.0.1:{port}"]
+
+[stages.capture]
+set = {{ source = "{AIRPLANE}" }}
+[stages.denoise]
+[stages.register]
+instances = {instances}
+[stages.fuse]
+[stages.mosaic]
+set = {{ output_dir = "{{out}}" }}
+""")
+    return f
+
+
+class Placed:
+    """Counts the distinct frames a run's mosaic has placed, from the bus."""
+
+    def __init__(self, endpoint: str, run: str) -> None:
+        self.seqs: set[int] = set()
+        self.session = open_session("client", connect=[endpoint])
+        key = Namespace(run, "main").key("mosaic", "update")
+        self.sub = self.session.declare_subscriber(key, lambda s: self.seqs.add(_seq(s.payload.to_bytes())))
+
+    def wait(self, n: int, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.seqs) < n:
+            assert time.monotonic() < deadline, f"only {len(self.seqs)} frames placed"
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def _seq(payload: bytes) -> int:
+    from schemas import MosaicUpdate, decode
+    return decode(payload, MosaicUpdate).seq
+
+
+def router_pid(launcher: int) -> int:
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                stat = Path(f"/proc/{pid}/stat").read_text().split()
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if int(stat[3]) == launcher and b"router" in cmd:
+                return int(pid)
+    raise AssertionError("the launcher runs no router")
+
+
+@pytest.mark.parametrize("victim", ["register", "mosaic", "router"])
+def test_launch_survives_three_sigkills_and_gives_the_clean_outputs(clean, tmp_path, victim):
+    port, run, out = free_tcp_port(), f"launch-{victim}", tmp_path / "out"
+    proc = flapstitch("launch", str(launch_file(tmp_path, port, run, out)))
+    lines = Lines(proc)
+    placed = None
+    try:
+        deadline = time.monotonic() + 60
+        while not any("router up" in line for line in lines.lines):
+            assert time.monotonic() < deadline and proc.poll() is None, lines.lines
+            time.sleep(0.05)
+        placed = Placed(f"tcp/127.0.0.1:{port}", run)
+        for point in (30, 120, 210):
+            placed.wait(point)
+            pid = router_pid(proc.pid) if victim == "router" else stage_pid(run, victim)
+            os.kill(pid, signal.SIGKILL)
+            time.sleep(1.0 if victim == "router" else 0.3)
+        assert proc.wait(240) == 0, lines.lines[-8:]
+        lines.thread.join(5)
+    finally:
+        if placed:
+            placed.close()
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(lines.lines)
+    assert ("router restarts: 3" in text) if victim == "router" else (f"'{victim}/0': 3" in text), text[-2000:]
+    assert_same_outputs(clean, out)
+    assert json.loads((out / "summary.json").read_text())["ended"] == "eos"
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "sigkill"])
+def test_an_interrupted_paced_run_leaves_the_map_of_every_frame_placed(tmp_path, how):
+    out = tmp_path / "run"
+    proc = flapstitch("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "1", "--run", f"stop-{how}")
+    lines = Lines(proc)
+    try:
+        before = lines.wait_placed(150)  # half way, at the camera's own 25 fps
+        proc.send_signal(signal.SIGINT if how == "ctrl-c" else signal.SIGKILL)
+        code = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == (130 if how == "ctrl-c" else -9)
+    deadline = time.monotonic() + 30  # after a SIGKILL the stages save on their own (they outlive no parent)
+    while not (out / "transforms.jsonl").is_file() or \
+            len((out / "transforms.jsonl").read_text().splitlines()) < before:
+        assert time.monotonic() < deadline, "the outputs were not written"
+        time.sleep(0.2)
+    time.sleep(1.0)
+    records = [json.loads(r) for r in (out / "transforms.jsonl").read_text().splitlines()]
+    assert len(records) >= before and len(records) < 300
+    assert [r["seq"] for r in records] == list(range(len(records)))
+    assert all(r["status"] == "ok" for r in records)
+    mosaic = cv2.imread(str(out / "mosaic.png"))
+    assert mosaic is not None and mosaic.shape[0] > 240 and mosaic.shape[1] > 320
+    if how == "ctrl-c":
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["ended"] == "interrupted"
