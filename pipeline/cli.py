@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sources: comma-separated stages (any instance) or stage/i to wait for")
     p.add_argument("--resume", action="store_true",
                    help="a restart: rebuild state from the checkpoint or the upstream caches and go on")
+    p.add_argument("--linger", action="store_true",
+                   help="after the end of stream, stay until stopped: a consumer that restarts late still finds "
+                        "this instance's publication caches (launch and stitch stop it when the run has ended)")
     p.add_argument("--state-dir", help="where this instance keeps its checkpoint (stateful stages)")
     p.add_argument("--restarts", type=int, default=0, help="how often this instance was restarted (reported)")
     p.add_argument("--rate", type=float, help="sources: pace by capture stamps at this factor (1 = real time)")
@@ -190,7 +193,8 @@ def cmd_stage(a: argparse.Namespace) -> int:
     if session is None:
         return 0
     runner = StageRunner(cls, params, session, ctx, impl=impl, wait_for=[s for s in a.wait_for.split(",") if s],
-                         resume=a.resume, state_dir=a.state_dir, restarts=a.restarts, rate=a.rate, live=a.live)
+                         resume=a.resume, state_dir=a.state_dir, restarts=a.restarts, rate=a.rate, live=a.live,
+                         linger=a.linger)
     runner.stop = stop
     try:
         return runner.run()

@@ -258,7 +258,9 @@ class Flight:
         if self.out and now - self._summary_at > 2.0:
             self._summary_at = now
             self.write_summary("running")
-        return bool(self.sup.children) and all(c.finished for c in self.sup.children)
+        st = self.watch.statuses
+        return bool(self.sup.children) and all(
+            c.finished or (c.name in st and st[c.name].state == "finished") for c in self.sup.children)
 
     def _stuck(self) -> str:
         """The instance furthest behind and what it waits for (from the heartbeats)."""

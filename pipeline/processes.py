@@ -37,7 +37,7 @@ def set_items(stage: str, values: dict[str, Any]) -> list[str]:
 def stage_command(name: str, *, connect: str, ns: Namespace, input_variant: str | None = None,
                   instance: str = "0", index: int = 0, count: int = 1, values: dict[str, Any] | None = None,
                   wait_for: list[str] | None = None, config: str | None = None, state_dir: Path | None = None,
-                  rate: float | None = None, live: bool = False) -> list[str]:
+                  rate: float | None = None, live: bool = False, linger: bool = True) -> list[str]:
     cmd = [sys.executable, "-m", "pipeline.cli", "stage", name, "--connect", connect, "--run", ns.run,
            "--variant", ns.variant, "--instance", instance, "--index", str(index), "--instances", str(count)]
     if input_variant:
@@ -52,6 +52,8 @@ def stage_command(name: str, *, connect: str, ns: Namespace, input_variant: str 
         cmd += ["--rate", str(rate)]
     if live:
         cmd += ["--live"]
+    if linger:  # the orchestrator stops the stages once the whole run has ended
+        cmd += ["--linger"]
     return cmd + set_items(name, values or {})
 
 

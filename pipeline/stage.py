@@ -20,7 +20,8 @@ import sys
 import threading
 import time
 from pathlib import Path
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar, Iterable, Iterator
 
 import msgspec
@@ -58,10 +59,17 @@ class StageContext:
     index: int = 0
     count: int = 1
     log_prefix: str = ""
+    alive: set[int] | None = None  # indexes of the live instances of this stage (None: not watched)
 
     def owns(self, seq: int) -> bool:
-        """Whether this instance computes ``seq`` (instances share seqs round-robin)."""
-        return seq % self.count == self.index
+        """Whether this instance computes ``seq``: instances share seqs round-robin, and the lowest live
+        instance takes over the share of one that is down until it is back (any instance computes the same
+        output, so a seq computed twice is a duplicate that consumers drop)."""
+        owner = seq % self.count
+        if owner == self.index:
+            return True
+        alive = self.alive
+        return alive is not None and owner not in alive and self.index == min(alive | {self.index})
 
     def log(self, text: str) -> None:
         print(f"{self.log_prefix}{text}", file=sys.stderr, flush=True)
@@ -131,6 +139,20 @@ class Stage:
         """Release resources (files, devices); called once, also after a failure."""
 
 
+def _common_start(seen: dict[str, set[int]]) -> int | None:
+    """The first seq from which every input's history is complete up to its newest (a restarted upstream
+    instance's cache can leave holes further back), or None while some input has nothing."""
+    starts = []
+    for seqs in seen.values():
+        if not seqs:
+            return None
+        start = max(seqs)
+        while start - 1 in seqs:
+            start -= 1
+        starts.append(start)
+    return max(starts)
+
+
 @dataclass
 class _Timing:
     ms: list[float] = field(default_factory=list)
@@ -152,7 +174,7 @@ class StageRunner:
                  impl: str, wait_for: list[str] | None = None, heartbeat_s: float = 1.0,
                  queue_size: int = 64, max_pending: int = 4096, resume: bool = False, window: int = 128,
                  state_dir: str | None = None, checkpoint_every: int = 64, restarts: int = 0,
-                 rate: float | None = None, live: bool = False) -> None:
+                 rate: float | None = None, live: bool = False, linger: bool = False) -> None:
         self.cls = adapter_cls
         self.params = params
         self.session = session
@@ -172,6 +194,7 @@ class StageRunner:
             if state_dir else None
         self.rate = rate
         self.live = live
+        self.linger = linger  # after the end of stream, stay (serving the caches) until stopped
         self.restart_grace_s = 8.0  # how long a missing seq's dead producers get to come back
         self._sink_seq = -1
         self._sink_cv = threading.Condition()
@@ -186,6 +209,10 @@ class StageRunner:
         self.timing = _Timing()
         self.state = "starting"
         self.next_seq = 0  # the stream position: seqs below it are done (delivered, or produced)
+        # a sharded stage keeps its recent inputs, to recompute what a sibling that went down had not sent
+        self._recent: deque[tuple[int, dict[str, Message]]] = deque(maxlen=self.depth)
+        self._down: deque[tuple[int, float]] = deque()  # siblings whose token went away, and when
+        self._finished: set[int] = set()  # siblings that ended their stream (not down: done)
         self.adapter: Stage | None = None
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
@@ -244,6 +271,7 @@ class StageRunner:
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
                                                                                   self.ctx.instance))
         barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
+        siblings = self._watch_siblings() if self.ctx.count > 1 else None
         beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
         finished = False
         try:
@@ -262,6 +290,9 @@ class StageRunner:
                 self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance,
                                                 count=self.next_seq))
             self.state = "finished" if finished else "stopped"
+            if finished and self.linger:  # the caches stay up for a consumer that may still restart
+                self._publish_status()
+                self.stop.wait()
         finally:
             self.stop.set()
             if not finished:
@@ -272,12 +303,39 @@ class StageRunner:
             if finished and self.state_file:
                 self.state_file.unlink(missing_ok=True)
             barrier.undeclare()
+            for sub in siblings or ():
+                sub.undeclare()
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
             for pub in self._pubs.values():
                 pub.undeclare()
         return 0
+
+    def _watch_siblings(self) -> list[Any]:
+        """Keep ``ctx.alive`` (the live instances of this stage, by index) from their liveliness tokens, and
+        which of them ended their stream (their token goes away then too, but nothing is left to do)."""
+        self.ctx.alive = set(range(self.ctx.count))  # started together; a token that goes away says otherwise
+
+        def on_eos(sample: zenoh.Sample) -> None:
+            try:
+                name = decode(sample.payload.to_bytes(), EndOfStream).instance
+            except DecodeError:
+                return
+            if name.isdigit():
+                self._finished.add(int(name))
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            if not name.isdigit():
+                return
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._down.append((int(name), time.monotonic()))  # decided in the main loop, see _take_over
+            else:
+                self.ctx.alive = set(self.ctx.alive or ()) | {int(name)}
+        return [self.session.liveliness().declare_subscriber(self.ctx.ns.liveliness_key(self.cls.name, "*"),
+                                                             on_token),
+                self.session.declare_subscriber(self.ctx.ns.key(self.cls.name, "eos"), on_eos)]
 
     def _subscribe(self) -> list[Any]:
         """One subscriber per upstream stage, on all its outputs and its end of stream: one publisher
@@ -442,6 +500,8 @@ class StageRunner:
         while not self.stop.is_set():
             if len(totals) == len(by_stage) and next_seq >= min(totals.values()):
                 return True
+            while self._down and time.monotonic() - self._down[0][1] > 0.5:  # its end of stream had time
+                self._take_over(self._down.popleft()[0])
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.2)
             except queue.Empty:
@@ -492,13 +552,16 @@ class StageRunner:
     def _hole(self, next_seq: int, pending: dict[int, dict[str, Message]], totals: dict[str, int],
               by_stage: set[str], names: set[str]) -> bool:
         """Whether the stream stands at a seq that may never come: later seqs (or every end of stream) are
-        here, and no producer of the missing input is alive to send it (a restart gets its grace)."""
-        ended = len(totals) == len(by_stage)
-        if not ended and not (self._missed and any(s > next_seq for s in pending)):
+        here, and the transport reported a loss or no producer of the missing input is alive to send it
+        (a restart gets its grace)."""
+        ahead = any(s > next_seq for s in pending)
+        if len(totals) < len(by_stage) and not ahead:
             return False
+        if self._missed and ahead:
+            return True
         got = pending.get(next_seq, {})
         missing = {inp.stage for inp in self.cls.inputs if inp.name not in got}
-        return bool(self._missed) or not any(self._alive(stage) for stage in missing)
+        return not any(self._alive(stage) for stage in missing)
 
     def _resume(self, pending: dict[int, dict[str, Message]], totals: dict[str, int], names: set[str]) -> int:
         """A restart: restore the checkpoint (a stage with whole-stream memory) or collect the upstream
@@ -511,7 +574,7 @@ class StageRunner:
                 self.adapter.restore(state["adapter"])
                 self.ctx.log(f"resuming from the checkpoint at seq {self.next_seq}")
             return 0
-        first: dict[str, int] = {}
+        seen: dict[str, set[int]] = {name: set() for name in names}
         positions: dict[str, int] = {}
 
         def on_status(sample: zenoh.Sample) -> None:
@@ -524,13 +587,18 @@ class StageRunner:
         statuses = self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status)
         t_start = time.monotonic()
         quiet_since = None
-        while not self.stop.is_set():  # the caches arrive as history; collect them before deciding
+        base = None
+        while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.1)
             except queue.Empty:
-                quiet_since = quiet_since or time.monotonic()
-                waited = time.monotonic() - t_start > 1.5  # a heartbeat of every other stage has come by
-                if waited and (first and time.monotonic() - quiet_since > 0.3 or time.monotonic() - quiet_since > 3):
+                now = time.monotonic()
+                quiet_since = quiet_since or now
+                base = _common_start(seen)
+                done = min(positions.values()) if positions else None
+                settled = now - t_start > 1.5 and now - quiet_since > 0.3  # every heartbeat has come by too
+                if settled and (base is None and now - quiet_since > 3 or
+                                base is not None and (done is None or base <= done)) or now - t_start > 15:
                     break
                 continue
             quiet_since = None
@@ -541,15 +609,17 @@ class StageRunner:
             if msg is not None:
                 seq = msg.seq  # type: ignore[attr-defined]
                 assert inp is not None
-                first[inp.name] = min(first.get(inp.name, seq), seq)
+                seen[inp.name].add(seq)
                 pending.setdefault(seq, {})[inp.name] = msg
         statuses.undeclare()
-        base = max(first.values()) if len(first) == len(names) else 0
+        base = _common_start(seen) or 0
         for seq in [s for s in pending if s < base]:
             del pending[seq]
         self.next_seq = base
-        # below every other stage's position, every consumer has its input already: only observe those
-        done = min(positions.values()) if positions else 0
+        # below every other stage's position, every consumer has its input already: only observe those (if
+        # every live instance has told its position; a consumer that has not could still lack any of them)
+        others = {a for a in self._alive() if not a.startswith(f"{self.cls.name}/")}
+        done = min(positions.values()) if positions and others <= set(positions) else 0
         start = max(base + (self.memory if base else 0), done)
         self.ctx.log(f"resuming at seq {base}" + (f", publishing from seq {start}" if start > base else ""))
         return start
@@ -577,6 +647,29 @@ class StageRunner:
         tmp.write_bytes(data)
         os.replace(tmp, self.state_file)
         self.adapter.save("running")
+
+    def _take_over(self, index: int) -> None:
+        """A sibling went down: if this is the lowest live instance, recompute the sibling's seqs among the
+        recent inputs (what it had not sent yet is among them) with a fresh adapter that first re-observes
+        the ``memory`` seqs before; its later seqs this instance owns until it is back (``ctx.owns``)."""
+        if index in self._finished or f"{self.cls.name}/{index}" in self._alive(self.cls.name):
+            return  # it ended its stream, or it is back already
+        alive = (self.ctx.alive or set()) - {index}
+        self.ctx.alive = alive
+        if self.ctx.index != min(alive | {self.ctx.index}) or self.memory is None:
+            return
+        recent = list(self._recent)
+        self.ctx.log(f"instance {index} is down: recomputing its seqs of the last {len(recent)} and taking "
+                     "over its share until it is back")
+        shadow = self.cls(self.params, replace(self.ctx, index=index, alive=None))
+        start = recent[0][0] + self.memory if recent and recent[0][0] > 0 else 0
+        for seq, inputs in recent:
+            outs = list(shadow.process(seq, inputs, seq % self.ctx.count == index and seq >= start))
+            with self._lock:
+                for out in outs:
+                    self.publish(*out)
+        self.counters["taken_over"] = self.counters.get("taken_over", 0) + 1
+        shadow.close()
 
     def _deliver_ready(self, next_seq: int, pending: dict[int, dict[str, Message]], names: set[str],
                        observe_until: int = 0) -> int:
@@ -611,5 +704,7 @@ class StageRunner:
                 self.timing.add(time.perf_counter() - t0)
                 self.counters["processed"] += 1
             self.next_seq = seq + 1
+        if self.ctx.count > 1:
+            self._recent.append((seq, inputs))
         if self.memory is None and self.state_file and self.next_seq % self.checkpoint_every == 0:
             self._checkpoint()

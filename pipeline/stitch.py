@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -186,13 +185,15 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 last_summary = now
             watch.done.wait(0.1)
         progress.update(watch.updates)
-        _join(sup, 30.0)
         ended = "eos"
     except KeyboardInterrupt:
         ended = "interrupted"
         raise
     except (RunFailed, UserError) as exc:
         ended = f"failed: {exc}"
+        if recorder and isinstance(exc, RunFailed):
+            raise RunFailed(f"{exc}; what was recorded can rebuild the run: flapstitch replay {recorder.path} "
+                            f"-o {out}-replay") from None
         raise
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the outputs short
@@ -232,16 +233,6 @@ def _wait_alive(router, ns: Namespace, instances: list[str], sup: Supervisor, de
             raise RunFailed(f"stage instances {', '.join(sorted(missing))} did not start; see their logs")
         if missing:
             time.sleep(0.05)
-
-
-def _join(sup: Supervisor, timeout: float) -> None:
-    """Wait (up to ``timeout`` in all) for the stage processes to exit after their end of stream."""
-    deadline = time.monotonic() + timeout
-    for child in sup.children:
-        try:
-            child.proc.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
 
 
 def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | None) -> dict[str, Any]:

@@ -4,7 +4,9 @@ zenoh-python runs a Python callback on a thread of its own per subscriber, behin
 undeclaring the subscriber discards what that thread has not handled yet. So two subscribers do not see
 messages in arrival order, and whatever a slow consumer (the MCAP recorder) still has queued is lost at
 shutdown. A Tap reads a FIFO channel on its own thread (Zenoh waits while the channel is full: back-pressure,
-not loss) and ``close`` first hands over everything the session received before it was called.
+not loss) and ``close`` first hands over everything the session received before it was called. It is a
+zenoh-ext advanced subscriber: what a lost link or a restarted router kept from it is recovered from the
+stages' publication caches, so a recording has no holes where the stages have none.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import uuid
 from typing import Callable
 
 import zenoh
+from zenoh.ext import HistoryConfig, RecoveryConfig, declare_advanced_subscriber
 
 Handle = Callable[[str, bytes], None]
 
@@ -31,7 +34,9 @@ class Tap:
         self._session = session
         self._handle = handle
         self._marker = _concrete(key_expr, f"tap-{uuid.uuid4().hex[:12]}")
-        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        self._sub = declare_advanced_subscriber(session, key_expr, zenoh.handlers.FifoChannel(capacity),
+                                                history=HistoryConfig(detect_late_publishers=True),
+                                                recovery=RecoveryConfig(heartbeat=True), subscriber_detection=True)
         self._thread = threading.Thread(target=self._run, name=f"tap {key_expr}", daemon=True)
         self._thread.start()
 

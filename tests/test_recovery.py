@@ -88,7 +88,8 @@ def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(c
                       "--instances", f"register={instances}")
     lines = Lines(proc)
     try:
-        for point in (30, 120, 210):  # frames placed (of 300) when the stage is killed
+        # frames placed (of 300) when the stage is killed; capture runs up to 128 frames ahead, so earlier
+        for point in (10, 60, 110) if stage == "capture" else (30, 120, 210):
             lines.wait_placed(point)
             os.kill(stage_pid(run, stage, instance), signal.SIGKILL)
             time.sleep(0.3)  # the next kill hits the restarted process, not the dying one
@@ -105,13 +106,13 @@ def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(c
     assert_same_outputs(clean, out)
 
 
-def launch_file(tmp_path: Path, port: int, run: str, out: Path, instances: int = 1) -> Path:
+def launch_file(tmp_path: Path, port: int, run: str, out: Path, instances: int = 1, restarts: int = 5) -> Path:
     f = tmp_path / "flight.toml"
     f.write_text(f"""
 [pipeline]
 run = "{run}"
 connect = "tcp/127.0.0.1:{port}"
-max_restarts = 5
+max_restarts = {restarts}
 out = "{out}"
 record = "off"
 
@@ -198,6 +199,31 @@ def test_launch_survives_three_sigkills_and_gives_the_clean_outputs(clean, tmp_p
     assert json.loads((out / "summary.json").read_text())["ended"] == "eos"
 
 
+def test_the_surviving_instance_takes_over_the_share_of_one_that_stays_down(clean, tmp_path):
+    port, run, out = free_tcp_port(), "takeover", tmp_path / "out"
+    proc = flapstitch("launch", str(launch_file(tmp_path, port, run, out, instances=2, restarts=0)))
+    lines = Lines(proc)
+    placed = None
+    try:
+        deadline = time.monotonic() + 60
+        while not any("router up" in line for line in lines.lines):
+            assert time.monotonic() < deadline and proc.poll() is None, lines.lines
+            time.sleep(0.05)
+        placed = Placed(f"tcp/127.0.0.1:{port}", run)
+        placed.wait(100)
+        os.kill(stage_pid(run, "register", "1"), signal.SIGKILL)
+        assert proc.wait(240) == 1, lines.lines[-8:]  # a stage gave up: said, and the exit code says it
+        lines.thread.join(5)
+    finally:
+        if placed:
+            placed.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert "register/1 exited with code -9 after 0 restarts; giving up on it" in "".join(lines.lines)
+    assert_same_outputs(clean, out)
+    assert "taken_over" in json.loads((out / "summary.json").read_text())["stages"]["register/0"]["counters"]
+
+
 @pytest.mark.parametrize("how", ["ctrl-c", "sigkill"])
 def test_an_interrupted_paced_run_leaves_the_map_of_every_frame_placed(tmp_path, how):
     out = tmp_path / "run"
@@ -226,3 +252,21 @@ def test_an_interrupted_paced_run_leaves_the_map_of_every_frame_placed(tmp_path,
     if how == "ctrl-c":
         summary = json.loads((out / "summary.json").read_text())
         assert summary["ended"] == "interrupted"
+
+
+def test_a_file_paced_as_a_live_camera_drops_what_the_pipeline_cannot_take_and_replays_exactly(tmp_path):
+    """--live: the source never waits for the pipeline; what has no room is dropped once, in capture, is a
+    failed frame with its reason, and is in the recording, so a replay reproduces the live run."""
+    from conftest import run_cli
+    out = tmp_path / "live"
+    r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "20", "--live",
+                "--set", "denoise.method=nlmeans")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    records = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
+    assert len(records) == 300 and summary["frames_in"] == 300
+    dropped = [rec for rec in records if "pipeline busy" in rec["reason"]]
+    assert summary["frames_dropped"] == len(dropped) > 0
+    assert all(rec["status"] == "failed" and rec["H"] is None for rec in dropped)
+    r = run_cli("replay", str(out / "recording.mcap"), "-o", str(tmp_path / "replay"), "--verify")
+    assert r.returncode == 0, r.stdout + r.stderr
