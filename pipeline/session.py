@@ -34,6 +34,9 @@ def make_config(mode: str, *, connect: list[str] | None = None, listen: list[str
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
+    if conf.get_json("queries_default_timeout") in ("null", None):
+        # a restarted stage fetches publication caches of hundreds of frames: under load that takes long
+        conf.insert_json5("queries_default_timeout", "60000")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:

@@ -214,6 +214,7 @@ class StageRunner:
         self._down: deque[tuple[int, float]] = deque()  # siblings whose token went away, and when
         self._finished: set[int] = set()  # siblings that ended their stream (not down: done)
         self.adapter: Stage | None = None
+        self._subs: list[Any] = []
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
 
@@ -267,7 +268,7 @@ class StageRunner:
         self.adapter = self.cls(self.params, self.ctx)  # first: alive means ready (kernels loaded, files open)
         if self.state_file and not self.resume:
             self.state_file.unlink(missing_ok=True)  # a fresh start: an earlier run's checkpoint is not ours
-        subs = self._subscribe()
+        self._subs = self._subscribe()
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
                                                                                   self.ctx.instance))
         barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
@@ -295,6 +296,8 @@ class StageRunner:
                 self.stop.wait()
         finally:
             self.stop.set()
+            if beat.is_alive():
+                beat.join(5)  # its last heartbeat must not arrive after the final status
             if not finished:
                 self.adapter.save("interrupted")
             self.adapter.close()
@@ -306,7 +309,7 @@ class StageRunner:
             for sub in siblings or ():
                 sub.undeclare()
             token.undeclare()
-            for sub in subs:
+            for sub in self._subs:
                 sub.undeclare()
             for pub in self._pubs.values():
                 pub.undeclare()
@@ -496,7 +499,7 @@ class StageRunner:
         if self.resume:
             observe_until = self._resume(pending, totals, names)
         next_seq = self._deliver_ready(self.next_seq, pending, names, observe_until)
-        waiting_since: float | None = None  # since when the stream has stood still at a hole
+        stalled_at, stalled_since, refetched = -1, 0.0, 0.0  # where and since when the stream stands at a hole
         while not self.stop.is_set():
             if len(totals) == len(by_stage) and next_seq >= min(totals.values()):
                 return True
@@ -505,16 +508,20 @@ class StageRunner:
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.2)
             except queue.Empty:
-                if self._hole(next_seq, pending, totals, by_stage, names):
-                    now = time.monotonic()
-                    waiting_since = waiting_since or now
-                    if now - waiting_since > self.restart_grace_s or self._missed:
-                        self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names,
-                                                 "its producers ended or lost it")
-                        next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
-                        waiting_since = None
+                hole = self._hole(next_seq, pending, totals, by_stage)
+                now = time.monotonic()
+                if hole is None:
+                    continue
+                if stalled_at != next_seq:
+                    stalled_at, stalled_since = next_seq, now
+                if hole == "lost" or hole == "gone" and now - stalled_since > self.restart_grace_s:
+                    self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names,
+                                             "the transport lost it" if hole == "lost" else "its producers are gone")
+                    next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
+                elif now - stalled_since > 3.0 and now - refetched > 3.0:
+                    self._refetch(next_seq)  # a history fetch can come back short under load: ask again
+                    refetched = now
                 continue
-            waiting_since = None
             if kind == "eos":
                 self._take_eos(key, payload, totals)
                 continue
@@ -550,18 +557,28 @@ class StageRunner:
             return None
 
     def _hole(self, next_seq: int, pending: dict[int, dict[str, Message]], totals: dict[str, int],
-              by_stage: set[str], names: set[str]) -> bool:
-        """Whether the stream stands at a seq that may never come: later seqs (or every end of stream) are
-        here, and the transport reported a loss or no producer of the missing input is alive to send it
-        (a restart gets its grace)."""
+              by_stage: set[str]) -> str | None:
+        """Whether the stream stands at a seq that has not come while later seqs (or every end of stream)
+        have: None if not; "lost" if the transport reported a loss; "gone" if no producer of the missing input
+        is alive (a restart gets its grace); "alive" if one is, or if the router does not answer (not even
+        with this instance's own token: it is restarting), and the seq may still come."""
         ahead = any(s > next_seq for s in pending)
         if len(totals) < len(by_stage) and not ahead:
-            return False
+            return None
         if self._missed and ahead:
-            return True
+            return "lost"
         got = pending.get(next_seq, {})
         missing = {inp.stage for inp in self.cls.inputs if inp.name not in got}
-        return not any(self._alive(stage) for stage in missing)
+        alive = {a.split("/")[0] for a in self._alive()}
+        return "alive" if self.cls.name not in alive or alive & missing else "gone"
+
+    def _refetch(self, seq: int) -> None:
+        """Subscribe again, so the publishers' caches come again as history (consumers drop duplicates)."""
+        self.ctx.log(f"seq {seq} has not come while later ones have; fetching the upstream caches again")
+        self.counters["refetches"] = self.counters.get("refetches", 0) + 1
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = self._subscribe()
 
     def _resume(self, pending: dict[int, dict[str, Message]], totals: dict[str, int], names: set[str]) -> int:
         """A restart: restore the checkpoint (a stage with whole-stream memory) or collect the upstream
