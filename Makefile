@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/flapstitch stitch recordings/airplane01-120.mjpeg -o out/demo
+	$(BIN)/flapstitch stitch recordings/airplane01-120.mjpeg -o out/demo --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

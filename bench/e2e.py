@@ -17,7 +17,7 @@ CLIPS = [("sample (120 frames)", ROOT / "recordings" / "airplane01-120.mjpeg"),
 
 
 def stitch(source: Path, out: Path, sets: list[str]) -> dict:
-    cmd = [sys.executable, "-m", "pipeline.cli", "stitch", str(source), "-o", str(out)]
+    cmd = [sys.executable, "-m", "pipeline.cli", "stitch", str(source), "-o", str(out), "--force"]
     for s in sets:
         cmd += ["--set", s]
     subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True)

@@ -16,6 +16,10 @@ os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # our own messages say what 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 
+def _force(p: argparse.ArgumentParser, what: str = "replace the outputs of an earlier run in the folder") -> None:
+    p.add_argument("--force", action="store_true", help=what)
+
+
 def _sets(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="STAGE.NAME=VALUE",
                    help="a stage parameter (repeatable), e.g. --set register.search=diamond")
@@ -38,8 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", choices=["full", "lean", "off"], default="full",
                    help="what goes into OUT/recording.mcap: every message (full), all but the images after "
                         "capture (lean: replay regenerates them), or nothing")
-    p.add_argument("--instances", action="append", default=[], metavar="STAGE=N",
-                   help="run N instances of a shardable stage (repeatable), e.g. register=2")
+    _instances_arg(p)
+    _force(p)
 
     p = sub.add_parser("replay", help="re-run stages on a recording's messages (optionally verify bit for bit)")
     p.add_argument("file", help="recording.mcap")
@@ -50,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verify", action="store_true", help="compare every regenerated message with the recording")
     p.add_argument("--variant", help="which variant of the recording to replay, if it holds several")
     p.add_argument("--record", choices=["full", "lean", "off"], default="full")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="verify what an incomplete or damaged recording holds instead of failing")
+    _instances_arg(p)
+    _force(p)
     _sets(p)
 
     p = sub.add_parser("inspect", help="topics, counts, rates, gaps and configs of a recording")
@@ -62,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", default="fs/**", help="key expression to record (default fs/**: every run)")
     p.add_argument("--split-mb", type=float, default=0, help="start a new file after this many MB")
     p.add_argument("--split-s", type=float, default=0, help="start a new file after this many seconds")
+    _force(p, "replace an existing file")
 
     p = sub.add_parser("motion", help="block motion of image B against image A: points per block, PSNR")
     p.add_argument("a", help="reference image")
@@ -84,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("spec", nargs="?", default="synthetic:",
                    help="synthetic:key=value,... (e.g. synthetic:frames=300,map=ortho.tif,seed=2)")
     p.add_argument("-o", "--out", required=True, help="output folder")
+    _force(p, "replace an earlier flight in the folder")
 
     p = sub.add_parser("stage", help="run one stage process connected to a router")
     p.add_argument("name", help="capture, denoise, register, fuse, mosaic, or module:Class")
@@ -111,6 +121,11 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _instances_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--instances", action="append", default=[], metavar="STAGE=N",
+                   help="run N instances of a shardable stage (repeatable), e.g. register=2")
+
+
 def _instances(items: list[str]) -> dict[str, int]:
     out = {}
     for item in items:
@@ -123,9 +138,10 @@ def _instances(items: list[str]) -> dict[str, int]:
 
 def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
-    sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps else []) + \
+    sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps is not None else []) + \
         ([f"capture.attitude={a.attitude}"] if a.attitude else [])
-    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances))
+    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances),
+                     force=a.force)
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
@@ -174,7 +190,8 @@ def cmd_replay(a: argparse.Namespace) -> int:
     from pipeline.replay import replay
     from stages.registry import ORDER
     summary, code = replay(a.file, a.out, from_stage=a.from_stage, rate=a.rate, sets=parse_sets(a.set, ORDER),
-                           verify=a.verify, variant=a.variant, record=a.record)
+                           verify=a.verify, variant=a.variant, record=a.record, force=a.force,
+                           instances=_instances(a.instances), allow_partial=a.allow_partial)
     print(f"replayed {summary['frames_in']} frames from {a.file}: placed {summary['frames_placed']} "
           f"({summary['frames_failed']} failed) in {summary['wall_s']:.1f} s")
     print(f"mosaic: {Path(a.out) / 'mosaic.png'}")
@@ -182,7 +199,9 @@ def cmd_replay(a: argparse.Namespace) -> int:
     if (Path(a.out) / "compare.png").is_file() and "compare_moved" in mosaic:
         print(f"compare: {Path(a.out) / 'compare.png'} ({mosaic['compare_moved']} frames placed more than 1 px "
               f"from the recorded run, at most {mosaic['compare_max_px']} px)")
-    if a.verify:
+    if a.verify and summary["partial"] and not a.allow_partial:
+        print(f"verify: FAILED: {summary['partial']}; --allow-partial verifies what it holds")
+    elif a.verify:
         v = summary["verify"]
         if not v["first_difference"]:
             print(f"verify: {v['compared']} messages compared, all identical")
@@ -200,7 +219,7 @@ def cmd_inspect(a: argparse.Namespace) -> int:
 
 def cmd_record(a: argparse.Namespace) -> int:
     from pipeline.recorder import record
-    return record(a.out, a.connect, a.key, split_mb=a.split_mb, split_s=a.split_s)
+    return record(a.out, a.connect, a.key, split_mb=a.split_mb, split_s=a.split_s, force=a.force)
 
 
 def _register_values(items: list[str]) -> dict:
@@ -230,7 +249,7 @@ def cmd_fuse(a: argparse.Namespace) -> int:
 
 def cmd_simulate(a: argparse.Namespace) -> int:
     from stages.capture.tools import write_flight
-    info = write_flight(a.spec, a.out)
+    info = write_flight(a.spec, a.out, force=a.force)
     print(f"wrote {info['config']['frames']} frames, gt.jsonl, attitude.csv and map.png to {a.out}")
     return 0
 
@@ -261,6 +280,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"flapstitch {a.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `flapstitch inspect ... | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
+        if exc.filename is None:
+            raise
+        print(f"flapstitch {a.command}: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -135,14 +135,20 @@ class Recorder:
             self._fh.close()
 
 
-def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: float = 0) -> int:
+def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: float = 0, force: bool = False) -> int:
     """``flapstitch record``: record ``key`` from a running router until Ctrl-C/SIGTERM, optionally
     splitting into numbered files by size or duration."""
+    import math
     import signal
 
+    from pipeline.errors import UserError
+    from pipeline.outputs import prepare_file
     from pipeline.session import declare_barrier, open_session
     from pipeline.tap import Tap
 
+    for name, v in (("--split-mb", split_mb), ("--split-s", split_s)):
+        if not 0 <= v < math.inf:
+            raise UserError(f"{name} {v}: give a finite number >= 0 (0: no splitting)")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -152,6 +158,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
     def path() -> Path:
         return base if not (split_mb or split_s) else base.with_name(f"{base.stem}-{part:03d}{base.suffix}")
 
+    prepare_file(str(path()), force)
     session = open_session("client", connect=[connect])
     current = Recorder(path())
     lock = threading.Lock()

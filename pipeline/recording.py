@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.reader import make_reader
 from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -36,6 +37,7 @@ class Recording:
     schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)  # name -> (encoding, data)
     complete: bool = False
     stopped: str = ""
+    counts: dict[str, int] = field(default_factory=dict)  # topic -> messages, as the file's summary counts them
 
     def topics(self) -> dict[str, list[Recorded]]:
         out: dict[str, list[Recorded]] = {}
@@ -82,4 +84,19 @@ def read(path: str | Path) -> Recording:
             rec.complete = False
     if not rec.complete and not rec.stopped:
         rec.stopped = "file ends without a footer (the recorder did not close it)"
+    rec.counts = summary_counts(p)
     return rec
+
+
+def summary_counts(path: Path) -> dict[str, int]:
+    """Messages per topic as the file's summary section counts them (read from the end: it survives damage
+    in the middle); empty when there is no readable summary (a file cut short)."""
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 - a damaged or missing summary is just no summary
+        return {}
+    if summary is None or summary.statistics is None:
+        return {}
+    return {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()
+            if c in summary.channels}

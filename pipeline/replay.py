@@ -19,10 +19,12 @@ import zenoh
 from pipeline import __version__
 from pipeline.errors import UserError
 from pipeline.keys import Namespace
+from pipeline.limits import check_finite, check_instances, check_sizes
+from pipeline.outputs import prepare_dir
 from pipeline.params import resolve
 from pipeline.recording import Recorded, Recording, read
 from pipeline.stitch import Watch, run_pipeline
-from schemas import DecodeError, EndOfStream, decode_any, encode
+from schemas import DecodeError, EndOfStream, Frame, decode, decode_any, encode
 from stages.registry import ORDER, load
 
 WINDOW = 128
@@ -85,6 +87,40 @@ def upstream_messages(rec: Recording, ns: Namespace, upstream: list[str]) -> tup
     return sorted((m for m in chosen if m.sequence < n), key=lambda m: m.log_time), n
 
 
+def missing_inputs(rec: Recording, ns: Namespace, upstream: list[str], downstream: list[str]) -> list[str]:
+    """The recorded outputs (``stage/output``) that the re-run stages take from ``upstream`` but the
+    recording lacks (a lean recording leaves the images after capture out)."""
+    topics = {m.topic for m in rec.messages}
+    need = {(inp.stage, inp.output) for stage in downstream for inp in load(stage)[0].inputs if inp.stage in upstream}
+    return sorted(f"{s}/{o}" for s, o in need if ns.key(s, o) not in topics)
+
+
+def promised(rec: Recording, ns: Namespace, upstream: list[str]) -> int | None:
+    """How many frames the recording says its ``upstream`` stages sent: the largest of their ends of stream
+    and of the file summary's message counts of their stream outputs; None if it says nothing (cut short)."""
+    counts = []
+    for stage in upstream:
+        counts.append(rec.counts.get(ns.key(stage, load(stage)[0].stream_output)))
+        for m in rec.messages:
+            if m.topic == ns.key(stage, "eos"):
+                try:
+                    counts.append(decode(m.data, EndOfStream).count)
+                except DecodeError:
+                    continue
+    known = [c for c in counts if c is not None]
+    return max(known) if known else None
+
+
+def partial(rec: Recording, n: int, promise: int | None) -> str | None:
+    """Why a verify of ``n`` replayed frames would not cover the recorded run; None if it does."""
+    why = rec.stopped if not rec.complete else ""
+    if promise is None:
+        return f"replayed {n} frames, but the recording promises no count ({why or 'no end of stream'})"
+    if n < promise or why:
+        return f"replayed {n} of the {promise} frames the recording promises" + (f" ({why})" if why else "")
+    return None
+
+
 def make_feed(msgs: list[Recorded], n: int, upstream: list[str], ns: Namespace, rate: float | None):
     def feed(session: zenoh.Session, watch: Watch) -> None:
         pubs: dict[str, zenoh.Publisher] = {}
@@ -126,25 +162,33 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
     return f"{path or '.'}: {a!r} vs {b!r}"
 
 
-def compare(old: Recording, new: Recording, stages: list[str], n: int) -> dict[str, Any]:
+def compare(old: Recording, new: Recording, stages: list[str], n: int, with_eos: bool = True) -> dict[str, Any]:
     """Compare the regenerated stream messages of ``stages`` (seq < n) with the recorded ones, on the topics
     the recording holds: how many were compared, which topics differ (and in how many messages), and the
-    first difference (topic, seq, field)."""
-    def index(rec: Recording) -> dict[tuple[str, int, str], bytes]:
-        out = {}
+    first difference (topic, seq, field). Ends of stream are compared by the length they announce
+    (``with_eos``: not for a partial replay, whose recording speaks of a longer stream)."""
+    def index(rec: Recording) -> dict[tuple[str, int], Any]:
+        """(topic, seq) -> payload; (eos topic, -1) -> the stream lengths its ends of stream say (one per
+        instance: the instance count of a replay need not be the recorded one's)."""
+        out: dict[tuple[str, int], Any] = {}
         for m in rec.messages:
             p = _parse_topic(m.topic)
-            if p and p[2] in stages and (m.sequence < n or p[3] == "eos"):
-                inst = decode_any(m.data).instance if p[3] == "eos" else ""  # type: ignore[attr-defined]
-                out[(m.topic, 0 if inst else m.sequence, inst)] = m.data
+            if p and p[2] in stages and p[3] == "eos" and with_eos:
+                try:
+                    count = decode(m.data, EndOfStream).count
+                except DecodeError as exc:
+                    count = str(exc)
+                out[(m.topic, -1)] = out.get((m.topic, -1), frozenset()) | {count}
+            elif p and p[2] in stages and p[3] != "eos" and m.sequence < n:
+                out[(m.topic, m.sequence)] = m.data
         return out
     a, b = index(old), index(new)
     topics = {k[0] for k in a}
     differing: dict[str, int] = {}
     first = ""
-    for key in sorted(a, key=lambda k: (k[1], ORDER.index(k[0].split("/")[3]), k[0], k[2])):
-        topic, seq, inst = key
-        where = f"{topic} seq {seq}" + (f" instance {inst}" if inst else "")
+    for key in sorted(a, key=lambda k: (k[1] if k[1] >= 0 else n, ORDER.index(k[0].split("/")[3]), k[0])):
+        topic, seq = key
+        where = f"{topic} seq {seq}"
         if a[key] == b.get(key):
             continue
         differing[topic] = differing.get(topic, 0) + 1
@@ -153,13 +197,16 @@ def compare(old: Recording, new: Recording, stages: list[str], n: int) -> dict[s
         if key not in b:
             first = f"{where}: recorded but not regenerated"
             continue
+        if seq < 0:
+            first = f"{topic}: the recorded end of stream says {sorted(a[key], key=str)}, the new one {sorted(b[key], key=str)}"
+            continue
         try:
             diff = _first_difference(msgspec.to_builtins(decode_any(a[key])), msgspec.to_builtins(decode_any(b[key])))
         except DecodeError as exc:
             diff = str(exc)
         first = f"{where}: field {diff}"
     if old.complete:
-        for key in sorted(set(b) - set(a)):
+        for key in sorted(set(b) - set(a), key=str):
             if key[0] in topics:
                 differing[key[0]] = differing.get(key[0], 0) + 1
                 first = first or f"{key[0]} seq {key[1]}: regenerated but not in the recording"
@@ -168,31 +215,63 @@ def compare(old: Recording, new: Recording, stages: list[str], n: int) -> dict[s
 
 def replay(file: str, out: str, *, from_stage: str = "denoise", rate: str = "max",
            sets: dict[str, dict[str, Any]] | None = None, verify: bool = False, variant: str | None = None,
-           record: str = "full") -> tuple[dict[str, Any], int]:
+           record: str = "full", force: bool = False, instances: dict[str, int] | None = None,
+           allow_partial: bool = False) -> tuple[dict[str, Any], int]:
+    """Replay ``file`` into ``out``; the summary and the exit code (1: verify found a difference, or the
+    recording is incomplete and ``allow_partial`` was not given)."""
     if from_stage not in ORDER[1:]:
         raise UserError(f"--from {from_stage}: the first stage to run again is one of {', '.join(ORDER[1:])}")
     try:
         speed = None if rate == "max" else float(rate)
     except ValueError:
         speed = -1.0
-    if speed is not None and not speed > 0:
+    if speed is not None and not 0 < speed < float("inf"):
         raise UserError(f"--rate {rate}: give a positive factor (1 = recorded speed) or max")
+    if verify and record == "off":
+        raise UserError("--verify compares the new recording with the old one: give --record full or lean")
     rec = read(file)
     ns = namespace_of(rec, variant)
     i = ORDER.index(from_stage)
     upstream, downstream = ORDER[:i], ORDER[i:]
+    check_instances(instances or {}, downstream)
+    lacking = missing_inputs(rec, ns, upstream, downstream)
+    if lacking:
+        usable = next((s for s in reversed(ORDER[1:i]) if not missing_inputs(rec, ns, ORDER[:ORDER.index(s)],
+                                                                            ORDER[ORDER.index(s):])), None)
+        raise UserError(f"{file} holds no {' or '.join(lacking)} messages, which --from {from_stage} replays "
+                        "(a lean recording leaves the images after capture out)"
+                        + (f"; replay --from {usable}" if usable else ""))
     out_dir = Path(out).resolve()
     values = stage_values(rec, downstream, sets or {}, out_dir)
+    params = {stage: resolve(stage, load(stage)[0].Params, values[stage]) for stage in downstream}
+    for stage, p in params.items():
+        check_finite(stage, p)
+    check_sizes(params, first_size(rec, ns))
     msgs, n = upstream_messages(rec, ns, upstream)
-    summary = run_pipeline(values, out_dir, ns=ns, label="replay", expected=n, record=record,
+    gap = partial(rec, n, promised(rec, ns, upstream))
+    prepare_dir(out, force, keep=(Path(file),))
+    summary = run_pipeline(values, out_dir, ns=ns, label="replay", expected=n, record=record, instances=instances,
                            feed=make_feed(msgs, n, upstream, ns, speed),
                            meta={"command": "replay", "source": str(file), "from": from_stage, "rate": rate,
                                  "sets": json.dumps(sets or {}), "version": __version__})
     summary.update(source=str(file), replayed_from=from_stage, rate=rate, frames_in=n,
-                   recording_complete=rec.complete)
+                   recording_complete=rec.complete, partial=gap)
     code = 0
     if verify:
-        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), downstream, n)
-        code = 1 if summary["verify"]["first_difference"] else 0
+        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), downstream, n, with_eos=gap is None)
+        code = 1 if summary["verify"]["first_difference"] or (gap and not allow_partial) else 0
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, code
+
+
+def first_size(rec: Recording, ns: Namespace) -> tuple[int, int] | None:
+    """(width, height) of the recording's first capture frame with an image."""
+    for m in rec.messages:
+        if m.topic == ns.key("capture", "frame"):
+            try:
+                frame = decode(m.data, Frame)
+            except DecodeError:
+                continue
+            if frame.image is not None:
+                return frame.image.width, frame.image.height
+    return None

@@ -76,15 +76,24 @@ def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]]) -> dict[s
 
 
 def preflight(values: dict[str, dict[str, Any]]) -> int | None:
-    """Every stage's own checks before anything starts; the number of frames the source expects."""
-    expected = None
+    """Every stage's own checks before anything starts, and the limits between them (``pipeline.limits``);
+    the number of frames the source expects."""
+    from pipeline.limits import check_finite, check_sizes
+    from stages.capture.sources import SourceError, first_size
+    expected, params = None, {}
     for stage in ORDER:
         cls = load(stage)[0]
+        params[stage] = resolve(stage, cls.Params, values.get(stage, {}))
+        check_finite(stage, params[stage])
         try:
-            n = cls.preflight(resolve(stage, cls.Params, values.get(stage, {})))
+            n = cls.preflight(params[stage])
         except ValueError as exc:
             raise UserError(str(exc)) from None
         expected = n if stage == ORDER[0] else expected
+    try:
+        check_sizes(params, first_size(params[ORDER[0]].source))
+    except SourceError as exc:
+        raise UserError(str(exc)) from None
     return expected
 
 
@@ -243,13 +252,17 @@ def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> di
 
 
 def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch", record: str = "full",
-           instances: dict[str, int] | None = None) -> dict[str, Any]:
+           instances: dict[str, int] | None = None, force: bool = False) -> dict[str, Any]:
     """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
+    from pipeline.limits import check_instances
+    from pipeline.outputs import prepare_dir
     out_dir = Path(out).resolve()
     values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
     if Path(source).is_dir():  # a survey's photos: close the loops between its flight lines unless told not to
         values["mosaic"].setdefault("adjust", True)
+    check_instances(instances or {}, ORDER)
     expected = preflight(values)
+    prepare_dir(out, force, keep=(Path(source),))
     ns = Namespace(run, "main")
     summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
                            instances=instances, meta={"command": "stitch", "source": source, "sets": sets or [],

@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import simplejpeg
 
-from schemas import Image
+from schemas import MAX_HEIGHT, MAX_PIXELS, MAX_WIDTH, Image
+
+MIN_SIDE = 32  # px: the smallest frame side any stage accepts (a few blocks to match, a canvas to blend)
 
 
 class ImageError(ValueError):
@@ -37,14 +40,83 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return frame[:2] if frame else None
 
 
+def size_problem(width: int, height: int) -> str | None:
+    """Why a ``width`` x ``height`` frame is refused (too small or too large for the pipeline), or None."""
+    if width < MIN_SIDE or height < MIN_SIDE:
+        return f"image {width}x{height} is too small: frames must be at least {MIN_SIDE}x{MIN_SIDE} px"
+    if width > MAX_WIDTH or height > MAX_HEIGHT or width * height > MAX_PIXELS:
+        return (f"image {width}x{height} is too large: the limit is {MAX_WIDTH}x{MAX_HEIGHT} px and "
+                f"{MAX_PIXELS / 1e6:g} megapixels")
+    return None
+
+
+def jpeg_damage(data: bytes) -> str | None:
+    """libjpeg's own complaint about a JPEG ("Premature end of JPEG file", "Corrupt JPEG data: ...", which
+    OpenCV only logs while it returns the grey-filled rest), or None when it decodes cleanly. libjpeg-turbo's
+    strict mode turns those warnings into errors; decoding at 1/8 scale still reads every entropy-coded byte."""
+    try:
+        space = simplejpeg.decode_jpeg_header(data)[2]
+        simplejpeg.decode_jpeg(data, colorspace={"Gray": "GRAY", "CMYK": "CMYK"}.get(space, "RGB"), strict=True,
+                               min_height=1, min_width=1, min_factor=8)
+    except ValueError as exc:
+        return str(exc).strip() or "does not decode"
+    return None
+
+
+def _png_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk, None if it is no PNG."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def decode_image(data: bytes) -> tuple[np.ndarray | None, str]:
+    """The pixels of an image file's bytes, or None and why not: empty, too small or too large (from the
+    header, before anything is allocated), a damaged JPEG (libjpeg's warning), or no decodable image."""
+    if not data:
+        return None, "empty file (0 bytes)"
+    is_jpeg = data[:2] == b"\xff\xd8"
+    header = jpeg_size(data) if is_jpeg else _png_size(data)
+    if header and (problem := size_problem(*header)):
+        return None, problem
+    if is_jpeg and (damage := jpeg_damage(data)):
+        return None, f"damaged JPEG: {damage}"
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # as imread: EXIF orientation applied
+    except cv2.error:
+        img = None
+    if img is None:
+        return None, "not a decodable image (or a damaged one)"
+    problem = size_problem(img.shape[1], img.shape[0])
+    return (None, problem) if problem else (img, "")
+
+
+def read_image(path: str) -> np.ndarray:
+    """The pixels of an image file (``decode_image``); ImageError saying why not."""
+    try:
+        data = open(path, "rb").read()
+    except OSError as exc:
+        raise ImageError(f"cannot read image {path}: {exc.strerror}") from None
+    img, reason = decode_image(data)
+    if img is None:
+        raise ImageError(f"image {path}: {reason}")
+    return img
+
+
 def to_array(img: Image) -> np.ndarray:
     """Pixels of an Image message: HxW uint8 for mono8, HxWx3 BGR for bgr8 and colour JPEG. A JPEG whose
-    header disagrees with the message's size is refused before decoding (no decompression bombs)."""
+    header disagrees with the message's size is refused before decoding (no decompression bombs), and so is
+    a damaged JPEG and a frame of a size no stage takes (``size_problem``)."""
+    if img.encoding == "jpeg" and (size := jpeg_size(img.data)) != (img.width, img.height):
+        raise ImageError(f"jpeg header says {size[0]}x{size[1]}, message says {img.width}x{img.height}"
+                         if size else "jpeg payload has no frame header")
+    problem = size_problem(img.width, img.height)
+    if problem:
+        raise ImageError(problem)
     if img.encoding == "jpeg":
-        size = jpeg_size(img.data)
-        if size != (img.width, img.height):
-            raise ImageError(f"jpeg header says {size[0]}x{size[1]}, message says {img.width}x{img.height}"
-                             if size else "jpeg payload has no frame header")
+        damage = jpeg_damage(img.data)
+        if damage:
+            raise ImageError(f"damaged jpeg: {damage}")
         arr = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
         if arr is None:
             raise ImageError("jpeg payload does not decode")

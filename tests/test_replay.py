@@ -141,7 +141,7 @@ def test_a_recording_cut_by_sigkill_is_inspected_and_replayed(tmp_path):
     assert "fs/stitch/main/mosaic/eos" not in info["topics"]
     human = run_cli("inspect", str(mcap))
     assert "INCOMPLETE" in human.stdout and "recovered" in human.stdout
-    code, text, summary = replay(mcap, tmp_path / "replay", "--verify")
+    code, text, summary = replay(mcap, tmp_path / "replay", "--verify", "--allow-partial")
     assert code == 0, text
     assert 0 < summary["frames_in"] <= frames and summary["frames_placed"] == summary["frames_in"]
     assert summary["recording_complete"] is False

@@ -14,7 +14,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from stages.imagemsg import jpeg_frame
+from stages.imagemsg import decode_image, jpeg_frame, size_problem
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 VIDEO_SUFFIXES = {".mjpeg", ".mjpg", ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -42,13 +42,18 @@ def folder_files(path: Path) -> list[Path]:
 
 
 def read_folder(path: Path, fps: float) -> Iterator[RawFrame]:
-    """Images of a folder sorted by name, stamped at ``fps``."""
+    """Images of a folder sorted by name, stamped at ``fps``; a file that is no usable image keeps its seq
+    as an unreadable frame with the reason."""
     for i, f in enumerate(folder_files(path)):
-        data = f.read_bytes()
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # as imread: EXIF orientation applied
         stamp = int(round(i * 1e9 / fps))
+        try:
+            data = f.read_bytes()
+        except OSError as exc:
+            yield RawFrame(f.name, stamp, None, f"cannot read {f.name}: {exc.strerror}")
+            continue
+        img, reason = decode_image(data)
         if img is None:
-            yield RawFrame(f.name, stamp, None, f"cannot decode image {f.name}")
+            yield RawFrame(f.name, stamp, None, reason)
         else:
             yield RawFrame(f.name, stamp, img, jpeg=data if _plain_colour_jpeg(data) else None)
 
@@ -82,7 +87,8 @@ def read_video(path: Path, fps: float) -> Iterator[RawFrame]:
             ok, img = cap.read()
             if not ok:
                 break
-            yield RawFrame(f"{path.name}#{i}", int(round(i * 1e9 / rate)), img)
+            problem = size_problem(img.shape[1], img.shape[0])
+            yield RawFrame(f"{path.name}#{i}", int(round(i * 1e9 / rate)), None if problem else img, problem or "")
             i += 1
     finally:
         cap.release()
@@ -177,6 +183,27 @@ def count(spec: str) -> int | None:
     finally:
         cap.release()
     return n if n > 0 else None
+
+
+def first_size(spec: str) -> tuple[int, int] | None:
+    """(width, height) of a source's first usable frame, where it can be known before the run (not for a
+    camera or a recording)."""
+    kind = check(spec)
+    if kind == "synthetic":
+        cfg = synthetic(spec)[0]
+        return cfg.width, cfg.height
+    if kind == "folder":
+        for f in folder_files(Path(spec)):
+            img, _ = decode_image(f.read_bytes()) if os.access(f, os.R_OK) else (None, "")
+            if img is not None:
+                return img.shape[1], img.shape[0]
+        return None
+    if kind == "video":
+        cap = open_video(spec)
+        ok, img = cap.read()
+        cap.release()
+        return (img.shape[1], img.shape[0]) if ok else None
+    return None
 
 
 def frames(spec: str, fps: float, stop=None) -> Iterator[RawFrame]:

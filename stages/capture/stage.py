@@ -3,6 +3,7 @@ attitude stream), then end of stream. A live camera never waits for the pipeline
 is dropped here, once, counted and published as ``dropped`` so the recording shows exactly what happened."""
 from __future__ import annotations
 
+import math
 import threading
 from typing import Iterator, Literal
 
@@ -27,8 +28,9 @@ class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
     attitude_offset_ms: float = 0.0  # added to the log's times to put them on the frames' clock
 
     def __post_init__(self) -> None:
-        if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100 or self.max_frames < 0:
-            raise ValueError("capture.fps must be > 0, capture.jpeg_quality in 1..100, capture.max_frames >= 0")
+        if not 0 < self.fps < math.inf or not 1 <= self.jpeg_quality <= 100 or self.max_frames < 0:
+            raise ValueError("capture.fps must be a finite number > 0, capture.jpeg_quality in 1..100, "
+                             "capture.max_frames >= 0")
 
 
 class CaptureStage(Stage):

@@ -8,20 +8,24 @@ from pathlib import Path
 import cv2
 
 from pipeline.errors import UserError
+from pipeline.outputs import prepare_dir
 from pipeline.progress import Progress
 from stages.capture import simulate, sources
 
 
-def write_flight(spec: str, out: str) -> dict:
+FLIGHT_OUTPUTS = ("frames", "gt.jsonl", "attitude.csv", "map.png", "flight.json")
+
+
+def write_flight(spec: str, out: str, force: bool = False) -> dict:
     """DIR/frames/NNNNNN.png, DIR/gt.jsonl (per frame: seq, stamp_ns, H frame->map pixels row-major, q
     w,x,y,z), DIR/attitude.csv (t_ns,qw,qx,qy,qz at the log rate), DIR/map.png and DIR/flight.json."""
     try:
         cfg, map_img = sources.synthetic(spec if spec.startswith("synthetic:") else "synthetic:" + spec)
     except sources.SourceError as exc:
         raise UserError(str(exc)) from None
-    root = Path(out)
+    root = prepare_dir(out, force, outputs=FLIGHT_OUTPUTS)
     frames_dir = root / "frames"
-    frames_dir.mkdir(parents=True, exist_ok=True)
+    frames_dir.mkdir()
     flight = simulate.Flight(cfg, map_img)
     progress = Progress("simulate", cfg.frames)
     with open(root / "gt.jsonl", "w") as gt:

@@ -11,15 +11,16 @@ from pipeline.params import resolve
 from stages.denoise.core import sharpness
 from stages.fuse import core
 from stages.fuse.stage import FuseParams
+from stages.imagemsg import ImageError, read_image
 from stages.register.core import register_pair
 from stages.register.stage import RegisterParams, core_config, seed_of
 
 
 def _read(path: str) -> np.ndarray:
-    img = cv2.imread(path, cv2.IMREAD_COLOR)
-    if img is None:
-        raise UserError(f"cannot read image {path}: give a PNG/JPEG/TIFF file that exists")
-    return img
+    try:
+        return read_image(path)
+    except ImageError as exc:
+        raise UserError(f"{exc}; give a PNG/JPEG/TIFF frame") from None
 
 
 def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_values: dict[str, Any]) -> dict:
@@ -38,12 +39,16 @@ def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_va
     m = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
     crop = np.ix_(m.any(1), m.any(0))  # the common area, without B's warped border
     weights = [sharpness(A[crop]), sharpness(Bw[crop])]
-    method = p.method if p.method != "none" else "wavelet"
+    method = fuse_values.get("method", "wavelet")  # the command fuses; an explicit none leaves A as it is
     fused = core.fuse([A, Bw], [np.ones((h, w), bool), mask], method, weights, wavelet_name=p.wavelet,
                       level=p.level, transform=p.transform, match=p.match)
     avg = core.average([A, Bw], [np.ones((h, w), bool), mask], weights)
-    if not cv2.imwrite(out, fused):
-        raise UserError(f"cannot write {out}: does its folder exist?")
+    try:
+        written = cv2.imwrite(out, fused)
+    except cv2.error:
+        written = False
+    if not written:
+        raise UserError(f"cannot write {out}: give a .png/.jpg/.tif file in a folder that exists")
     score = lambda f: {"qabf": round(core.qabf(A[crop], Bw[crop], f[crop]), 4),  # noqa: E731
                        "spatial_frequency": round(core.spatial_frequency(f[crop]), 3),
                        "entropy": round(core.entropy(f[crop]), 4)}

@@ -3,28 +3,30 @@ from __future__ import annotations
 
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.errors import UserError
+from pipeline.limits import check_finite, check_sizes
 from pipeline.params import resolve
+from stages.imagemsg import ImageError, grey, read_image
 from stages.register.blockmatch import block_motion, compensate, psnr
 from stages.register.core import register_pair, textured_blocks
 from stages.register.stage import RegisterParams, core_config, seed_of
 
 
 def load_grey(path: str) -> np.ndarray:
-    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise UserError(f"cannot read image {path}: give a PNG/JPEG/TIFF file that exists")
-    return img
+    try:
+        return grey(read_image(path))
+    except ImageError as exc:
+        raise UserError(f"{exc}; give a PNG/JPEG/TIFF frame") from None
 
 
-def _pair(a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+def _pair(a: str, b: str, params: RegisterParams) -> tuple[np.ndarray, np.ndarray]:
     ref, cur = load_grey(a), load_grey(b)
     if ref.shape != cur.shape:
         raise UserError(f"{a} is {ref.shape[1]}x{ref.shape[0]} but {b} is {cur.shape[1]}x{cur.shape[0]}; "
                         "the images must have the same size")
+    check_sizes({"register": params}, (cur.shape[1], cur.shape[0]))
     return ref, cur
 
 
@@ -32,7 +34,8 @@ def motion(a: str, b: str, values: dict[str, Any], vectors: bool = False) -> dic
     """Block motion of B against A with the classic conventions (every block, no texture selection, no
     prediction): distinct points per block, and the PSNR of B predicted from A by motion compensation."""
     p: RegisterParams = resolve("register", RegisterParams, values)  # type: ignore[assignment]
-    ref, cur = _pair(a, b)
+    check_finite("register", p)
+    ref, cur = _pair(a, b, p)
     m = block_motion(ref, cur, block=p.block, search_range=p.range, criterion=p.criterion, search=p.search)
     pred, covered = compensate(ref, m)
     out: dict[str, Any] = {"search": p.search, "criterion": p.criterion, "block": p.block, "range": p.range,
@@ -48,7 +51,8 @@ def motion(a: str, b: str, values: dict[str, Any], vectors: bool = False) -> dic
 def register(a: str, b: str, values: dict[str, Any]) -> dict[str, Any]:
     """The register stage's transform of B against A: ``H`` maps B's pixels into A's (row-major 3x3)."""
     p: RegisterParams = resolve("register", RegisterParams, values)  # type: ignore[assignment]
-    ref, cur = _pair(a, b)
+    check_finite("register", p)
+    ref, cur = _pair(a, b, p)
     res = register_pair(ref, cur, core_config(p), seed=seed_of(p, 1))
     return {"status": res.status, "reason": res.reason, "model": p.model,
             "H": [round(float(v), 9) for v in res.H.ravel()], "inliers": res.inliers, "blocks": res.blocks,
