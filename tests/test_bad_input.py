@@ -1,0 +1,209 @@
+"""Bad input: damaged, empty, tiny, huge and fake images are that frame's failure with a reason while the run
+goes on; parameters that cannot work and output paths that cannot be written are one line, exit 2, before
+anything starts; `inspect | head` is quiet."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import AIRPLANE, ROOT, SAMPLE, need, run_cli
+from pipeline.processes import child_env
+from stages.capture.sources import decode_image
+from stages.imagemsg import MIN_SIDE
+
+BAD = {  # file name (sorted between the good frames) -> the reason its frame must fail with
+    "f003a.jpg": "damaged JPEG: Premature end of JPEG file",
+    "f006a.jpg": "empty file (0 bytes)",
+    "f009a.png": f"image 1x1 is too small: frames must be at least {MIN_SIDE}x{MIN_SIDE} px",
+    "f012a.jpg": "not a decodable image",
+    "f015a.jpg": "image 9000x7000 is too large: the limit is 8192x8192 px and 40 megapixels",
+}
+
+
+def one_line_error(r: subprocess.CompletedProcess, words: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0] and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[bytes]:
+    """The first 18 frames of airplane01 as JPEG files' bytes."""
+    cap = cv2.VideoCapture(str(need(AIRPLANE)))
+    out = []
+    for _ in range(18):
+        ok, img = cap.read()
+        assert ok
+        out.append(cv2.imencode(".jpg", img)[1].tobytes())
+    return out
+
+
+def write_bad(folder: Path, good: bytes, names: list[str]) -> None:
+    data = {"f003a.jpg": good[: len(good) * 2 // 3], "f006a.jpg": b"",
+            "f009a.png": cv2.imencode(".png", np.full((1, 1, 3), 128, np.uint8))[1].tobytes(),
+            "f012a.jpg": b"this is a text file, not a JPEG\n"}
+    big = np.zeros((7000, 9000, 3), np.uint8)
+    big[::40] = 255
+    data["f015a.jpg"] = cv2.imencode(".jpg", big)[1].tobytes()
+    for name, target in zip(BAD, names):
+        (folder / target).write_bytes(data[name])
+
+
+def transforms(out: Path) -> dict[str, dict]:
+    return {r["source"]: r for r in map(json.loads, (out / "transforms.jsonl").read_text().splitlines())}
+
+
+def stitch_folder(folder: Path, out: Path) -> dict[str, dict]:
+    r = run_cli("stitch", str(folder), "-o", str(out), "--record", "off")
+    assert r.returncode == 0, r.stderr
+    return transforms(out)
+
+
+def test_damaged_images_fail_with_their_reason_and_good_frames_are_placed_as_without_them(tmp_path, frames):
+    """'Exactly' is bit for bit where the good frames keep their seqs: RANSAC draws are seeded by
+    (configuration, seq) so that a replay repeats them, and a bad file sorted before a good frame shifts that
+    frame's seq and so its draws (and the final loop closure then moves every frame a little). So: bad files
+    sorted after the good frames leave every good placement bit-identical; sorted between them, each good
+    frame is still placed (status ok) and each bad one fails with its reason."""
+    clean, between, after = (tmp_path / n for n in ("clean", "between", "after"))
+    for folder in (clean, between, after):
+        folder.mkdir()
+        for i, data in enumerate(frames):
+            (folder / f"f{i:03d}.jpg").write_bytes(data)
+    write_bad(between, frames[10], list(BAD))
+    write_bad(after, frames[10], [f"z{n}" for n in BAD])
+    base = stitch_folder(clean, tmp_path / "out-clean")
+    assert all(r["status"] == "ok" for r in base.values())
+    for folder, prefix in ((between, ""), (after, "z")):
+        got = stitch_folder(folder, tmp_path / f"out-{folder.name}")
+        summary = json.loads((tmp_path / f"out-{folder.name}" / "summary.json").read_text())
+        assert summary["frames_in"] == 23 and summary["frames_placed"] == 18 and summary["frames_unreadable"] == 5
+        for name, reason in BAD.items():
+            r = got[prefix + name]
+            assert r["status"] == "failed" and r["H"] is None and r["reason"].startswith(reason), r
+        assert all(got[name]["status"] == "ok" for name in base)
+        if prefix:
+            assert all(got[name]["H"] == base[name]["H"] for name in base)
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda d: d[: len(d) // 2], "Premature end of JPEG file"),
+    (lambda d: d[:-2], "Premature end of JPEG file"),                             # no end-of-image marker
+    (lambda d: d[: len(d) // 2] + b"\x12" * 8 + d[len(d) // 2 + 8:], "damaged JPEG: "),  # 8 bytes overwritten
+    (lambda d: d[: len(d) // 2] + b"\xff\x01" + d[len(d) // 2 + 2:], "damaged JPEG: "),  # a corrupt marker
+])
+def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
+    good = cv2.imencode(".jpg", sample_frames[5])[1].tobytes()
+    assert decode_image(good)[0] is not None
+    img, reason = decode_image(damage(good))
+    assert img is None and words in reason
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--fps", "0"], "capture.fps must be a finite number > 0"),
+    (["--fps", "nan"], "capture.fps must be a finite number > 0"),
+    (["--fps", "inf"], "capture.fps must be a finite number > 0"),
+    (["--set", "register.block=100000"], "register.block=100000 leaves 0 blocks in the source's 320x240 frames"),
+    (["--set", "register.range=200"], "register.range=200 with register.block=16 searches beyond"),
+    (["--set", "mosaic.scale=0.00001"], "mosaic.scale=1e-05 draws the 320x240 frames"),
+    (["--set", "register.threshold=nan"], "register.threshold=nan: give a finite number"),
+    (["--instances", "mosaic=2"], "mosaic is sequential"),
+])
+def test_parameters_that_cannot_work_are_one_line_before_anything_starts(tmp_path, args, words):
+    r = run_cli("stitch", str(SAMPLE), "-o", str(tmp_path / "out"), *args, timeout=60)
+    one_line_error(r, words)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_block_limit_is_the_largest_block_that_works(tmp_path):
+    r = run_cli("stitch", str(SAMPLE), "-o", str(tmp_path / "a"), "--set", "register.block=81", timeout=60)
+    one_line_error(r, "give a block of at most 80")
+    r = run_cli("stitch", str(SAMPLE), "-o", str(tmp_path / "b"), "--set", "register.block=80",
+                "--set", "capture.max_frames=3", "--record", "off")
+    assert r.returncode == 0, r.stderr
+
+
+def test_pair_commands_refuse_tiny_and_damaged_images_in_one_line(tmp_path, sample_frames):
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.zeros((1, 1), np.uint8))
+    cut = tmp_path / "cut.jpg"
+    data = cv2.imencode(".jpg", sample_frames[0])[1].tobytes()
+    cut.write_bytes(data[: len(data) // 2])
+    one_line_error(run_cli("register", str(tiny), str(tiny)), "too small")
+    one_line_error(run_cli("motion", str(cut), str(cut)), "Premature end of JPEG file")
+    good = tmp_path / "a.png"
+    cv2.imwrite(str(good), sample_frames[0])
+    one_line_error(run_cli("register", str(good), str(good), "--set", "register.block=100000"), "at most 80")
+
+
+def test_fuse_method_none_fuses_nothing(tmp_path, sample_frames):
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(a), cv2.cvtColor(sample_frames[10], cv2.COLOR_GRAY2BGR))
+    cv2.imwrite(str(b), cv2.cvtColor(sample_frames[11], cv2.COLOR_GRAY2BGR))
+    r = run_cli("fuse", str(a), str(b), "-o", str(tmp_path / "f.png"), "--set", "fuse.method=none")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["method"] == "none"
+    assert np.array_equal(cv2.imread(str(tmp_path / "f.png")), cv2.imread(str(a)))
+
+
+def read_only_folder(tmp_path: Path) -> Path:
+    """A folder no file can be created in: root writes through permission bits, not into /sys."""
+    if os.geteuid() == 0:
+        return Path("/sys")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    return ro
+
+
+@pytest.mark.parametrize("command", ["stitch", "replay", "simulate", "record"])
+def test_output_paths_that_cannot_be_written_are_one_line(tmp_path, command):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "mosaic.png").write_bytes(b"old")
+    source = {"stitch": [str(SAMPLE)], "replay": [str(ROOT / "recordings" / "airplane01-120.mcap")],
+              "simulate": ["synthetic:frames=3"], "record": ["--connect", "tcp/127.0.0.1:9"]}[command]
+    cases = [(read_only_folder(tmp_path) / "out", "cannot write to"), (a_file / "out", "is a file, not a folder")]
+    if command == "record":
+        cases += [(a_file, "exists; give a new file name, or --force"), (tmp_path, "is a folder")]
+    else:
+        cases += [(a_file, "is a file, not a folder"), (used, "the folder is not empty")]
+    for out, words in cases:
+        one_line_error(run_cli(command, *source, "-o", str(out), timeout=60), words)
+    assert (used / "mosaic.png").read_bytes() == b"old"
+
+
+def test_force_replaces_the_earlier_runs_outputs(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mosaic.png").write_bytes(b"an earlier run's mosaic")
+    (out / "notes.txt").write_text("mine")
+    r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3",
+                "--set", "register.block=100000")  # fails in preflight: nothing is touched
+    assert r.returncode == 2 and (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic"
+    r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3")
+    assert r.returncode == 0, r.stderr
+    assert cv2.imread(str(out / "mosaic.png")) is not None and (out / "notes.txt").read_text() == "mine"
+
+
+def test_inspect_into_a_closed_pipe_is_quiet(tmp_path):
+    from pipeline.recorder import Recorder
+    from schemas import EndOfStream, encode
+    rec = Recorder(tmp_path / "many.mcap")
+    for i in range(2000):  # 2000 topics: far more output than a pipe holds
+        rec.write(f"fs/t/main/s{i}/eos", encode(EndOfStream(stage=f"s{i}", instance="0", count=i)))
+    rec.close()
+    proc = subprocess.Popen(f"{sys.executable} -m pipeline.cli inspect {tmp_path / 'many.mcap'} | head -1",
+                            shell=True, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    out, err = proc.communicate(timeout=60)
+    assert out.startswith(str(tmp_path / "many.mcap")) and err == "", err
