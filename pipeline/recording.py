@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -80,7 +81,8 @@ def read(path: str | Path) -> Recording:
         except Exception as exc:  # noqa: BLE001 - a record cut off mid-way raises whatever the parser meets
             if not rec.messages and not channels and "magic" in str(exc).lower():
                 raise UserError(f"{path} is not an MCAP file") from None
-            rec.stopped = f"{type(exc).__name__}: {exc}"
+            rec.stopped = "the file ends mid-record (cut short)" if isinstance(exc, EndOfFile) else \
+                f"{type(exc).__name__}: {exc}"
             rec.complete = False
     if not rec.complete and not rec.stopped:
         rec.stopped = "file ends without a footer (the recorder did not close it)"

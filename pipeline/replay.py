@@ -24,7 +24,7 @@ from pipeline.outputs import prepare_dir
 from pipeline.params import resolve
 from pipeline.recording import Recorded, Recording, read
 from pipeline.stitch import Watch, run_pipeline
-from schemas import DecodeError, EndOfStream, Frame, decode, decode_any, encode
+from schemas import DecodeError, EndOfStream, Frame, StageStatus, decode, decode_any, encode
 from stages.registry import ORDER, load
 
 WINDOW = 128
@@ -96,17 +96,26 @@ def missing_inputs(rec: Recording, ns: Namespace, upstream: list[str], downstrea
 
 
 def promised(rec: Recording, ns: Namespace, upstream: list[str]) -> int | None:
-    """How many frames the recording says its ``upstream`` stages sent: the largest of their ends of stream
-    and of the file summary's message counts of their stream outputs; None if it says nothing (cut short)."""
+    """How many frames the recording says its ``upstream`` stages sent: the largest of their ends of stream,
+    of the file summary's message counts of their stream outputs and of their last heartbeats' ``processed``
+    counters (summed over instances); None if it says nothing."""
     counts = []
     for stage in upstream:
         counts.append(rec.counts.get(ns.key(stage, load(stage)[0].stream_output)))
+        processed: dict[str, int] = {}
         for m in rec.messages:
             if m.topic == ns.key(stage, "eos"):
                 try:
                     counts.append(decode(m.data, EndOfStream).count)
                 except DecodeError:
                     continue
+            elif m.topic.startswith(ns.key(stage, "")) and m.topic.endswith("/status"):
+                try:
+                    st = decode(m.data, StageStatus)
+                except DecodeError:
+                    continue
+                processed[st.instance] = st.counters.get("processed", 0)
+        counts.append(sum(processed.values()) if processed else None)
     known = [c for c in counts if c is not None]
     return max(known) if known else None
 
@@ -114,10 +123,11 @@ def promised(rec: Recording, ns: Namespace, upstream: list[str]) -> int | None:
 def partial(rec: Recording, n: int, promise: int | None) -> str | None:
     """Why a verify of ``n`` replayed frames would not cover the recorded run; None if it does."""
     why = rec.stopped if not rec.complete else ""
-    if promise is None:
-        return f"replayed {n} frames, but the recording promises no count ({why or 'no end of stream'})"
-    if n < promise or why:
+    if promise is not None and n < promise:
         return f"replayed {n} of the {promise} frames the recording promises" + (f" ({why})" if why else "")
+    if why or promise is None:
+        return (f"replayed {n} frames of an incomplete recording ({why or 'no end of stream'}), which does not "
+                "say how many it should hold")
     return None
 
 
