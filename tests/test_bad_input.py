@@ -19,6 +19,7 @@ from stages.capture.sources import decode_image
 from stages.imagemsg import MIN_SIDE
 
 BAD = {  # file name (sorted between the good frames) -> the reason its frame must fail with
+    "f001a.jpg": "damaged JPEG: ",                           # 8 bytes overwritten mid-file: OpenCV decodes it
     "f003a.jpg": "damaged JPEG: Premature end of JPEG file",
     "f006a.jpg": "empty file (0 bytes)",
     "f009a.png": f"image 1x1 is too small: frames must be at least {MIN_SIDE}x{MIN_SIDE} px",
@@ -46,7 +47,9 @@ def frames() -> list[bytes]:
 
 
 def write_bad(folder: Path, good: bytes, names: list[str]) -> None:
-    data = {"f003a.jpg": good[: len(good) * 2 // 3], "f006a.jpg": b"",
+    mid = len(good) // 2
+    data = {"f001a.jpg": good[:mid] + bytes(range(8)) + good[mid + 8:],
+            "f003a.jpg": good[: len(good) * 2 // 3], "f006a.jpg": b"",
             "f009a.png": cv2.imencode(".png", np.full((1, 1, 3), 128, np.uint8))[1].tobytes(),
             "f012a.jpg": b"this is a text file, not a JPEG\n"}
     big = np.zeros((7000, 9000, 3), np.uint8)
@@ -84,7 +87,7 @@ def test_damaged_images_fail_with_their_reason_and_good_frames_are_placed_as_wit
     for folder, prefix in ((between, ""), (after, "z")):
         got = stitch_folder(folder, tmp_path / f"out-{folder.name}")
         summary = json.loads((tmp_path / f"out-{folder.name}" / "summary.json").read_text())
-        assert summary["frames_in"] == 23 and summary["frames_placed"] == 18 and summary["frames_unreadable"] == 5
+        assert summary["frames_in"] == 24 and summary["frames_placed"] == 18 and summary["frames_unreadable"] == 6
         for name, reason in BAD.items():
             r = got[prefix + name]
             assert r["status"] == "failed" and r["H"] is None and r["reason"].startswith(reason), r
