@@ -15,14 +15,12 @@ import pytest
 
 from conftest import AIRPLANE, ROOT, SAMPLE, need, run_cli
 from pipeline.processes import child_env
-from stages.capture.sources import decode_image
-from stages.imagemsg import MIN_SIDE
 
 BAD = {  # file name (sorted between the good frames) -> the reason its frame must fail with
     "f001a.jpg": "damaged JPEG: ",                           # 8 bytes overwritten mid-file: OpenCV decodes it
     "f003a.jpg": "damaged JPEG: Premature end of JPEG file",
     "f006a.jpg": "empty file (0 bytes)",
-    "f009a.png": f"image 1x1 is too small: frames must be at least {MIN_SIDE}x{MIN_SIDE} px",
+    "f009a.png": "image 1x1 is too small: frames must be at least 32x32 px",
     "f012a.jpg": "not a decodable image",
     "f015a.jpg": "image 9000x7000 is too large: the limit is 8192x8192 px and 40 megapixels",
 }
@@ -103,6 +101,7 @@ def test_damaged_images_fail_with_their_reason_and_good_frames_are_placed_as_wit
     (lambda d: d[: len(d) // 2] + b"\xff\x01" + d[len(d) // 2 + 2:], "damaged JPEG: "),  # a corrupt marker
 ])
 def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
+    from stages.capture.sources import decode_image
     good = cv2.imencode(".jpg", sample_frames[5])[1].tobytes()
     assert decode_image(good)[0] is not None
     img, reason = decode_image(damage(good))
