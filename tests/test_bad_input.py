@@ -88,7 +88,8 @@ def test_damaged_images_fail_with_their_reason_and_good_frames_are_placed_as_wit
         assert summary["frames_in"] == 24 and summary["frames_placed"] == 18 and summary["frames_unreadable"] == 6
         for name, reason in BAD.items():
             r = got[prefix + name]
-            assert r["status"] == "failed" and r["H"] is None and r["reason"].startswith(reason), r
+            assert r["status"] == "failed" and r["H"] is None, r
+            assert r["reason"].startswith(f"{prefix}{name}: {reason}"), r
         assert all(got[name]["status"] == "ok" for name in base)
         if prefix:
             assert all(got[name]["H"] == base[name]["H"] for name in base)

@@ -53,7 +53,7 @@ def read_folder(path: Path, fps: float) -> Iterator[RawFrame]:
             continue
         img, reason = decode_image(data)
         if img is None:
-            yield RawFrame(f.name, stamp, None, reason)
+            yield RawFrame(f.name, stamp, None, f"{f.name}: {reason}")
         else:
             yield RawFrame(f.name, stamp, img, jpeg=data if _plain_colour_jpeg(data) else None)
 
