@@ -208,7 +208,8 @@ def compare(old: Recording, new: Recording, stages: list[str], n: int, with_eos:
             first = f"{where}: recorded but not regenerated"
             continue
         if seq < 0:
-            first = f"{topic}: the recorded end of stream says {sorted(a[key], key=str)}, the new one {sorted(b[key], key=str)}"
+            first = (f"{topic}: the recorded end of stream says {sorted(a[key], key=str)}, "
+                     f"the new one {sorted(b[key], key=str)}")
             continue
         try:
             diff = _first_difference(msgspec.to_builtins(decode_any(a[key])), msgspec.to_builtins(decode_any(b[key])))

@@ -66,7 +66,8 @@ def test_bytes_overwritten_mid_file_fail_verify_with_the_promised_count(lean, tm
     assert r.returncode == 1, r.stdout + r.stderr
     n = json.loads((tmp_path / "a" / "summary.json").read_text())["frames_in"]
     assert n < 120
-    assert verdict(r)[0].startswith(f"verify: FAILED: replayed {n} of the 120 frames the recording promises ("), r.stdout
+    assert verdict(r)[0].startswith(f"verify: FAILED: replayed {n} of the 120 frames the recording promises ("), \
+        r.stdout
 
 
 def test_a_complete_recording_verifies_and_says_nothing_is_missing(lean, tmp_path):
