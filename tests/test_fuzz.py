@@ -1,7 +1,8 @@
-"""Property-based fuzzing of every stage input (hypothesis): truncated, oversized, type-confused, wrong-version
-and random payloads on each stage's subscribed keys, while a real run goes on (real router, real stage
-processes). No stage crashes, each bad message yields one error report from each stage that takes its key,
-and the run's outputs equal a clean run's (a stage that crashed would end the run: run_pipeline raises)."""
+"""Property-based fuzzing of every stage input (hypothesis): truncated, oversized, out-of-range (nan in a
+transform), type-confused, wrong-version and random payloads on each stage's subscribed keys, while a real
+run goes on (real router, real stage processes). No stage crashes, each bad message yields one error report
+from each stage that takes its key, and the run's outputs equal a clean run's (a stage that crashed would
+end the run: run_pipeline raises)."""
 from __future__ import annotations
 
 import copy
@@ -87,7 +88,8 @@ def is_bad(payload: bytes, key: str) -> bool:
 def bad_payload(draw, key: str) -> bytes:
     """One payload that must be rejected on ``key``."""
     good = GOOD[expected_type(key)]
-    kind = draw(st.sampled_from(["random", "truncated", "oversized", "type-confused", "wrong-version"]))
+    kind = draw(st.sampled_from(["random", "truncated", "oversized", "out-of-range", "type-confused",
+                                 "wrong-version"]))
     if kind == "random":
         data = draw(st.binary(min_size=0, max_size=300))
     elif kind == "truncated":
@@ -103,6 +105,17 @@ def bad_payload(draw, key: str) -> bytes:
             msg["H"] = msg["H"] + [0.0] * draw(st.integers(1, 40))
         else:
             msg["stage"] = "x" * draw(st.integers(129, 5000))
+        data = msgspec.msgpack.encode(msg)
+    elif kind == "out-of-range":  # a non-finite transform or attitude, a negative count
+        msg = copy.deepcopy(good)
+        bad = draw(st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e300]))
+        H = msg["H"] if "H" in msg else msg["registration"]["H"] if "registration" in msg else None
+        if H is not None:
+            H[draw(st.integers(0, 8))] = bad
+        elif "image" in msg:
+            msg["attitude"] = [bad, 0.0, 0.0, 0.0]
+        else:
+            msg["count"] = draw(st.integers(-2 ** 40, -1))
         data = msgspec.msgpack.encode(msg)
     elif kind == "type-confused":
         if draw(st.booleans()):
