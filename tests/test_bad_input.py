@@ -118,6 +118,8 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
     (["--set", "mosaic.scale=0.00001"], "mosaic.scale=1e-05 draws the 320x240 frames"),
     (["--set", "register.threshold=nan"], "register.threshold=nan: give a finite number"),
     (["--instances", "mosaic=2"], "mosaic is sequential"),
+    (["--set", "denoise.sigma=0"], "denoise.sigma, denoise.sigma_color, denoise.sigma_space and denoise.h must be > 0"),
+    (["--set", "denoise.method=median", "--set", "denoise.ksize=4"], "denoise.ksize must be odd and >= 3"),
 ])
 def test_parameters_that_cannot_work_are_one_line_before_anything_starts(tmp_path, args, words):
     r = run_cli("stitch", str(SAMPLE), "-o", str(tmp_path / "out"), *args, timeout=60)

@@ -23,6 +23,14 @@ class DenoiseParams(msgspec.Struct, forbid_unknown_fields=True):
     template: int = 7
     search: int = 21
 
+    def __post_init__(self) -> None:
+        if not (self.sigma > 0 and self.sigma_color > 0 and self.sigma_space > 0 and self.h > 0):
+            raise ValueError("denoise.sigma, denoise.sigma_color, denoise.sigma_space and denoise.h must be > 0")
+        if self.ksize < 3 or self.ksize % 2 == 0 or self.template < 1 or self.template % 2 == 0 or \
+                self.search < self.template or self.search % 2 == 0:
+            raise ValueError("denoise.ksize must be odd and >= 3, denoise.template odd, denoise.search odd and "
+                             ">= denoise.template")
+
 
 class DenoiseStage(Stage):
     name = "denoise"
