@@ -11,11 +11,19 @@ import msgspec
 from pipeline.errors import UserError
 
 
+# parameters that mean nothing at zero or below (a threshold, a count of iterations or blocks, a size)
+POSITIVE = {"register": ("threshold", "iterations", "min_blocks", "max_blocks"),
+            "mosaic": ("preview_width", "bands")}
+
+
 def check_finite(stage: str, params: msgspec.Struct) -> None:
-    """A nan or infinite number is never a meaningful parameter value."""
+    """A nan or infinite number is never a meaningful parameter value, nor zero or less where it must count
+    or measure something (POSITIVE)."""
     for name, value in msgspec.structs.asdict(params).items():
         if isinstance(value, float) and not math.isfinite(value):
             raise UserError(f"{stage}.{name}={value}: give a finite number")
+        if name in POSITIVE.get(stage, ()) and not value > 0:
+            raise UserError(f"{stage}.{name}={value}: give a number > 0")
 
 
 def _work_size(size: tuple[int, int], work_width: int) -> tuple[int, int]:

@@ -117,6 +117,7 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
     (["--set", "register.range=200"], "register.range=200 with register.block=16 searches beyond"),
     (["--set", "mosaic.scale=0.00001"], "mosaic.scale=1e-05 draws the 320x240 frames"),
     (["--set", "register.threshold=nan"], "register.threshold=nan: give a finite number"),
+    (["--set", "register.iterations=0"], "register.iterations=0: give a number > 0"),
     (["--instances", "mosaic=2"], "mosaic is sequential"),
     (["--set", "denoise.sigma=0"], "denoise.sigma, denoise.sigma_color, denoise.sigma_space and denoise.h must be > 0"),
     (["--set", "denoise.method=median", "--set", "denoise.ksize=4"], "denoise.ksize must be odd and >= 3"),
