@@ -43,7 +43,8 @@ def namespace_of(rec: Recording, variant: str | None) -> Namespace:
     if variant:
         found = {f for f in found if f[1] == variant}
     if not found:
-        raise UserError(f"{rec.path} holds no capture messages" + (f" of variant {variant}" if variant else ""))
+        raise UserError(f"{rec.path} holds no capture messages" + (f" of variant {variant}" if variant else "")
+                        + (f" (reading stopped early: {rec.stopped})" if rec.stopped else ""))
     if len(found) > 1:
         raise UserError(f"{rec.path} holds several pipelines ({', '.join(sorted('/'.join(f) for f in found))}); "
                         "pick one with --variant")
@@ -82,7 +83,8 @@ def upstream_messages(rec: Recording, ns: Namespace, upstream: list[str]) -> tup
         if p[3] == load(p[2])[0].stream_output:
             streams.setdefault(m.topic, set()).add(m.sequence)
     if not streams:
-        raise UserError(f"{rec.path} holds no recorded output of {', '.join(upstream)} to replay")
+        raise UserError(f"{rec.path} holds no recorded output of {', '.join(upstream)} to replay"
+                        + (f" (reading stopped early: {rec.stopped})" if rec.stopped else ""))
     n = min(next(i for i in range(len(s) + 1) if i not in s) for s in streams.values())
     return sorted((m for m in chosen if m.sequence < n), key=lambda m: m.log_time), n
 
