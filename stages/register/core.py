@@ -33,6 +33,18 @@ class RegisterConfig:
     max_blocks: int = 128
     normalise: bool = True
     features: bool = True
+    # photometric agreement of the band-passed overlap (``overlap_ncc``; measured on every real clip in
+    # ../shared/data: right placements 0.85-0.96 on video, 0.05-0.7 on a forest survey; wrong ones < 0.25):
+    # at least ``min_ncc``, or at least ``min_ncc_peak`` and a photometric peak
+    min_ncc: float = 0.3
+    min_ncc_peak: float = 0.04
+    max_area: float = 4.0           # area change bound either way (x1/4 .. x4: 2x zoom in or out)
+    max_anisotropy: float = 1.6     # ratio of the singular values of the Jacobian at the frame centre
+    max_perspective: float = 3.0    # ratio of the largest to the smallest area change over the frame
+
+
+# why a pair failed, in words a counter can carry (``rejected_<kind>``)
+KINDS = ("size", "texture", "ambiguous", "mirror", "scale", "shear", "perspective", "overlap", "photometric")
 
 
 @dataclass(frozen=True)
@@ -48,6 +60,8 @@ class PairResult:
     confidence: float = 0.0
     search_points: float = 0.0
     method: str = "blocks"          # or "features": the blocks disagreed, the SIFT fit was used
+    kind: str = ""                  # for a failed pair, one of KINDS
+    ncc: float = 0.0                # photometric agreement of the placed overlap (see ``overlap_ncc``)
 
 
 def block_std(img: np.ndarray, block: int) -> np.ndarray:
@@ -195,17 +209,105 @@ def overlap_fraction(H: np.ndarray, shape: tuple[int, int]) -> float:
     return float(area) / float(w * h)
 
 
-def plausible(H: np.ndarray) -> str:
-    """Empty if ``H`` is a plausible frame-to-frame motion, else why not."""
+def jacobian_dets(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Local area change of ``H`` (det of its Jacobian) at the four corners and the centre of a frame;
+    negative or infinite where the map folds the frame over or sends part of it beyond the horizon."""
+    h, w = shape
+    pts = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, h / 2]], float)
+    den = pts @ H[2, :2] + H[2, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, np.linalg.det(H) / den ** 3, -np.inf)
+
+
+def plausible(H: np.ndarray, shape: tuple[int, int], cfg: RegisterConfig) -> tuple[str, str]:
+    """("", "") if ``H`` is a plausible frame-to-frame motion of a frame of ``shape``, else (kind, why):
+    orientation kept everywhere over the frame (a mirror or a fold is never a camera motion), the area
+    change within ``max_area`` either way, the Jacobian at the centre no more anisotropic than
+    ``max_anisotropy`` (shear), and the area change varying over the frame by at most ``max_perspective``."""
     if not np.isfinite(H).all():
-        return "transform is not finite"
-    a = H[:2, :2]
-    det = float(np.linalg.det(a))
-    if not 0.5 < det < 2.0:
-        return f"implausible scale change (area x{det:.2f})"
-    if np.abs(H[2, :2]).max() > 2e-3:
-        return "implausible perspective change"
+        return "mirror", "transform is not finite"
+    dets = jacobian_dets(H, shape)
+    if not (dets > 0).all():
+        return "mirror", "transform mirrors or folds the frame (orientation not preserved)"
+    area = float(dets[4])
+    if not 1 / cfg.max_area <= area <= cfg.max_area:
+        return "scale", f"implausible scale change (area x{area:.2f}, limit x{cfg.max_area:g} either way)"
+    h, w = shape
+    c = np.array([w / 2, h / 2])
+    eps = 1.0
+    J = np.column_stack([globalmotion.apply(H, (c + d)[None])[0] - globalmotion.apply(H, (c - d)[None])[0]
+                         for d in (np.array([eps, 0]), np.array([0, eps]))]) / (2 * eps)
+    sv = np.linalg.svd(J, compute_uv=False)
+    if sv[0] > cfg.max_anisotropy * sv[1]:
+        return "shear", f"implausible shear (axes stretched {sv[0] / sv[1]:.2f}:1, limit {cfg.max_anisotropy:g})"
+    spread = float(dets[:4].max() / dets[:4].min())
+    if spread > cfg.max_perspective:
+        return "perspective", f"implausible perspective change (area varies {spread:.1f}x over the frame, " \
+                              f"limit {cfg.max_perspective:g})"
+    return "", ""
+
+
+def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 4.0) -> str:
+    """Empty if ``H`` (a frame's pixels -> a map's pixels, e.g. a mosaic placement chained from many pairs)
+    is a placement a flat map can show, else why not: a map cannot hold a mirrored or folded frame, nor one
+    whose area varies more than ``max_perspective`` times across it (a rotating camera looking past the
+    map plane: after a wide pan the chained perspective grows without bound)."""
+    if not np.isfinite(H).all():
+        return "placement is not finite"
+    dets = jacobian_dets(H, shape)
+    if not (dets > 0).all():
+        return "placement mirrors or folds the frame (it looks beyond the map's plane)"
+    spread = float(dets.max() / dets.min())
+    if spread > max_perspective:
+        return f"placement is degenerate: the frame's area varies {spread:.1f}x across it " \
+               f"(limit {max_perspective:g}; the view turned too far from the map's plane)"
     return ""
+
+
+def overlap_ncc(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, ref_valid: np.ndarray | None = None,
+                width: int = 240, shift: int = 0) -> tuple[float, float]:
+    """Photometric agreement of a placement: zero-mean normalised cross-correlation of ``ref`` and ``cur``
+    warped by ``H`` (cur -> ref pixels) over their common part, at most ``width`` pixels wide; and, with
+    ``shift``, its contrast: how far it exceeds the best NCC of the placement moved by ``shift`` pixels (of
+    that width) in each of eight directions (a right placement is a peak; a wrong one on repetitive or
+    blurred texture is not). Meant for band-passed frames (``normalise_pair``), where shading cannot make
+    two different views agree."""
+    f = min(1.0, width / ref.shape[1])
+    size = (max(1, round(ref.shape[1] * f)), max(1, round(ref.shape[0] * f)))
+    F = np.diag([size[0] / ref.shape[1], size[1] / ref.shape[0], 1.0])
+    r = cv2.resize(ref, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    c = cv2.resize(cur, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    Hf = F @ H @ np.linalg.inv(F)
+    m = shift + 2
+    warped = cv2.warpPerspective(c, Hf, size, flags=cv2.INTER_LINEAR)
+    cover = cv2.warpPerspective(np.ones(c.shape, np.uint8), Hf, size, flags=cv2.INTER_NEAREST)
+    cover = cv2.erode(cover, np.ones((2 * m + 1, 2 * m + 1), np.uint8), borderValue=0) > 0
+    if ref_valid is not None:
+        valid = cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+        cover &= cv2.erode(valid, np.ones((2 * m + 1, 2 * m + 1), np.uint8), borderValue=0) > 0
+    if int(cover.sum()) < 64:
+        return 0.0, 0.0
+    rr, cc = np.nonzero(cover)
+    b = warped[rr, cc].astype(np.float64)
+    b -= b.mean()
+
+    def ncc(dy: int, dx: int) -> float:
+        a = r[rr + dy, cc + dx].astype(np.float64)
+        a -= a.mean()
+        den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+        return float((a * b).sum()) / den if den > 0 else 0.0
+
+    centre = ncc(0, 0)
+    if not shift:
+        return centre, 0.0
+    around = max(ncc(dy, dx) for dy in (-shift, 0, shift) for dx in (-shift, 0, shift) if dy or dx)
+    return centre, centre - around
+
+
+def min_side(cfg: RegisterConfig) -> int:
+    """The smallest frame side (working-resolution pixels) the configuration can register: the 1/8 pyramid
+    level of the coarse search needs 8-pixel blocks, and the frame ``min_blocks`` blocks."""
+    return max(64, cfg.block * int(np.ceil(np.sqrt(cfg.min_blocks))))
 
 
 def _block_vectors(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, guess: np.ndarray,
@@ -317,74 +419,123 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
 
     When the blocks disagree at ``threshold`` but agree at three times it (a zoom or rotation that one
     block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
-    the second pass must pass every check on its own. When the usual coarse motion finds no consensus at
-    all, the whole-frame translation is searched exhaustively at 1/8 scale (survey photos with half-frame
-    steps; repetitive texture where phase correlation has no single peak) and the pair is matched again.
-    When that fails too and ``cfg.features`` is set, SIFT keypoints give the coarse motion (larger steps and
-    rotations); the blocks are matched around it, and if they still disagree (tree parallax, foliage) the
-    keypoint fit is the result (``method="features"``)."""
+    the second pass must pass every check on its own. Every answer is checked (``plausible``: orientation,
+    scale, shear, perspective, overlap; ``overlap_ncc``: the warped overlap must agree photometrically).
+    When the blocks give no answer that clearly agrees (NCC ``cfg.min_ncc``), the whole-frame translation is searched exhaustively at 1/8
+    scale (survey photos with half-frame steps; repetitive texture where phase correlation has no single
+    peak) and, with ``cfg.features``, SIFT keypoints fitted by MAGSAC (Barath et al. 2019) give further
+    candidates (larger steps and rotations; the blocks are matched around them too); of the candidates that
+    pass every check the one whose overlap agrees best wins, and the pair fails only when none passes."""
     s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
+    work = (round(cur.shape[0] * s), round(cur.shape[1] * s))
+    need = min_side(cfg)
+    if min(work) < need:
+        return PairResult(np.eye(3), "failed", f"frame {cur.shape[1]}x{cur.shape[0]} is too small to register "
+                          f"with register.block={cfg.block}: each side needs at least {need} pixels"
+                          + (f" at the working width {cfg.work_width}" if s < 1.0 else ""), kind="size")
     if s < 1.0:
-        size = (round(cur.shape[1] * s), round(cur.shape[0] * s))
+        size = (work[1], work[0])
         ref = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
         cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
         if ref_valid is not None:
             ref_valid = cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
     usable = None if ref_valid is None else valid_blocks(ref_valid, cfg.block, cfg.range + 16)
     raw = (ref, cur)
+    banded = normalise_pair(ref, cur)
     if cfg.normalise:
-        ref, cur = normalise_pair(ref, cur)
+        ref, cur = banded
     textured = textured_blocks(cur, cfg.block, cfg.texture)
     nblocks = int((textured if usable is None else textured & usable).sum())
     if nblocks < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"too little texture: {nblocks} textured blocks, "
-                                               f"need {cfg.min_blocks}", blocks=nblocks)
+                                               f"need {cfg.min_blocks}", blocks=nblocks, kind="texture")
+
+    def judged(res: PairResult) -> PairResult:
+        return _judge(res, banded, s, cfg, ref_valid)
+
     prior_s = None if prior is None else np.asarray(prior, float) * s
-    res = _register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify)
-    if res.status == "failed" and prior is None and cfg.coarse_range > 0 and res.reason.startswith(
-            ("ambiguous", "no consistent", "only")):
+    res = judged(_register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify))
+    if res.status == "ok" and res.ncc >= cfg.min_ncc:
+        return res
+    candidates = [res]
+    if prior is None and cfg.coarse_range > 0 and res.status == "failed":
         G, score = global_motion_search(raw[0], raw[1], np.arange(-10.0, 10.5, 2.5))  # shading is signal here
         if score > 0.5:
             # a rough whole-frame estimate: a wider fine search around what it predicts, no coarse step
             wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
-            wide = _register_prepared(ref, cur, wide_cfg, seed, s, block_predictions(G, cur.shape, cfg.block),
-                                      usable, rectify)
-            if wide.status == "ok":
-                return wide
-    if res.status == "failed" and cfg.features and res.reason.startswith(("ambiguous", "no consistent", "only")):
-        feat = _feature_pair(raw, (ref, cur), cfg, seed, s, rectify, ref_valid, usable)
-        if feat is not None:
-            return feat
-    return res
+            candidates.append(judged(_register_prepared(ref, cur, wide_cfg, seed, s,
+                                                        block_predictions(G, cur.shape, cfg.block), usable,
+                                                        rectify)))
+    if cfg.features and not any(c.status == "ok" and c.ncc >= cfg.min_ncc for c in candidates):
+        candidates += [judged(c) for c in _feature_pair(raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
+                                                         usable)]
+    good = [c for c in candidates if c.status == "ok"]
+    return max(good, key=lambda c: c.ncc) if good else res
+
+
+def _judge(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: float, cfg: RegisterConfig,
+           ref_valid: np.ndarray | None) -> PairResult:
+    """``res`` with the photometric agreement of its overlap (band-passed working-scale frames); failed
+    (kind ``photometric``) when the overlap agrees less than ``cfg.min_ncc`` and is not at least a weak
+    peak (``cfg.min_ncc_peak``, no better agreement 4 pixels away: forest and blur agree weakly)."""
+    if res.status != "ok":
+        return res
+    S = np.diag([s, s, 1.0])
+    Hs = S @ res.H @ np.linalg.inv(S)
+    ncc, _ = overlap_ncc(banded[0], banded[1], Hs, ref_valid)
+    if ncc < cfg.min_ncc:
+        ncc, contrast = overlap_ncc(banded[0], banded[1], Hs, ref_valid, shift=4)
+        if ncc < cfg.min_ncc_peak or contrast < -0.01:
+            return replace(res, status="failed", kind="photometric", ncc=round(ncc, 4),
+                           reason=f"the placed overlap does not agree photometrically (NCC {ncc:.2f}, need "
+                                  f"{cfg.min_ncc:g}, or {cfg.min_ncc_peak:g} at a peak)")
+    return replace(res, ncc=round(ncc, 4))
 
 
 def _feature_pair(raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
                   cfg: RegisterConfig, seed: int, s: float, rectify: tuple[np.ndarray, np.ndarray] | None,
-                  ref_valid: np.ndarray | None, usable: np.ndarray | None) -> PairResult | None:
-    """The pair registered from SIFT keypoints (working scale ``s``), refined by blocks where they agree;
-    None if the keypoints give no trustworthy motion either."""
+                  ref_valid: np.ndarray | None, usable: np.ndarray | None) -> list[PairResult]:
+    """Candidates from SIFT keypoints (working scale ``s``): the blocks matched around the keypoint fit,
+    and the keypoint fit itself; empty if the keypoints give no consistent motion."""
     src, dst = features.matches(raw[0], raw[1], ref_valid)
     if len(src) < 2 * cfg.min_blocks:
-        return None
-    fit = _fit(replace(cfg, threshold=2 * cfg.threshold), src, dst, seed, s, rectify)  # keypoints: ~1 px
+        return []
+    fit = _feature_fit(cfg, src, dst, seed, s, rectify)
     if fit is None or fit.inliers.sum() < 2 * cfg.min_blocks or fit.inliers.mean() < cfg.min_inlier_ratio / 2:
-        return None
+        return []
     wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
     wide = _register_prepared(*prepared, wide_cfg, seed, s, block_predictions(fit.H, raw[1].shape, cfg.block),
                               usable, rectify)
-    if wide.status == "ok":
-        return wide
     S = np.diag([s, s, 1.0])
     H = np.linalg.inv(S) @ fit.H @ S
     H = H / H[2, 2]
     n_in = int(fit.inliers.sum())
     common = dict(inliers=n_in, blocks=len(src), residual=round(fit.residual / s, 4), method="features",
                   confidence=round(float(fit.inliers.mean() * np.exp(-fit.residual / (2 * cfg.threshold))), 4))
-    why = plausible(H)
-    ov = overlap_fraction(H, (raw[0].shape[0] / s, raw[0].shape[1] / s))
-    if why or ov < cfg.min_overlap:
-        return PairResult(H, "failed", why or f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}", **common)
-    return PairResult(H, "ok", **common)
+    shape = (raw[0].shape[0] / s, raw[0].shape[1] / s)
+    kind, why = plausible(H, shape, cfg)
+    ov = overlap_fraction(H, shape)
+    if not why and ov < cfg.min_overlap:
+        kind, why = "overlap", f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}"
+    return [wide, PairResult(H, "failed" if why else "ok", why, kind=kind, **common)]
+
+
+def _feature_fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: float,
+                 rectify: tuple[np.ndarray, np.ndarray] | None) -> globalmotion.Fit | None:
+    """The global model fitted to keypoint matches (threshold twice the blocks': keypoints are good to
+    ~1 px): a homography by OpenCV's MAGSAC++ with its RNG seeded for this call, other models and the
+    gyro-constrained fit by the seeded RANSAC of ``globalmotion``."""
+    loose = replace(cfg, threshold=2 * cfg.threshold)
+    if cfg.model != "homography" or rectify is not None:
+        return _fit(loose, src, dst, seed, s, rectify)
+    cv2.setRNGSeed(seed & 0x7FFFFFFF)
+    H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 2 * cfg.threshold * s, maxIters=2000,
+                                 confidence=0.999)
+    if H is None or mask is None:
+        return None
+    inl = mask.ravel() > 0
+    e = np.linalg.norm(globalmotion.apply(H, src) - dst, axis=1)
+    return globalmotion.Fit(H / H[2, 2], inl, float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else np.inf)
 
 
 def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: float,
@@ -416,7 +567,7 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
     src, dst, points, _ = _block_vectors(ref, cur, cfg, guess, usable)
     if len(src) < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=len(src),
-                          search_points=points)
+                          search_points=points, kind="ambiguous")
     fit = _fit(cfg, src, dst, seed, s, rectify)
     pre = np.eye(3)
     if fit is None or fit.inliers.sum() < cfg.min_inlier_ratio * len(src):
@@ -437,7 +588,7 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
                 pre = np.eye(3)
     if fit is None:
         return PairResult(np.eye(3), "failed", "no consistent motion among the blocks", blocks=len(src),
-                          search_points=points)
+                          search_points=points, kind="ambiguous")
     n_in = int(fit.inliers.sum())
     ratio = n_in / len(src)
     S = np.diag([s, s, 1.0])
@@ -448,11 +599,14 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
                   search_points=points)
     if n_in < cfg.min_blocks or ratio < cfg.min_inlier_ratio:
         return PairResult(H, "failed", f"ambiguous match: {n_in} of {len(src)} blocks agree "
-                                       f"({ratio:.0%}, need {cfg.min_inlier_ratio:.0%})", **common)
-    why = plausible(H)
+                                       f"({ratio:.0%}, need {cfg.min_inlier_ratio:.0%})", kind="ambiguous",
+                          **common)
+    shape = (ref.shape[0] / s, ref.shape[1] / s)
+    kind, why = plausible(H, shape, cfg)
     if why:
-        return PairResult(H, "failed", why, **common)
-    ov = overlap_fraction(H, (ref.shape[0] / s, ref.shape[1] / s))
+        return PairResult(H, "failed", why, kind=kind, **common)
+    ov = overlap_fraction(H, shape)
     if ov < cfg.min_overlap:
-        return PairResult(H, "failed", f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}", **common)
+        return PairResult(H, "failed", f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}", kind="overlap",
+                          **common)
     return PairResult(H, "ok", **common)

@@ -119,7 +119,7 @@ class RegisterStage(Stage):
                                                 confidence=1.0,
                                                 rectifier=None if rect is None else [float(v) for v in rect.ravel()])
             return
-        tried = []
+        tried, first = [], None
         if self.params.model == "attitude" and q is None:
             self.count("no_attitude")  # frames registered by a homography for want of their attitude
         for ref_seq, ref, q_ref in refs:
@@ -144,7 +144,9 @@ class RegisterStage(Stage):
                 yield "registration", self._result(seq, stamp, ref_seq, res, "", rect[1] if rect else None)
                 return
             tried.append(f"vs {ref_seq}: {res.reason}")
+            first = first or res
         self.count("failed")
+        self.count(f"rejected_{first.kind or 'unknown'}" if first else "rejected_size_changed")
         yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].shape == cur.shape else None,
                                            "; ".join(tried))
 

@@ -1,0 +1,129 @@
+"""Placement sanity: a transform is accepted only when a camera could have made it (orientation kept, bounded
+scale, shear and perspective) and the overlap it claims agrees photometrically; a frame too small for the
+block size fails with the minimum; on a real handheld clip every placed frame agrees with its reference."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import DATA, need, run_cli
+from stages.register.core import (RegisterConfig, normalise_pair, overlap_ncc, placement_problem, plausible,
+                                  register_pair)
+
+SHAPE = (240, 320)
+
+
+def rotation_view(yaw_deg: float, shape=SHAPE, focal=300.0) -> np.ndarray:
+    """The homography K R K^-1 of a camera turned by ``yaw_deg`` about its vertical axis."""
+    h, w = shape
+    K = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])
+    a = np.radians(yaw_deg)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    H = K @ R @ np.linalg.inv(K)
+    return H / H[2, 2]
+
+
+@pytest.mark.parametrize("H, kind", [
+    (np.array([[-1.0, 0, 320], [0, 1, 0], [0, 0, 1]]), "mirror"),
+    (np.array([[1.0, 0, 0], [0, -1, 240], [0, 0, 1]]), "mirror"),
+    (np.array([[1.0, 0, 0], [0, 1, 0], [-0.004, 0, 1]]), "mirror"),     # the frame's left part folds over
+    (np.diag([3.0, 3.0, 1.0]), "scale"),
+    (np.diag([0.3, 0.3, 1.0]), "scale"),
+    (np.array([[1.0, 0.9, 0], [0, 1, 0], [0, 0, 1]]), "shear"),
+    (np.diag([1.5, 0.8, 1.0]), "shear"),
+    (rotation_view(40.0), "perspective"),
+])
+def test_impossible_motions_are_rejected_with_their_kind(H, kind):
+    got, why = plausible(H, SHAPE, RegisterConfig())
+    assert got == kind and why
+
+
+@pytest.mark.parametrize("H", [np.eye(3), rotation_view(8.0), np.diag([1.6, 1.6, 1.0]),
+                               np.vstack([cv2.getRotationMatrix2D((160, 120), 170.0, 0.8), [0, 0, 1]])])
+def test_camera_motions_pass(H):
+    assert plausible(H, SHAPE, RegisterConfig()) == ("", "")
+
+
+def test_a_placement_past_the_map_plane_is_named():
+    assert placement_problem(rotation_view(10.0), SHAPE) == ""
+    assert "degenerate" in placement_problem(rotation_view(50.0), SHAPE)
+    assert "mirrors or folds" in placement_problem(rotation_view(70.0), SHAPE)
+    assert "mirrors" in placement_problem(np.diag([-1.0, 1.0, 1.0]), SHAPE)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (8, 8), (40, 300)])
+def test_a_frame_too_small_for_the_blocks_fails_naming_the_minimum(shape):
+    img = np.full(shape, 128, np.uint8)
+    res = register_pair(img, img, RegisterConfig(), seed=1)
+    assert res.status == "failed" and res.kind == "size" and "at least 64 pixels" in res.reason
+
+
+def test_a_huge_block_fails_instead_of_crashing(sample_frames):
+    res = register_pair(sample_frames[0], sample_frames[1], RegisterConfig(block=100000), seed=1)
+    assert res.status == "failed" and res.kind == "size" and "register.block=100000" in res.reason
+
+
+def test_photometric_agreement_separates_right_from_wrong_placements(sample_frames):
+    ref, cur = sample_frames[10], sample_frames[11]
+    res = register_pair(ref, cur, RegisterConfig(), seed=1)
+    assert res.status == "ok" and res.ncc > 0.8
+    a, b = normalise_pair(ref, cur)
+    right, _ = overlap_ncc(a, b, res.H)
+    shifted = np.array([[1.0, 0, 40], [0, 1, 25], [0, 0, 1]]) @ res.H
+    wrong, _ = overlap_ncc(a, b, shifted)
+    assert right > 0.8 and wrong < 0.3, (right, wrong)
+    _, contrast = overlap_ncc(a, b, res.H, shift=4)
+    assert contrast > 0.1  # the right placement is a photometric peak
+
+
+def test_a_wrong_placement_is_failed_photometrically_not_reported_ok(sample_frames):
+    """Frame 60 against a frame of another place with the same texture statistics (frame 0 flipped upside
+    down and left-right: a 180 degree turn the blocks could follow) must not come back ok with a bad
+    overlap; if it is placed at all, its overlap agrees."""
+    ref = sample_frames[60]
+    other = np.ascontiguousarray(sample_frames[0][::-1, ::-1])
+    res = register_pair(ref, other, RegisterConfig(), seed=3)
+    if res.status == "ok":
+        a, b = normalise_pair(ref, other)
+        assert overlap_ncc(a, b, res.H)[0] >= RegisterConfig().min_ncc_peak
+    else:
+        assert res.kind and res.reason
+
+
+def _frames(path, n: int) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while len(out) < n:
+        ok, f = cap.read()
+        if not ok:
+            break
+        out.append(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))
+    return out
+
+
+def test_every_placed_frame_of_a_handheld_street_pan_agrees_with_its_reference(tmp_path):
+    """test3.mp4 (a handheld street pan that turns to portrait): every frame reported ok has a placement that
+    keeps orientation over the whole frame, and its overlap with the frame before it, placed by the two
+    transforms of transforms.jsonl, agrees photometrically."""
+    clip = need(DATA / "video" / "test3.mp4")
+    r = run_cli("stitch", str(clip), "-o", str(tmp_path), "--record", "off", timeout=600)
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(line) for line in (tmp_path / "transforms.jsonl").read_text().splitlines()]
+    frames = _frames(clip, len(recs))
+    placed = {rec["seq"]: np.reshape(rec["H"], (3, 3)) for rec in recs if rec["status"] == "ok"}
+    assert len(placed) >= len(recs) // 3
+    low = []
+    for seq, H in placed.items():
+        assert "mirrors or folds" not in placement_problem(H, frames[seq].shape), seq
+        if seq - 1 in placed:
+            a, b = normalise_pair(frames[seq - 1], frames[seq])
+            ncc, _ = overlap_ncc(a, b, np.linalg.inv(placed[seq - 1]) @ H)
+            if ncc < RegisterConfig().min_ncc:
+                low.append((seq, round(ncc, 3)))
+    assert not low, low
+    counters = json.loads((tmp_path / "summary.json").read_text())["stages"]["register/0"]["counters"]
+    failed = sum(v for k, v in counters.items() if k.startswith("rejected_"))
+    assert failed == counters.get("failed", 0)
