@@ -75,8 +75,8 @@ def test_photometric_agreement_separates_right_from_wrong_placements(sample_fram
     shifted = np.array([[1.0, 0, 40], [0, 1, 25], [0, 0, 1]]) @ res.H
     wrong, _ = overlap_ncc(a, b, shifted)
     assert right > 0.8 and wrong < 0.3, (right, wrong)
-    _, contrast = overlap_ncc(a, b, res.H, shift=4)
-    assert contrast > 0.1  # the right placement is a photometric peak
+    _, contrast = overlap_ncc(a, b, res.H, shift=24)
+    assert contrast > 0.3  # the right placement agrees far better than one moved by a tenth of the frame
 
 
 def test_a_wrong_placement_is_failed_photometrically_not_reported_ok(sample_frames):

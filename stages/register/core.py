@@ -34,8 +34,8 @@ class RegisterConfig:
     normalise: bool = True
     features: bool = True
     # photometric agreement of the band-passed overlap (``overlap_ncc``; measured on every real clip in
-    # ../shared/data: right placements 0.85-0.96 on video, 0.05-0.7 on a forest survey; wrong ones < 0.25):
-    # at least ``min_ncc``, or at least ``min_ncc_peak`` and a photometric peak
+    # ../shared/data: right placements 0.85-0.96 on video, 0.09-0.7 on a forest survey, random wrong ones
+    # < 0.16): at least ``min_ncc``, or at least ``min_ncc_peak`` and no clear photometric peak elsewhere
     min_ncc: float = 0.3
     min_ncc_peak: float = 0.04
     max_area: float = 4.0           # area change bound either way (x1/4 .. x4: 2x zoom in or out)
@@ -268,32 +268,32 @@ def overlap_ncc(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, ref_valid: np.n
                 width: int = 240, shift: int = 0) -> tuple[float, float]:
     """Photometric agreement of a placement: zero-mean normalised cross-correlation of ``ref`` and ``cur``
     warped by ``H`` (cur -> ref pixels) over their common part, at most ``width`` pixels wide; and, with
-    ``shift``, its contrast: how far it exceeds the best NCC of the placement moved by ``shift`` pixels (of
-    that width) in each of eight directions (a right placement is a peak; a wrong one on repetitive or
-    blurred texture is not). Meant for band-passed frames (``normalise_pair``), where shading cannot make
-    two different views agree."""
+    ``shift``, its contrast: how far it exceeds the best NCC of the same overlap moved by ``shift`` pixels (of
+    that width) in each of eight directions (a right placement agrees better than its surroundings; a wrong
+    one agrees no better than anywhere else). Meant for band-passed frames (``normalise_pair``), where
+    shading cannot make two different views agree."""
     f = min(1.0, width / ref.shape[1])
     size = (max(1, round(ref.shape[1] * f)), max(1, round(ref.shape[0] * f)))
     F = np.diag([size[0] / ref.shape[1], size[1] / ref.shape[0], 1.0])
     r = cv2.resize(ref, size, interpolation=cv2.INTER_AREA).astype(np.float32)
     c = cv2.resize(cur, size, interpolation=cv2.INTER_AREA).astype(np.float32)
     Hf = F @ H @ np.linalg.inv(F)
-    m = shift + 2
     warped = cv2.warpPerspective(c, Hf, size, flags=cv2.INTER_LINEAR)
     cover = cv2.warpPerspective(np.ones(c.shape, np.uint8), Hf, size, flags=cv2.INTER_NEAREST)
-    cover = cv2.erode(cover, np.ones((2 * m + 1, 2 * m + 1), np.uint8), borderValue=0) > 0
-    if ref_valid is not None:
-        valid = cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
-        cover &= cv2.erode(valid, np.ones((2 * m + 1, 2 * m + 1), np.uint8), borderValue=0) > 0
-    if int(cover.sum()) < 64:
-        return 0.0, 0.0
+    cover = cv2.erode(cover, np.ones((5, 5), np.uint8), borderValue=0) > 0
+    valid = np.ones(r.shape, bool) if ref_valid is None else \
+        cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
     rr, cc = np.nonzero(cover)
-    b = warped[rr, cc].astype(np.float64)
-    b -= b.mean()
 
     def ncc(dy: int, dx: int) -> float:
-        a = r[rr + dy, cc + dx].astype(np.float64)
+        y, x = rr + dy, cc + dx
+        keep = (y >= 0) & (y < r.shape[0]) & (x >= 0) & (x < r.shape[1])
+        keep[keep] = valid[y[keep], x[keep]]
+        if keep.sum() < 64:
+            return 0.0
+        a, b = r[y[keep], x[keep]].astype(np.float64), warped[rr[keep], cc[keep]].astype(np.float64)
         a -= a.mean()
+        b -= b.mean()
         den = float(np.sqrt((a * a).sum() * (b * b).sum()))
         return float((a * b).sum()) / den if den > 0 else 0.0
 
@@ -470,25 +470,29 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         candidates += [judged(c) for c in _feature_pair(raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
                                                          usable)]
     good = [c for c in candidates if c.status == "ok"]
-    return max(good, key=lambda c: c.ncc) if good else res
+    if good:
+        return max(good, key=lambda c: c.ncc)
+    keypoints = [c.reason for c in candidates if c.method == "features"]
+    return replace(res, reason=res.reason + (f"; keypoints: {keypoints[0]}" if keypoints else ""))
 
 
 def _judge(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: float, cfg: RegisterConfig,
            ref_valid: np.ndarray | None) -> PairResult:
     """``res`` with the photometric agreement of its overlap (band-passed working-scale frames); failed
-    (kind ``photometric``) when the overlap agrees less than ``cfg.min_ncc`` and is not at least a weak
-    peak (``cfg.min_ncc_peak``, no better agreement 4 pixels away: forest and blur agree weakly)."""
+    (kind ``photometric``) when the overlap agrees less than ``cfg.min_ncc`` and either less than
+    ``cfg.min_ncc_peak`` or clearly worse (by 0.05) than the overlap moved by a tenth of the frame in some
+    direction: forest and blur agree only weakly, but not worse than a displaced placement."""
     if res.status != "ok":
         return res
     S = np.diag([s, s, 1.0])
     Hs = S @ res.H @ np.linalg.inv(S)
     ncc, _ = overlap_ncc(banded[0], banded[1], Hs, ref_valid)
     if ncc < cfg.min_ncc:
-        ncc, contrast = overlap_ncc(banded[0], banded[1], Hs, ref_valid, shift=4)
-        if ncc < cfg.min_ncc_peak or contrast < -0.01:
+        ncc, contrast = overlap_ncc(banded[0], banded[1], Hs, ref_valid, shift=24)
+        if ncc < cfg.min_ncc_peak or contrast < -0.05:
             return replace(res, status="failed", kind="photometric", ncc=round(ncc, 4),
                            reason=f"the placed overlap does not agree photometrically (NCC {ncc:.2f}, need "
-                                  f"{cfg.min_ncc:g}, or {cfg.min_ncc_peak:g} at a peak)")
+                                  f"{cfg.min_ncc:g}, or {cfg.min_ncc_peak:g} where no displaced placement agrees better)")
     return replace(res, ncc=round(ncc, 4))
 
 
@@ -529,7 +533,7 @@ def _feature_fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: in
     if cfg.model != "homography" or rectify is not None:
         return _fit(loose, src, dst, seed, s, rectify)
     cv2.setRNGSeed(seed & 0x7FFFFFFF)
-    H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 2 * cfg.threshold * s, maxIters=2000,
+    H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 2 * cfg.threshold, maxIters=2000,
                                  confidence=0.999)
     if H is None or mask is None:
         return None
