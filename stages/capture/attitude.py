@@ -84,3 +84,12 @@ def at(t: np.ndarray, q: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, bool]:
         return q[-1], False
     u = (stamp_ns - t[i - 1]) / max(1, t[i] - t[i - 1])
     return slerp(q[i - 1], q[i], float(u)), True
+
+
+def world_to_body(q: np.ndarray, frame: str) -> list[float]:
+    """An attitude quaternion in the pipeline's convention (world -> body, as the simulator writes) from
+    ``frame``: ``world_to_body`` as it is, ``body_to_world`` (ROS ``sensor_msgs/Imu``) conjugated."""
+    q = np.asarray(q, float)
+    if frame == "body_to_world":
+        q = q * np.array([1.0, -1.0, -1.0, -1.0])
+    return [float(v) for v in q]

@@ -25,6 +25,7 @@ class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
     stream: str = "cam0"
     attitude: str = ""               # CSV: t_ns,qw,qx,qy,qz or Time (ms), q_i, q_j, q_k, q_s
     attitude_offset_ms: float = 0.0  # added to the log's times to put them on the frames' clock
+    attitude_frame: Literal["world_to_body", "body_to_world"] = "world_to_body"  # the source's convention
 
     def __post_init__(self) -> None:
         if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100 or self.max_frames < 0:
@@ -65,8 +66,8 @@ class CaptureStage(Stage):
                                     stamp_ns - int(round(self.params.attitude_offset_ms * 1e6)))
             if not inside:
                 self.count("attitude_outside_log")
-            return [float(v) for v in q]
-        return None if given is None else [float(v) for v in given]
+            return attitude.world_to_body(q, self.params.attitude_frame)
+        return None if given is None else attitude.world_to_body(given, self.params.attitude_frame)
 
     def produce(self, stop: threading.Event) -> Iterator[Output]:
         p: CaptureParams = self.params

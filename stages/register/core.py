@@ -371,6 +371,54 @@ def quaternion_matrix(q: np.ndarray) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
+def rotation_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd 1978: the largest component
+    first, for accuracy)."""
+    t = np.trace(R)
+    cands = [t, R[0, 0], R[1, 1], R[2, 2]]
+    i = int(np.argmax(cands))
+    if i == 0:
+        r = np.sqrt(1 + t)
+        q = np.array([r / 2, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / np.array([1, 2 * r, 2 * r,
+                                                                                                  2 * r])
+    else:
+        a, b, c = (i - 1, i % 3, (i + 1) % 3)
+        r = np.sqrt(max(1 + R[a, a] - R[b, b] - R[c, c], 1e-12))
+        v = np.zeros(3)
+        v[a] = r / 2
+        v[b] = (R[b, a] + R[a, b]) / (2 * r)
+        v[c] = (R[c, a] + R[a, c]) / (2 * r)
+        q = np.array([(R[c, b] - R[b, c]) / (2 * r), *v])
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def parse_rotation(text: str) -> np.ndarray:
+    """A rotation given as a quaternion ``w,x,y,z`` or as an axis map such as ``x=y,y=x,z=-z`` (each
+    camera axis as a signed IMU axis); ValueError saying what is wrong."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if all("=" in t for t in items) and len(items) == 3:
+        R = np.zeros((3, 3))
+        for t in items:
+            lhs, rhs = (v.strip().lower() for v in t.split("=", 1))
+            sign = -1.0 if rhs.startswith("-") else 1.0
+            rhs = rhs.lstrip("+-")
+            if lhs not in "xyz" or rhs not in "xyz" or len(lhs) != 1 or len(rhs) != 1:
+                raise ValueError(f"axis map {text!r}: each item is a camera axis = a signed IMU axis, "
+                                 "e.g. x=y,y=x,z=-z")
+            R["xyz".index(lhs), "xyz".index(rhs)] = sign
+        if not np.allclose(R @ R.T, np.eye(3)) or np.linalg.det(R) < 0:
+            raise ValueError(f"axis map {text!r} is not a rotation (each axis once, right-handed)")
+        return R
+    try:
+        q = np.array([float(t) for t in items])
+    except ValueError:
+        q = np.zeros(0)
+    if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
+        raise ValueError(f"rotation {text!r}: give a quaternion w,x,y,z or an axis map like x=y,y=x,z=-z")
+    return quaternion_matrix(q)
+
+
 def attitude_prior(q_ref: np.ndarray, q_cur: np.ndarray, focal_px: float, shape: tuple[int, int],
                    world_to_camera: bool = True) -> np.ndarray:
     """(dy, dx) of the frame centre predicted by the camera rotation between two attitudes: the
@@ -421,11 +469,12 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
     block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
     the second pass must pass every check on its own. Every answer is checked (``plausible``: orientation,
     scale, shear, perspective, overlap; ``overlap_ncc``: the warped overlap must agree photometrically).
-    When the blocks give no answer that clearly agrees (NCC ``cfg.min_ncc``), the whole-frame translation is searched exhaustively at 1/8
-    scale (survey photos with half-frame steps; repetitive texture where phase correlation has no single
-    peak) and, with ``cfg.features``, SIFT keypoints fitted by MAGSAC (Barath et al. 2019) give further
-    candidates (larger steps and rotations; the blocks are matched around them too); of the candidates that
-    pass every check the one whose overlap agrees best wins, and the pair fails only when none passes."""
+    When the blocks fail, the whole-frame translation is searched exhaustively at 1/8 scale (survey photos
+    with half-frame steps; repetitive texture where phase correlation has no single peak) and the blocks
+    matched around it; when no answer agrees clearly yet (NCC ``cfg.min_ncc``) and ``cfg.features`` is set,
+    SIFT keypoints fitted by MAGSAC++ (Barath et al. 2020) give further candidates (larger steps and
+    rotations; the blocks are matched around them too). Of the candidates that pass every check the one whose
+    overlap agrees best wins; the pair fails only when none passes."""
     s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
     work = (round(cur.shape[0] * s), round(cur.shape[1] * s))
     need = min_side(cfg)
@@ -492,7 +541,8 @@ def _judge(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: float, cfg
         if ncc < cfg.min_ncc_peak or contrast < -0.05:
             return replace(res, status="failed", kind="photometric", ncc=round(ncc, 4),
                            reason=f"the placed overlap does not agree photometrically (NCC {ncc:.2f}, need "
-                                  f"{cfg.min_ncc:g}, or {cfg.min_ncc_peak:g} where no displaced placement agrees better)")
+                                  f"{cfg.min_ncc:g}, or {cfg.min_ncc_peak:g} where no displaced placement "
+                                  "agrees better)")
     return replace(res, ncc=round(ncc, 4))
 
 

@@ -16,7 +16,8 @@ from pipeline.stage import Input, Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.imagemsg import ImageError, grey, to_array
-from stages.register.core import RegisterConfig, attitude_prior, rectifier, register_pair, warm_up
+from stages.register.core import (RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
+                                  register_pair, rotation_quaternion, warm_up)
 
 
 class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -41,12 +42,15 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
     # a frame without attitude falls back to a homography (counted as no_attitude)
     attitude_frame: Literal["world_to_camera", "camera_to_world"] = "world_to_camera"
+    imu_to_camera: str = ""        # the IMU's mounting: a quaternion w,x,y,z or an axis map like x=y,y=x,z=-z
 
     def __post_init__(self) -> None:
         if self.block < 4 or self.range < 1:
             raise ValueError("register.block must be >= 4 and register.range >= 1")
         if self.fallback < 0:
             raise ValueError("register.fallback must be >= 0")
+        if self.imu_to_camera:
+            parse_rotation(self.imu_to_camera)
         if self.model == "attitude" and self.focal_px <= 0:
             raise ValueError("register.model=attitude needs the camera's focal length: set register.focal_px")
 
@@ -54,7 +58,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
 def core_config(params: RegisterParams) -> RegisterConfig:
     """The pure core's configuration from the stage parameters."""
     values = msgspec.to_builtins(params)
-    for stage_only in ("fallback", "focal_px", "attitude_frame"):
+    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera"):
         values.pop(stage_only)
     if values["model"] == "attitude":  # the core fits it given rectifiers; without attitude: a homography
         values["model"] = "homography"
@@ -86,6 +90,7 @@ class RegisterStage(Stage):
         super().__init__(params, ctx)
         self.cfg = core_config(params)
         warm_up(self.cfg)
+        self.mount = parse_rotation(params.imu_to_camera) if params.imu_to_camera else None
         self.history: deque[tuple[int, np.ndarray, list[float] | None]] = deque(maxlen=1 + params.fallback)
 
     def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
@@ -93,6 +98,10 @@ class RegisterStage(Stage):
         stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
         ref_seq = self.history[-1][0] if self.history else -1
         q = frame.attitude if isinstance(frame, Frame) else None
+        if q is not None and self.mount is not None:  # the IMU's attitude -> the camera's
+            R = quaternion_matrix(np.asarray(q))
+            R = self.mount @ R if self.params.attitude_frame == "world_to_camera" else R @ self.mount.T
+            q = [float(v) for v in rotation_quaternion(R)]
         cur = None
         reason = "input frame never arrived"
         if isinstance(frame, Frame) and frame.image is not None:
@@ -136,6 +145,11 @@ class RegisterStage(Stage):
                     rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
                             rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
             res = register_pair(ref, cur, self.cfg, seed=seed_of(p, seq), prior=prior, rectify=rect)
+            if res.status != "ok" and prior is not None:  # a gyro must never make a pair fail: ask the images
+                free = register_pair(ref, cur, self.cfg, seed=seed_of(p, seq))
+                if free.status == "ok":
+                    self.count("gyro_ignored")
+                    res, rect = free, None
             if res.status == "ok":
                 if tried:
                     self.count("fallbacks")
