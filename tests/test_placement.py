@@ -127,3 +127,23 @@ def test_every_placed_frame_of_a_handheld_street_pan_agrees_with_its_reference(t
     counters = json.loads((tmp_path / "summary.json").read_text())["stages"]["register/0"]["counters"]
     failed = sum(v for k, v in counters.items() if k.startswith("rejected_"))
     assert failed == counters.get("failed", 0)
+
+
+def test_a_frame_of_another_place_is_failed_with_its_kind_and_counted(tmp_path, sample_frames):
+    """Twelve airplane01 frames with a street frame in the middle: that frame fails with a reason, its
+    rejection is counted by kind (rejected_<kind>, one per failed frame), and the frames after it are placed."""
+    street = _frames(need(DATA / "video" / "test3.mp4"), 1)[0]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(12):
+        img = cv2.resize(street, sample_frames[0].shape[::-1]) if k == 6 else sample_frames[2 * k]
+        cv2.imwrite(str(folder / f"{k:03d}.png"), img)
+    out = tmp_path / "out"
+    r = run_cli("stitch", str(folder), "-o", str(out), "--record", "off", "--set", "mosaic.adjust=false")
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
+    assert recs[6]["status"] == "failed" and recs[6]["reason"]
+    assert all(rec["status"] == "ok" for k, rec in enumerate(recs) if k != 6), [rec["reason"] for rec in recs]
+    counters = json.loads((out / "summary.json").read_text())["stages"]["register/0"]["counters"]
+    rejected = {k: v for k, v in counters.items() if k.startswith("rejected_")}
+    assert sum(rejected.values()) == counters["failed"] >= 1, counters
