@@ -247,7 +247,7 @@ def plausible(H: np.ndarray, shape: tuple[int, int], cfg: RegisterConfig) -> tup
     return "", ""
 
 
-def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 4.0) -> str:
+def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 8.0) -> str:
     """Empty if ``H`` (a frame's pixels -> a map's pixels, e.g. a mosaic placement chained from many pairs)
     is a placement a flat map can show, else why not: a map cannot hold a mirrored or folded frame, nor one
     whose area varies more than ``max_perspective`` times across it (a rotating camera looking past the
@@ -281,20 +281,22 @@ def overlap_ncc(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, ref_valid: np.n
     warped = cv2.warpPerspective(c, Hf, size, flags=cv2.INTER_LINEAR)
     cover = cv2.warpPerspective(np.ones(c.shape, np.uint8), Hf, size, flags=cv2.INTER_NEAREST)
     cover = cv2.erode(cover, np.ones((5, 5), np.uint8), borderValue=0) > 0
-    valid = np.ones(r.shape, bool) if ref_valid is None else \
+    valid = np.ones(cover.shape, bool) if ref_valid is None else \
         cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-    rr, cc = np.nonzero(cover)
+    h, w = r.shape
 
     def ncc(dy: int, dx: int) -> float:
-        y, x = rr + dy, cc + dx
-        keep = (y >= 0) & (y < r.shape[0]) & (x >= 0) & (x < r.shape[1])
-        keep[keep] = valid[y[keep], x[keep]]
-        if keep.sum() < 64:
+        """NCC of ``warped`` against ``ref`` moved by (dy, dx), where both hold image."""
+        src = (slice(max(0, -dy), h - max(0, dy)), slice(max(0, -dx), w - max(0, dx)))
+        dst = (slice(max(0, dy), h + min(0, dy)), slice(max(0, dx), w + min(0, dx)))
+        keep = cover[src] & valid[dst]
+        n = int(keep.sum())
+        if n < 64:
             return 0.0
-        a, b = r[y[keep], x[keep]].astype(np.float64), warped[rr[keep], cc[keep]].astype(np.float64)
-        a -= a.mean()
-        b -= b.mean()
-        den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+        a, b = r[dst][keep], warped[src][keep]
+        a = a - a.mean(dtype=np.float64)
+        b = b - b.mean(dtype=np.float64)
+        den = float(np.sqrt((a * a).sum() * (b * b).sum()))  # not np.dot: BLAS threads, summation order
         return float((a * b).sum()) / den if den > 0 else 0.0
 
     centre = ncc(0, 0)

@@ -50,7 +50,7 @@ def register(a: str, b: str, values: dict[str, Any]) -> dict[str, Any]:
     p: RegisterParams = resolve("register", RegisterParams, values)  # type: ignore[assignment]
     ref, cur = _pair(a, b)
     res = register_pair(ref, cur, core_config(p), seed=seed_of(p, 1))
-    return {"status": res.status, "reason": res.reason, "model": p.model,
+    return {"status": res.status, "reason": res.reason, "kind": res.kind, "ncc": res.ncc, "model": p.model,
             "H": [round(float(v), 9) for v in res.H.ravel()], "inliers": res.inliers, "blocks": res.blocks,
             "residual_px": res.residual, "confidence": res.confidence,
             "points_per_block": round(res.search_points, 3)}
