@@ -148,7 +148,8 @@ def real_rows(full: bool) -> list[str]:
                 m, pairs, skipped = agreement(H, grey, gap) if gap < len(grey) else (float("nan"), 0, 0)
                 cells.append(f"{m:.3f} ({pairs}" + (f", {skipped} left out" if skipped else "") + ")")
             flat = sum(1 for h in H if h is not None and placement_problem(h / h[2, 2], grey[0].shape))
-            rows.append(f"| {path.name} | {label} | {n_ok}/{len(H)} | {cells[0]} | {cells[1]} | {flat} | {ms:.0f} |")
+            name = path.parent.name if path.is_dir() else path.name
+            rows.append(f"| {name} | {label} | {n_ok}/{len(H)} | {cells[0]} | {cells[1]} | {flat} | {ms:.0f} |")
             print(rows[-1], file=sys.stderr, flush=True)
     return rows
 
