@@ -117,7 +117,7 @@ def test_every_placed_frame_of_a_handheld_street_pan_agrees_with_its_reference(t
     assert len(placed) >= len(recs) // 3
     low = []
     for seq, H in placed.items():
-        assert "mirrors or folds" not in placement_problem(H, frames[seq].shape), seq
+        assert not placement_problem(H, frames[seq].shape), seq  # neither mirrored, folded nor degenerate
         if seq - 1 in placed:
             a, b = normalise_pair(frames[seq - 1], frames[seq])
             ncc, _ = overlap_ncc(a, b, np.linalg.inv(placed[seq - 1]) @ H)
@@ -127,6 +127,9 @@ def test_every_placed_frame_of_a_handheld_street_pan_agrees_with_its_reference(t
     counters = json.loads((tmp_path / "summary.json").read_text())["stages"]["register/0"]["counters"]
     failed = sum(v for k, v in counters.items() if k.startswith("rejected_"))
     assert failed == counters.get("failed", 0)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    chained = sum(1 for rec in recs if rec["reason"].startswith("placement "))  # refused by the mosaic
+    assert summary["rejected_implausible"].get("placement", 0) == chained
 
 
 def test_a_frame_of_another_place_is_failed_with_its_kind_and_counted(tmp_path, sample_frames):

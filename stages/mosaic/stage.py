@@ -30,7 +30,7 @@ from stages.mosaic import adjust, blend, compare
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.register import features
-from stages.register.core import RegisterConfig, overlap_fraction, register_pair, warm_up
+from stages.register.core import RegisterConfig, overlap_fraction, placement_problem, register_pair, warm_up
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -152,6 +152,11 @@ class MosaicStage(Stage):
                 yield "update", self._failed(seq, f.stamp_ns, f.source,
                                              f"registration failed ({why}) and the frame does not match the canvas")
                 return
+        problem = placement_problem(self.S @ H, img.shape[:2])
+        if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds
+            self.count("rejected_placement")
+            yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
+            return
         self._paste(seq, img, H)
         self.placed[seq] = H
         self.last = H
