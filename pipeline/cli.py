@@ -21,6 +21,10 @@ def _sets(p: argparse.ArgumentParser) -> None:
                    help="a stage parameter (repeatable), e.g. --set register.search=diamond")
 
 
+def _view_opt(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--view", metavar="HOST:PORT", help="start `flapstitch view` alongside, listening there")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="flapstitch", description="Block-matching panorama stitching for "
                                  "micro flapping-wing robot video, as a Zenoh dataflow.")
@@ -40,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "capture (lean: replay regenerates them), or nothing")
     p.add_argument("--instances", action="append", default=[], metavar="STAGE=N",
                    help="run N instances of a shardable stage (repeatable), e.g. register=2")
+    _view_opt(p)
 
     p = sub.add_parser("replay", help="re-run stages on a recording's messages (optionally verify bit for bit)")
     p.add_argument("file", help="recording.mcap")
@@ -108,6 +113,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("launch", help="start and supervise what a launch file lists")
     p.add_argument("file", help="launch file (TOML), e.g. deploy/ground.toml")
     _sets(p)
+    _view_opt(p)
+
+    p = sub.add_parser("status", help="stage graph and health of every run on a router (from heartbeats)")
+    p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"router endpoint (default {DEFAULT_CONNECT})")
+    p.add_argument("--run", help="only this run")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--watch", action="store_true", help="print again every second until Ctrl-C")
+    p.add_argument("--wait", type=float, default=2.5, help="seconds to listen first (default 2.5: two heartbeats)")
+
+    p = sub.add_parser("view", help="web page with the growing map and the health of a running pipeline")
+    p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"router endpoint (default {DEFAULT_CONNECT})")
+    p.add_argument("--listen", default="127.0.0.1:8080", metavar="HOST:PORT", help="default 127.0.0.1:8080")
+    p.add_argument("--run", help="only this run (default: every run, with a picker)")
+    p.add_argument("--foxglove", type=int, metavar="PORT", help="also serve the data to Foxglove on this port")
+    p.add_argument("--zenoh-config", help="JSON5 Zenoh config file (credentials, TLS, ...)")
     return ap
 
 
@@ -125,7 +145,8 @@ def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
     sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps else []) + \
         ([f"capture.attitude={a.attitude}"] if a.attitude else [])
-    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances))
+    summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances),
+                     view=a.view)
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
@@ -242,12 +263,22 @@ def cmd_router(a: argparse.Namespace) -> int:
 
 def cmd_launch(a: argparse.Namespace) -> int:
     from pipeline.launch import launch
-    return launch(a.file, a.set)
+    return launch(a.file, a.set, view=a.view)
+
+
+def cmd_status(a: argparse.Namespace) -> int:
+    from pipeline.health import status
+    return status(a.connect, run=a.run, as_json=a.json, watch=a.watch, wait_s=a.wait)
+
+
+def cmd_view(a: argparse.Namespace) -> int:
+    from pipeline.view import serve
+    return serve(a.connect, a.listen, a.run, a.foxglove, a.zenoh_config)
 
 
 COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
             "motion": cmd_motion, "register": cmd_register, "simulate": cmd_simulate, "fuse": cmd_fuse,
-            "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
+            "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch, "status": cmd_status, "view": cmd_view}
 
 
 def main(argv: list[str] | None = None) -> int:

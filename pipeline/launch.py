@@ -35,6 +35,7 @@ from pipeline.errors import UserError
 from pipeline.keys import Namespace
 from pipeline.params import parse_sets, resolve
 from pipeline.processes import spawn, stage_command
+from pipeline.view import start_view, stop_view
 from stages.registry import ORDER, load
 
 SECTIONS = {"pipeline", "router", "stages"}
@@ -164,10 +165,12 @@ def _wait_port(endpoint: str, proc: subprocess.Popen, timeout: float = 20.0) -> 
     raise UserError(f"the router did not open {endpoint} within {timeout:.0f} s")
 
 
-def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
+def supervise(plan: Plan, stop: threading.Event, out=sys.stderr, view: str | None = None) -> int:
     """Start everything, restart crashed stages (up to ``max_restarts`` each), return when every stage has
-    finished its stream or ``stop`` is set. Exit code 0, or 1 when a stage gave up."""
+    finished its stream or ``stop`` is set. Exit code 0, or 1 when a stage gave up. ``view`` (HOST:PORT)
+    starts ``flapstitch view`` alongside."""
     router = None
+    viewer = None
     failed = False
     try:
         if plan.router:
@@ -175,6 +178,8 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
             router.start()
             _wait_port(plan.connect, router.proc)
             print(f"launch: router up on {plan.connect}", file=out, flush=True)
+        if view:
+            viewer = start_view(plan.connect, plan.ns.run, view, None)  # its messages on this stderr
         for child in plan.stages:
             child.start()
             print(f"launch: started {child.name} (pid {child.proc.pid})", file=out, flush=True)
@@ -201,6 +206,7 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
             if plan.stages and all(c.finished for c in plan.stages):
                 break
     finally:
+        stop_view(viewer)
         for child in plan.stages + ([router] if router else []):
             if child.proc and child.proc.poll() is None:
                 child.proc.terminate()
@@ -217,9 +223,9 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
     return 1 if failed else 0
 
 
-def launch(file: str, sets: list[str] | None) -> int:
+def launch(file: str, sets: list[str] | None, view: str | None = None) -> int:
     plan = load_plan(file, sets)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    return supervise(plan, stop)
+    return supervise(plan, stop, view=view)

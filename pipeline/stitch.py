@@ -19,6 +19,7 @@ from pipeline.progress import Progress
 from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
 from pipeline.tap import Tap
+from pipeline.view import start_view, stop_view
 from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
 from stages.registry import ORDER, load
 
@@ -90,10 +91,12 @@ def preflight(values: dict[str, dict[str, Any]]) -> int | None:
 
 def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace, label: str,
                  expected: int | None, record: str = "full", instances: dict[str, int] | None = None,
-                 feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+                 feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None,
+                 view: str | None = None) -> dict[str, Any]:
     """Run the stages listed in ``values`` (in pipeline order) on an embedded router until the mosaic's end
     of stream; ``feed`` (if given) replaces capture: it is called (on its own thread) with the router session
-    and the Watch once the stages are up, and must publish the source messages."""
+    and the Watch once the stages are up, and must publish the source messages. ``view`` (HOST:PORT) starts
+    ``flapstitch view`` alongside."""
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -102,6 +105,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     t0 = time.monotonic()
     router = open_session("router", listen=[endpoint])
+    viewer = start_view(endpoint, ns.run, view, logs / "view.log") if view else None
     recorder = Recorder(out / "recording.mcap", skip=LEAN_SKIP if record == "lean" else ()) \
         if record != "off" else None
     if recorder and meta:
@@ -163,6 +167,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         _join(procs, 30.0)
     finally:
         progress.close()
+        stop_view(viewer)
         for proc, _ in procs.values():
             if proc.poll() is None:
                 proc.terminate()
@@ -243,7 +248,7 @@ def summarise(watch: Watch, wall: float, procs, recorder: Recorder | None) -> di
 
 
 def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch", record: str = "full",
-           instances: dict[str, int] | None = None) -> dict[str, Any]:
+           instances: dict[str, int] | None = None, view: str | None = None) -> dict[str, Any]:
     """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
     out_dir = Path(out).resolve()
     values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
@@ -253,7 +258,7 @@ def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch"
     ns = Namespace(run, "main")
     summary = run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
                            instances=instances, meta={"command": "stitch", "source": source, "sets": sets or [],
-                                                      "version": __version__})
+                                                      "version": __version__}, view=view)
     summary["source"] = source
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
