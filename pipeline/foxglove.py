@@ -3,6 +3,7 @@ recording opens in Foxglove with the growing mosaic in an Image panel; and the s
 the Foxglove SDK's WebSocket server (``flapstitch view --foxglove PORT``)."""
 from __future__ import annotations
 
+import threading
 import time
 
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -55,14 +56,16 @@ class LiveBridge:
         except RuntimeError as exc:
             raise UserError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None
         self._channels: dict[str, object] = {}
+        self._lock = threading.Lock()
 
     def _channel(self, topic: str, encoding: str, name: str, schema_encoding: str, data: bytes):
-        ch = self._channels.get(topic)
-        if ch is None:
-            schema = self._sdk.Schema(name=name, encoding=schema_encoding, data=data)
-            ch = self._channels[topic] = self._sdk.Channel(topic, schema=schema, message_encoding=encoding,
-                                                           context=self._ctx)
-        return ch
+        with self._lock:
+            ch = self._channels.get(topic)
+            if ch is None:
+                schema = self._sdk.Schema(name=name, encoding=schema_encoding, data=data)
+                ch = self._channels[topic] = self._sdk.Channel(topic, schema=schema, message_encoding=encoding,
+                                                               context=self._ctx)
+            return ch
 
     def forward(self, key: str, payload: bytes) -> None:
         """One bus message (thread-safe; the SDK drops the oldest when a client's backlog is full)."""

@@ -178,8 +178,16 @@ class Client:
 
 
 async def _push(source: ViewSource, client: Client) -> None:
-    """Send what changed, every ``PUSH_S``; a slow page only gets fewer, later frames of the map (each send
-    is awaited, so nothing piles up), the bus never waits for it."""
+    """Send what changed, every ``PUSH_S``, until the page goes away."""
+    try:
+        await _push_changes(source, client)
+    except ConnectionResetError:
+        return
+
+
+async def _push_changes(source: ViewSource, client: Client) -> None:
+    """A slow page only gets fewer, later previews (each send is awaited, so nothing piles up); the bus
+    never waits for it."""
     last_status = 0.0
     while not client.ws.closed:
         now = time.monotonic()
@@ -254,7 +262,7 @@ def make_app(source: ViewSource) -> web.Application:
 
     app = web.Application()
     app.add_routes([web.get("/", index), web.get("/api/status", api_status), web.get("/mosaic.jpg", mosaic_jpg),
-                    web.get("/ws", websocket), web.static("/static", WEB)])
+                    web.get("/ws", websocket)])
     return app
 
 

@@ -232,3 +232,29 @@ def test_the_live_map_puts_every_frame_centre_where_mosaic_png_has_it(tmp_path, 
     assert sorted(live) == sorted(final) == list(range(120))
     err = max(float(np.hypot(*(np.asarray(live[s]) - final[s]))) for s in final)
     assert err < 2.0, err
+
+
+def test_failed_frames_are_marked_where_the_flight_was_and_missed_updates_counted():
+    from pipeline.livemap import RunMap
+    from schemas import MosaicUpdate
+    from stages.imagemsg import from_array
+    m = RunMap()
+
+    def ok(seq: int, tx: float) -> MosaicUpdate:
+        return MosaicUpdate(seq=seq, stamp_ns=seq, source="s", status="ok", H=[1, 0, tx, 0, 1, 0, 0, 0, 1],
+                            canvas=[0, 0, int(100 + tx), 60])
+    m.on_update(MosaicUpdate(seq=0, stamp_ns=0, source="s", status="failed", reason="unreadable"))
+    m.on_update(ok(1, 0.0))
+    m.on_update(ok(2, 10.0))
+    m.on_update(MosaicUpdate(seq=3, stamp_ns=3, source="s", status="failed", reason="registration failed"))
+    m.on_update(ok(6, 20.0))  # 4 and 5 never reached the view
+    assert m.geometry(0) is None  # no scale before a preview, no size before a frame
+    m.set_size(100, 60)
+    preview = MosaicPreview(seq=6, stamp_ns=6, image=from_array(np.zeros((30, 60, 3), np.uint8), "jpeg", 80),
+                            scale=0.25)
+    m.on_preview(preview, 60, 30)
+    assert m.k == pytest.approx(0.25 * 120 / 60)  # canvas px per frame px
+    assert [p[:3] for p in m.geometry(0)["points"]] == [[1, 25.0, 15.0], [2, 30.0, 15.0], [6, 35.0, 15.0]]
+    assert m.failed_marks(0) == [[0, None, None, "unreadable"], [3, 30.0, 15.0, "registration failed"]]
+    assert m.summary()["updates_missed"] == 2 and m.summary()["failed"] == 2
+    assert m.preview.rect == (0, 0, 120, 60.0)
