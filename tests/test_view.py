@@ -68,7 +68,7 @@ def wait_page(driver, until, proc, timeout: float = 60.0) -> dict:
         st = page_state(driver)
         if until(st):
             return st
-        assert proc.poll() is None, "the stitch ended before the page showed what was expected"
+        assert proc.poll() is None, f"{proc.args[3]} ended before the page showed what was expected"
         time.sleep(0.2)
     raise AssertionError(f"the page never got there: {page_state(driver)}")
 
@@ -258,3 +258,33 @@ def test_failed_frames_are_marked_where_the_flight_was_and_missed_updates_counte
     assert m.failed_marks(0) == [[0, None, None, "unreadable"], [3, 30.0, 15.0, "registration failed"]]
     assert m.summary()["updates_missed"] == 2 and m.summary()["failed"] == 2
     assert m.preview.rect == (0, 0, 120, 60.0)
+
+
+def test_the_run_picker_shows_each_run_on_the_router(router, tmp_path):
+    """Two flights one after the other on one router: the page lists both, shows the active one, and the
+    picker brings back the first one's map."""
+    port = free_tcp_port()
+    driver = browser()
+    view = flapstitch("view", "--connect", router, "--listen", f"127.0.0.1:{port}")
+    try:
+        wait_http(f"http://127.0.0.1:{port}/api/status", view)
+        for run in ("t-pick-a", "t-pick-b"):
+            launched = Launched(synthetic_launch(tmp_path, router, run, 100))
+            assert launched.proc.wait(180) == 0, launched.lines
+        status = json.loads(http_get(f"http://127.0.0.1:{port}/api/status")[1])
+        for run in ("t-pick-a", "t-pick-b"):
+            assert status["runs"][f"{run}/main"]["map"]["placed"] == 100, status["runs"].keys()
+        driver.get(f"http://127.0.0.1:{port}/")
+        wait_page(driver, lambda s: s["previews"] >= 1 and s["points"] == 100, view)
+        options = driver.execute_script("return [...document.getElementById('run').options].map(o => o.value)")
+        assert {"t-pick-a/main", "t-pick-b/main"} <= set(options)
+        shown = driver.execute_script("return window.flapview.run")
+        other = "t-pick-a/main" if shown != "t-pick-a/main" else "t-pick-b/main"
+        driver.execute_script(f"const s = document.getElementById('run'); s.value = '{other}'; s.onchange();")
+        st = wait_page(driver, lambda s: driver.execute_script("return window.flapview.run") == other
+                       and s["previews"] >= 1 and s["points"] == 100, view)
+        assert st["rect"] is not None
+    finally:
+        driver.quit()
+        view.terminate()
+        view.wait(10)
