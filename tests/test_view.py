@@ -4,12 +4,14 @@ WebSocket client speaking Foxglove's protocol."""
 from __future__ import annotations
 
 import asyncio
+import os
 import json
 import shutil
 import struct
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -288,3 +290,31 @@ def test_the_run_picker_shows_each_run_on_the_router(router, tmp_path):
         driver.quit()
         view.terminate()
         view.wait(10)
+
+
+def test_a_frozen_view_does_not_hold_the_pipeline(tmp_path):
+    """SIGSTOP the view as soon as it answers: the stages publish with blocking congestion control, and the
+    run must still complete, all frames placed: a stalled watcher (here even its socket) never holds it."""
+    import signal
+    port = free_tcp_port()
+    proc = flapstitch("stitch", "synthetic:frames=300,seed=6", "-o", str(tmp_path), "--record", "off",
+                      "--view", f"127.0.0.1:{port}")
+    view_pid = None
+    try:
+        wait_http(f"http://127.0.0.1:{port}/api/status", proc)
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        view_pid = next(int(c) for c in children if b"\0view\0" in Path(f"/proc/{c}/cmdline").read_bytes())
+        os.kill(view_pid, signal.SIGSTOP)
+        _, err = proc.communicate(timeout=240)
+        assert proc.returncode == 0, err
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        assert summary["frames_placed"] == 300
+    finally:
+        if view_pid is not None:
+            try:
+                os.kill(view_pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
