@@ -122,12 +122,13 @@ def test_a_stitch_with_view_shows_the_map_growing_and_every_stage_in_chromium(tm
         http_get(f"{base}/api/status", 1.0)
 
 
-async def _foxglove_topics(url: str, wanted: set[str], timeout: float) -> dict[str, bytes]:
+async def _foxglove_topics(url: str, wanted: set[str], timeout: float) -> tuple[dict[str, bytes], dict[str, dict]]:
     """Connect as a Foxglove client, subscribe to the ``wanted`` channels once advertised, and return the
-    first message of each."""
+    first message of each and every advertised channel."""
     import aiohttp
     got: dict[str, bytes] = {}
     topics: dict[int, str] = {}
+    channels: dict[str, dict] = {}
     async with aiohttp.ClientSession() as http:
         async with http.ws_connect(url, protocols=("foxglove.sdk.v1", "foxglove.websocket.v1"),
                                    timeout=aiohttp.ClientWSTimeout(ws_close=5)) as ws:
@@ -142,6 +143,7 @@ async def _foxglove_topics(url: str, wanted: set[str], timeout: float) -> dict[s
                     if m.get("op") == "advertise":
                         subs = [{"id": c["id"], "channelId": c["id"]} for c in m["channels"] if c["topic"] in wanted]
                         topics.update({c["id"]: c["topic"] for c in m["channels"]})
+                        channels.update({c["topic"]: c for c in m["channels"]})
                         if subs:
                             await ws.send_json({"op": "subscribe", "subscriptions": subs})
                 elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 1:  # message data
@@ -149,7 +151,7 @@ async def _foxglove_topics(url: str, wanted: set[str], timeout: float) -> dict[s
                     got.setdefault(topics[sub_id], bytes(msg.data[13:]))
                 elif msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
                     break
-    return got
+    return got, channels
 
 
 def test_view_serves_the_mosaic_channels_to_a_foxglove_client(router, tmp_path):
@@ -162,8 +164,14 @@ def test_view_serves_the_mosaic_channels_to_a_foxglove_client(router, tmp_path):
         wait_http(f"http://127.0.0.1:{port}/api/status", view)
         launched = Launched(synthetic_launch(tmp_path, router, run, 300))
         preview = f"fs/{run}/main/mosaic/preview"
-        got = asyncio.run(_foxglove_topics(f"ws://127.0.0.1:{fox}", {preview, preview + "/foxglove"}, 90.0))
+        got, channels = asyncio.run(_foxglove_topics(f"ws://127.0.0.1:{fox}", {preview, preview + "/foxglove"},
+                                                     90.0))
         assert set(got) == {preview, preview + "/foxglove"}, (got.keys(), launched.lines)
+        # as the recorder names and types them (pipeline/recorder.py)
+        assert (channels[preview]["encoding"], channels[preview]["schemaName"], channels[preview]["schemaEncoding"]) \
+            == ("msgpack", "flapstitch.MosaicPreview/1", "jsonschema")
+        fox_ch = channels[preview + "/foxglove"]
+        assert (fox_ch["encoding"], fox_ch["schemaName"]) == ("protobuf", "foxglove.CompressedImage")
         msg = decode(got[preview], MosaicPreview)  # the recording's msgpack, byte for byte
         image = CompressedImage()
         image.ParseFromString(got[preview + "/foxglove"])
