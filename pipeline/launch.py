@@ -43,6 +43,7 @@ from pipeline.processes import Child, Supervisor, stage_command
 from pipeline.recorder import Recorder
 from pipeline.session import open_when_up
 from pipeline.tap import Tap
+from pipeline.view import start_view, stop_view
 from stages.registry import ORDER, load
 
 SECTIONS = {"pipeline", "router", "stages"}
@@ -307,9 +308,10 @@ def _runs_appearing(session, plan: Plan, known: set[str]) -> list[str]:
     return sorted(runs)
 
 
-def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
+def supervise(plan: Plan, stop: threading.Event, out=sys.stderr, view: str | None = None) -> int:
     """Start everything, restart what crashes, return when every stage has finished its stream (a fixed
-    run) or ``stop`` is set. Exit code 0, or 1 when a stage gave up."""
+    run) or ``stop`` is set. Exit code 0, or 1 when a stage gave up. ``view`` (HOST:PORT) starts
+    ``flapstitch view`` alongside."""
     def say(text: str) -> None:
         print(f"launch: {text}", file=out, flush=True)
 
@@ -318,7 +320,7 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
     flights: dict[str, Flight] = {}
     done: set[str] = set()
     failed = False
-    session = None
+    session = viewer = None
     try:
         if plan.router:
             router = Child("router", plan.router, None)
@@ -328,6 +330,8 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
         session = open_when_up("client", [plan.connect], say, stop)
         if session is None:
             return 0
+        if view:
+            viewer = start_view(plan.connect, None if plan.serves else plan.run, view, None)
         if not plan.serves and plan.specs:
             flights[plan.run] = Flight(plan, plan.run, session, say)
         elif plan.serves:
@@ -357,6 +361,7 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
             if not plan.serves and not flights and plan.specs:
                 break
     finally:
+        stop_view(viewer)
         for flight in flights.values():
             flight.close("interrupted")
         if router:
@@ -370,9 +375,9 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
     return 1 if failed else 0
 
 
-def launch(file: str, sets: list[str] | None) -> int:
+def launch(file: str, sets: list[str] | None, view: str | None = None) -> int:
     plan = load_plan(file, sets)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    return supervise(plan, stop)
+    return supervise(plan, stop, view=view)

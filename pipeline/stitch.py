@@ -20,6 +20,7 @@ from pipeline.progress import Progress
 from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
 from pipeline.tap import Tap
+from pipeline.view import start_view, stop_view
 from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
 from stages.registry import ORDER, load
 
@@ -105,10 +106,11 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                  expected: int | None, record: str = "full", instances: dict[str, int] | None = None,
                  feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None,
                  extra: dict[str, Any] | None = None, max_restarts: int = 5, rate: float | None = None,
-                 live: bool = False) -> dict[str, Any]:
+                 live: bool = False, view: str | None = None) -> dict[str, Any]:
     """Run the stages listed in ``values`` (in pipeline order) on an embedded router until the mosaic's end
     of stream; ``feed`` (if given) replaces capture: it is called (on its own thread) with the router session
-    and the Watch once the stages are up, and must publish the source messages.
+    and the Watch once the stages are up, and must publish the source messages. ``view`` (HOST:PORT) starts
+    ``flapstitch view`` alongside.
 
     A stage that crashes is restarted and resumes losslessly (``pipeline.stage``). ``summary.json`` is
     written every few seconds and at every ending, saying how the run ended (``ended``: ``eos``,
@@ -122,6 +124,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     t0 = time.monotonic()
     router = open_session("router", listen=[endpoint])
+    viewer = start_view(endpoint, ns.run, view, logs / "view.log") if view else None
     recorder = Recorder(out / "recording.mcap", skip=LEAN_SKIP if record == "lean" else ()) \
         if record != "off" else None
     if recorder and meta:
@@ -207,6 +210,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the outputs short
         progress.close()
+        stop_view(viewer)
         sup.stop_all()
         tap.close()
         barrier.undeclare()
@@ -277,7 +281,7 @@ def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | N
 
 def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch", record: str = "full",
            instances: dict[str, int] | None = None, force: bool = False, rate: float | None = None,
-           live: bool = False) -> dict[str, Any]:
+           live: bool = False, view: str | None = None) -> dict[str, Any]:
     """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
     from pipeline.limits import check_instances
     from pipeline.outputs import prepare_dir
@@ -290,5 +294,5 @@ def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch"
     prepare_dir(out, force, keep=(Path(source),))
     ns = Namespace(run, "main")
     return run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
-                        instances=instances, rate=rate, live=live, extra={"source": source},
+                        instances=instances, rate=rate, live=live, view=view, extra={"source": source},
                         meta={"command": "stitch", "source": source, "sets": sets or [], "version": __version__})
