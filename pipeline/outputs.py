@@ -9,7 +9,8 @@ from pathlib import Path
 
 from pipeline.errors import UserError
 
-RUN_OUTPUTS = ("mosaic.png", "transforms.jsonl", "summary.json", "recording.mcap", "compare.png", "logs")
+RUN_OUTPUTS = ("mosaic.png", "transforms.jsonl", "summary.json", "recording.mcap", "compare.png", "logs",
+               ".state")  # .state: the checkpoints of a run that crashed
 
 
 def _writable(folder: Path, what: str) -> None:

@@ -574,7 +574,7 @@ class StageRunner:
 
     def _refetch(self, seq: int) -> None:
         """Subscribe again, so the publishers' caches come again as history (consumers drop duplicates)."""
-        self.ctx.log(f"seq {seq} has not come while later ones have; fetching the upstream caches again")
+        self.ctx.log(f"the inputs before seq {seq} have not come; fetching the upstream caches again")
         self.counters["refetches"] = self.counters.get("refetches", 0) + 1
         for sub in self._subs:
             sub.undeclare()
@@ -602,7 +602,7 @@ class StageRunner:
             if st.stage != self.cls.name and "position" in st.counters:
                 positions[f"{st.stage}/{st.instance}"] = st.counters["position"]
         statuses = self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status)
-        t_start = time.monotonic()
+        t_start = refetched = time.monotonic()
         quiet_since = None
         base = None
         while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
@@ -615,8 +615,11 @@ class StageRunner:
                 done = min(positions.values()) if positions else None
                 settled = now - t_start > 1.5 and now - quiet_since > 0.3  # every heartbeat has come by too
                 if settled and (base is None and now - quiet_since > 3 or
-                                base is not None and (done is None or base <= done)) or now - t_start > 15:
+                                base is not None and (done is None or base <= done)) or now - t_start > 45:
                     break
+                if settled and base is not None and done is not None and now - refetched > 3:
+                    self._refetch(base)  # the history came back short of what a consumer lacks: ask again
+                    refetched = now
                 continue
             quiet_since = None
             if kind == "eos":

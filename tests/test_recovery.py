@@ -169,10 +169,14 @@ def router_pid(launcher: int) -> int:
     raise AssertionError("the launcher runs no router")
 
 
-@pytest.mark.parametrize("victim", ["register", "mosaic", "router"])
-def test_launch_survives_three_sigkills_and_gives_the_clean_outputs(clean, tmp_path, victim):
-    port, run, out = free_tcp_port(), f"launch-{victim}", tmp_path / "out"
-    proc = flapstitch("launch", str(launch_file(tmp_path, port, run, out)))
+LAUNCH_KILLS = [("capture", "0", 1), ("denoise", "0", 1), ("register", "0", 1), ("register", "1", 2),
+                ("fuse", "0", 1), ("mosaic", "0", 1), ("router", "", 1)]
+
+
+@pytest.mark.parametrize("victim,instance,instances", LAUNCH_KILLS, ids=[f"{s}{i}of{n}" for s, i, n in LAUNCH_KILLS])
+def test_launch_survives_sigkills_and_gives_the_clean_outputs(clean, tmp_path, victim, instance, instances):
+    port, run, out = free_tcp_port(), f"launch-{victim}-{instance}", tmp_path / "out"
+    proc = flapstitch("launch", str(launch_file(tmp_path, port, run, out, instances=instances)))
     lines = Lines(proc)
     placed = None
     try:
@@ -181,9 +185,10 @@ def test_launch_survives_three_sigkills_and_gives_the_clean_outputs(clean, tmp_p
             assert time.monotonic() < deadline and proc.poll() is None, lines.lines
             time.sleep(0.05)
         placed = Placed(f"tcp/127.0.0.1:{port}", run)
-        for point in (120,) if victim == "router" else (30, 120, 210):  # a router crash: once (see the README)
+        points = (120,) if victim == "router" else (10, 60, 110) if victim == "capture" else (30, 120, 210)
+        for point in points:  # a router crash: once (see the README)
             placed.wait(point)
-            pid = router_pid(proc.pid) if victim == "router" else stage_pid(run, victim)
+            pid = router_pid(proc.pid) if victim == "router" else stage_pid(run, victim, instance)
             os.kill(pid, signal.SIGKILL)
             time.sleep(1.0 if victim == "router" else 0.3)
         assert proc.wait(240) == 0, lines.lines[-8:]
@@ -194,7 +199,8 @@ def test_launch_survives_three_sigkills_and_gives_the_clean_outputs(clean, tmp_p
         if proc.poll() is None:
             proc.kill()
     text = "".join(lines.lines)
-    assert ("router restarts: 1" in text) if victim == "router" else (f"'{victim}/0': 3" in text), text[-2000:]
+    assert ("router restarts: 1" in text) if victim == "router" else (f"'{victim}/{instance}': 3" in text), \
+        text[-2000:]
     assert_same_outputs(clean, out)
     assert json.loads((out / "summary.json").read_text())["ended"] == "eos"
 
