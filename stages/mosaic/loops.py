@@ -18,14 +18,16 @@ Keypoints = tuple[np.ndarray, np.ndarray | None]  # Nx2 positions (frame pixels)
 
 
 def describe(grey: np.ndarray, work_width: int = 1024, max_features: int = 2000, contrast: float = 0.01) -> Keypoints:
-    """SIFT keypoints of a keyframe (detected at most ``work_width`` wide), in its full-resolution pixels. The
-    contrast threshold is a quarter of SIFT's usual: a blurred, denoised video frame has few strong corners."""
+    """SIFT keypoints of a keyframe (detected at most ``work_width`` wide; one per 64 pixels there, at most
+    ``max_features``), in its full-resolution pixels. The contrast threshold is a quarter of SIFT's usual:
+    a blurred, denoised video frame has few strong corners."""
     s = min(1.0, work_width / grey.shape[1])
     small = grey if s == 1.0 else cv2.resize(grey, (round(grey.shape[1] * s), round(grey.shape[0] * s)),
                                              interpolation=cv2.INTER_AREA)
-    kp, desc = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast).detectAndCompute(small, None)
+    n = min(max_features, small.size // 64)
+    kp, desc = cv2.SIFT_create(nfeatures=n, contrastThreshold=contrast).detectAndCompute(small, None)
     pts = np.array([k.pt for k in kp], np.float64).reshape(-1, 2)
-    pts = pts * np.array([grey.shape[1] / small.shape[1], grey.shape[0] / small.shape[0]])
+    pts = (pts * np.array([grey.shape[1] / small.shape[1], grey.shape[0] / small.shape[0]])).astype(np.float32)
     return pts, None if desc is None else np.clip(np.rint(desc), 0, 255).astype(np.uint8)
 
 

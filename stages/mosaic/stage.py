@@ -60,6 +60,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     loop_limit: int = 6             # at most this many earlier keyframes matched per new keyframe
     loop_gap: int = 3               # only keyframes this many back or more (the chain ties nearer ones)
     window: int = 8                 # keyframes re-solved after each new one (plus what a new loop spans)
+    loop_span: int = 64             # a loop re-solves at most this many keyframes back (bounds a solve)
     revise_px: float = 1.0          # canvas px; a keyframe moved further has its tiles painted again
     compare_with: str = ""          # an earlier run's folder: compare.png, A/B with its mosaic
     bands: int = 5                  # multiband levels
@@ -69,9 +70,10 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("mosaic.scale must be in [0, 4] (0 = automatic)")
         if self.refine_every < 1 or self.tile < 32:
             raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
-        if self.window < 1 or self.loop_gap < 1 or self.loop_limit < 0 or not 0 < self.loop_overlap < 1 or self.revise_px < 0:
-            raise ValueError("mosaic.window and mosaic.loop_gap must be >= 1, mosaic.loop_limit >= 0, mosaic.loop_overlap in (0, 1) "
-                             "and mosaic.revise_px >= 0")
+        if min(self.window, self.loop_span, self.loop_gap) < 1 or self.loop_limit < 0 or self.revise_px < 0 \
+                or not 0 < self.loop_overlap < 1:
+            raise ValueError("mosaic.window, mosaic.loop_span and mosaic.loop_gap must be >= 1, mosaic.loop_limit "
+                             "and mosaic.revise_px >= 0, mosaic.loop_overlap in (0, 1)")
 
 
 class MosaicStage(Stage):
@@ -375,7 +377,7 @@ class MosaicStage(Stage):
                             SIGMA_KEYPOINTS * max(1.0, shape[1] / 1024) if pts is None
                             else SIGMA_BLOCKS * max(1.0, shape[1] / 480)))
             self.count("loop_edges")
-            span |= set(range(m, node + 1))
+            span |= set(range(max(m, node - p.loop_span), node + 1))  # older keyframes hold the map
         return self._solve(sorted(span), seq, self.last_stamp)
 
     def _loop_blocks(self, m: int, n: int, M: np.ndarray, seq: int) -> tuple[np.ndarray, np.ndarray] | None:
