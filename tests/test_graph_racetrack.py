@@ -72,7 +72,7 @@ def test_the_second_lap_agrees_with_the_first_at_the_crossing_live(racetrack):
     # once the second lap has flown past the crossing (and the graph has matched it), live, not at the end
     live = after_loop[LAP + 40]
     assert all(k + LAP in live for k in crossing)
-    # measured: 0.2 px median over the crossing, 1.1 px for the worst frame (200 against frame 0)
+    # measured: 0.46 px median over the crossing, 1.06 px for the worst frame (with the gyro: 0.12 and 0.83)
     e = lap_disagreement(live, flight, crossing)
     assert np.median(e) < 0.5 and e.max() < 2.0, e
     final = timeline[-1][1]

@@ -51,7 +51,7 @@ def test_brighton_beach_survey_gives_one_coherent_mosaic(tmp_path):
     errs = {pair: e / k for pair, e in pair_errors(images, H).items()}  # full-resolution pixels
     along = [e for (a, b), e in errs.items() if b - a == 1]
     across = [e for (a, b), e in errs.items() if b - a > 2]
-    # measured with the keyframe graph's loop edges: 5.1 px median along the lines and 5.6 px across them
+    # measured with the keyframe graph's loop edges: 4.7 px median along the lines and 4.9 px across them
     # (the end-of-run adjustment it replaced: 4.7 and 4.7); without loop edges 4.2 px and 33 px
     assert len(along) >= 15 and len(across) >= 30
     assert np.median(along) < 8 and np.median(across) < 10, (np.median(along), np.median(across))
