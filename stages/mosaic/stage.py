@@ -181,7 +181,7 @@ class MosaicStage(Stage):
                 yield "update", self._failed(seq, f.stamp_ns, f.source,
                                              f"registration failed ({why}) and the frame does not match the canvas")
                 return
-        problem = placement_problem(self.S @ H, img.shape[:2])
+        problem = placement_problem(H, img.shape[:2])  # in frame 0's pixels: the gyro's level view may be wrong
         if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds
             self.count("rejected_placement")
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
