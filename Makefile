@@ -17,7 +17,7 @@ demo: $(STAMP)
 	$(BIN)/flapstitch stitch recordings/airplane01-120.mjpeg -o out/demo --force
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=12
 
 bench: $(STAMP)
 	$(BIN)/python bench/e2e.py
