@@ -116,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="JSON5 router config (also valid for zenohd -c)")
     p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable), default tcp/0.0.0.0:7447")
 
+    p = sub.add_parser("certs", help="make a development CA and the ground, airborne and viewer certificates")
+    p.add_argument("dir", help="output folder, e.g. deploy/secure/certs (what deploy/secure/*.json5 name)")
+    p.add_argument("--address", action="append", help="IP address the router certificates name (repeatable; "
+                   "default 127.0.0.1 and the link test's 10.200.0.1, 10.200.0.2)")
+
     p = sub.add_parser("launch", help="start and supervise what a launch file lists")
     p.add_argument("file", help="launch file (TOML), e.g. deploy/ground.toml")
     _sets(p)
@@ -269,6 +274,13 @@ def cmd_router(a: argparse.Namespace) -> int:
     return serve(a.listen, a.config)
 
 
+def cmd_certs(a: argparse.Namespace) -> int:
+    from pipeline.certs import make_certs
+    files = make_certs(a.dir, a.address)
+    print(f"wrote {', '.join(f.name for f in files)} to {a.dir}")
+    return 0
+
+
 def cmd_launch(a: argparse.Namespace) -> int:
     from pipeline.launch import launch
     return launch(a.file, a.set)
@@ -276,7 +288,8 @@ def cmd_launch(a: argparse.Namespace) -> int:
 
 COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
             "motion": cmd_motion, "register": cmd_register, "simulate": cmd_simulate, "fuse": cmd_fuse,
-            "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch}
+            "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch,
+            "certs": cmd_certs}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -79,6 +79,7 @@ class Plan:
     out: Path | None = None
     record: str = "full"
     stall_s: float = 20.0
+    zenoh_config: str | None = None  # the launcher's own session (recorder, progress) logs in as its stages do
 
     @property
     def serves(self) -> bool:
@@ -159,7 +160,7 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
     overrides = parse_sets(sets, list(stages))
     names = [s for s in ORDER if s in stages]
     counts = {s: _instances(s, _check_keys(f"stages.{s}", stages[s], STAGE_KEYS)) for s in names}
-    config = _beside(path, pipe["zenoh_config"]) if "zenoh_config" in pipe else None
+    config = plan.zenoh_config = _beside(path, pipe["zenoh_config"]) if "zenoh_config" in pipe else None
     for name in names:
         spec = stages[name]
         cls, impl = load(str(spec.get("impl", name)))
@@ -323,7 +324,7 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr) -> int:
             router.start()
             _wait_port(plan.connect, router.proc)
             say(f"router up on {plan.connect}")
-        session = open_when_up("client", [plan.connect], say, stop)
+        session = open_when_up("client", [plan.connect], say, stop, config_file=plan.zenoh_config)
         if session is None:
             return 0
         if not plan.serves and plan.specs:

@@ -6,6 +6,7 @@ import threading
 from pathlib import Path
 
 import json5
+import zenoh
 
 from pipeline.session import DEFAULT_PORT, open_session
 
@@ -23,6 +24,8 @@ def serve(listen: list[str] | None, config: str | None) -> int:
     """Run a router until SIGINT/SIGTERM; print its endpoints first."""
     if not listen and not config:
         listen = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
+    # warnings (lost links), and every message an access-control list denies (Zenoh says so at trace level)
+    zenoh.init_log_from_env_or("warn,zenoh::net::routing::interceptor::access_control=trace")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
