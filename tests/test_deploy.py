@@ -35,7 +35,7 @@ def test_one_ground_station_serves_two_flights_of_the_airborne_launch_file_in_a_
     """The shipped files as they are (ports moved to free ones): the ground side stays up and gives each
     flight its own folder with complete outputs; the airborne side may start first and waits."""
     ground_port, air_port = free_tcp_port(), free_tcp_port()
-    for p in DEPLOY.iterdir():
+    for p in (p for p in DEPLOY.iterdir() if p.is_file()):
         text = p.read_text().replace("7447", str(ground_port)).replace("7448", str(air_port))
         text = text.replace('"out/ground"', json.dumps(str(tmp_path / "ground")))
         text = text.replace('"recordings/', '"' + str(ROOT / "recordings") + "/")

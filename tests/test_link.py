@@ -1,0 +1,191 @@
+"""The air–ground link for real: two network namespaces joined by a veth pair, the airborne one running its
+router and capture, the ground one its router and the other stages; the link shaped with tbf (bandwidth,
+queueing delay), random drops by iptables and a dropout (the link down for seconds). A flight across it
+gives the outputs of the same flight over loopback. Runs as root; skips with one line where namespaces
+cannot be made."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, flapstitch
+from pipeline.processes import child_env
+from pipeline.session import free_tcp_port
+from test_recovery import assert_same_outputs
+
+GROUND_IP, AIR_IP = "10.200.0.1", "10.200.0.2"  # only inside the namespaces made here
+FRAMES = int(os.environ.get("FLAPSTITCH_LINK_FRAMES", "300"))
+
+
+def _sh(*cmd: str) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, check=True)
+
+
+class ShapedLink:
+    """Namespaces ``air`` and ``ground`` joined by a veth pair (10.200.0.2/30 - 10.200.0.1/30), each side's
+    egress shaped by tbf (``rate``, queueing ``latency``), each side's ingress dropping ``loss`` of packets."""
+
+    def __init__(self, rate: str = "2mbit", latency_ms: int = 200, loss: float = 0.0) -> None:
+        tag = f"{os.getpid() % 100000}"
+        self.air, self.ground = f"fsair{tag}", f"fsgnd{tag}"
+        self.air_dev, self.ground_dev = f"fsa{tag}", f"fsg{tag}"
+        _sh("ip", "netns", "add", self.air)
+        try:
+            _sh("ip", "netns", "add", self.ground)
+            _sh("ip", "link", "add", self.air_dev, "netns", self.air, "type", "veth",
+                "peer", "name", self.ground_dev, "netns", self.ground)
+            for ns, dev, ip in ((self.air, self.air_dev, AIR_IP), (self.ground, self.ground_dev, GROUND_IP)):
+                self.run_in(ns, "ip", "addr", "add", f"{ip}/30", "dev", dev)
+                self.run_in(ns, "ip", "link", "set", dev, "up")
+                self.run_in(ns, "ip", "link", "set", "lo", "up")
+                self.run_in(ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", rate, "burst", "16kb",
+                            "latency", f"{latency_ms}ms")
+                if loss:
+                    self.run_in(ns, "iptables", "-A", "INPUT", "-i", dev, "-m", "statistic", "--mode", "random",
+                                "--probability", str(loss), "-j", "DROP")
+        except BaseException:
+            self.close()
+            raise
+
+    def run_in(self, ns: str, *cmd: str) -> subprocess.CompletedProcess:
+        return _sh("ip", "netns", "exec", ns, *cmd)
+
+    def command(self, ns: str, cmd: list[str]) -> list[str]:
+        return ["ip", "netns", "exec", ns, *cmd]
+
+    def set_up(self, up: bool) -> None:
+        """The radio link comes and goes: the airborne end of the pair, down or up."""
+        self.run_in(self.air, "ip", "link", "set", self.air_dev, "up" if up else "down")
+
+    def dropped(self) -> int:
+        """Packets the random-drop rules have dropped, both sides."""
+        total = 0
+        for ns in (self.air, self.ground):
+            out = self.run_in(ns, "iptables", "-L", "INPUT", "-v", "-x", "-n").stdout.splitlines()
+            total += sum(int(line.split()[0]) for line in out[2:] if "DROP" in line)
+        return total
+
+    def close(self) -> None:
+        for ns in (self.air, self.ground):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def can_make_namespaces() -> str | None:
+    """Why this machine cannot run the link test, or None."""
+    missing = [t for t in ("ip", "tc", "iptables") if shutil.which(t) is None]
+    if missing:
+        return f"{', '.join(missing)} not installed"
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    try:
+        ShapedLink(loss=0.01).close()
+    except subprocess.CalledProcessError as exc:
+        return f"cannot make a shaped veth pair between namespaces: {exc.stderr.strip()}"
+    return None
+
+
+def launch_files(folder: Path, ground_host: str, source: str, run: str, lease_ms: int = 0) -> tuple[Path, Path]:
+    """deploy/ground.toml and deploy/airborne.toml on free ports, the relay dialling ``ground_host``, a fixed run
+    id, capture of ``source`` as JPEG (the link's compression); with ``lease_ms``, the routers give up a silent
+    link after that long (a dropout then closes the link, and the relay dials again)."""
+    deploy = ROOT / "deploy"
+    folder.mkdir(parents=True, exist_ok=True)
+    gport, aport = free_tcp_port(), free_tcp_port()
+    for p in (p for p in deploy.iterdir() if p.is_file()):
+        text = p.read_text().replace("7447", str(gport)).replace("7448", str(aport))
+        if p.name == "airborne-router.json5":
+            text = text.replace(f"tcp/127.0.0.1:{gport}", f"tcp/{ground_host}:{gport}")
+        if p.name.endswith("-router.json5") and lease_ms:
+            text = text.replace('mode: "router",', f'mode: "router", transport: {{ link: {{ tx: {{ lease: {lease_ms} }} }} }},')
+        text = text.replace('"out/ground"', json.dumps(str(folder / "ground")))
+        text = text.replace('run = "auto"', f'run = "{run}"')
+        text = text.replace('source = "recordings/airplane01-120.mjpeg"', f"source = {json.dumps(source)}")
+        (folder / p.name).write_text(text)
+    return folder / "ground.toml", folder / "airborne.toml"
+
+
+def fly(ground_cmd: list[str], air_cmd: list[str], out: Path, during=None, timeout: float = 400.0) -> dict:
+    """Start the ground side, then the airborne side; call ``during(elapsed_s)`` while the flight goes on;
+    return the flight's summary once it ended."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f"{out.name}-ground.log", "w") as glog, open(out.parent / f"{out.name}-air.log", "w") as alog:
+        ground = subprocess.Popen(ground_cmd, cwd=ROOT, env=child_env(), stdout=glog, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
+        air = None
+        try:
+            time.sleep(1.0)
+            air = subprocess.Popen(air_cmd, cwd=ROOT, env=child_env(), stdout=alog, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+            t0 = time.monotonic()
+            summary = out / "summary.json"
+            while not summary.is_file() or json.loads(summary.read_text())["ended"] != "eos":
+                assert time.monotonic() - t0 < timeout, f"the flight did not end; see {glog.name}"
+                assert ground.poll() is None, f"the ground side exited; see {glog.name}"
+                if during:
+                    during(time.monotonic() - t0)
+                time.sleep(0.2)
+            assert air.wait(60) == 0, f"the airborne side failed; see {alog.name}"
+        finally:
+            for proc in (air, ground):
+                if proc is not None and proc.poll() is None:
+                    proc.send_signal(2)
+                    try:
+                        proc.wait(30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+    return json.loads((out / "summary.json").read_text())
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "pipeline.cli", *args]
+
+
+@pytest.fixture(scope="module")
+def link_ok() -> None:
+    why = can_make_namespaces()
+    if why:
+        pytest.skip(f"shaped-link test skipped: {why}")
+
+
+@pytest.mark.timeout(900)
+def test_a_flight_over_a_lossy_shaped_link_with_a_dropout_gives_the_loopback_outputs(link_ok, tmp_path):
+    """FRAMES simulated frames (JPEG) over 2 Mbit/s with 200 ms of queueing, 5 % packet loss each way and the
+    link down for 5 s mid-flight: every frame arrives, nothing is declared lost, and the outputs equal the same
+    flight's over loopback."""
+    source = f"synthetic:frames={FRAMES},seed=3"
+    g, a = launch_files(tmp_path / "loopback", "127.0.0.1", source, "link")
+    clean = fly(cli("launch", str(g)), cli("launch", str(a)), tmp_path / "loopback" / "ground" / "link")
+    assert clean["frames_placed"] + clean["frames_failed"] == FRAMES
+
+    link = ShapedLink(rate="2mbit", latency_ms=200, loss=0.05)
+    try:
+        g, a = launch_files(tmp_path / "shaped", GROUND_IP, source, "link", lease_ms=2000)
+        placed = tmp_path / "shaped" / "ground" / "link" / "summary.json"
+        dropout = {}
+
+        def during(elapsed: float) -> None:
+            if "down" not in dropout and placed.is_file() and json.loads(placed.read_text())["frames_placed"] > 20:
+                link.set_up(False)
+                dropout["down"] = time.monotonic()
+            elif "down" in dropout and "up" not in dropout and time.monotonic() - dropout["down"] >= 5.0:
+                link.set_up(True)
+                dropout["up"] = time.monotonic()
+        shaped = fly(link.command(link.ground, cli("launch", str(g))), link.command(link.air, cli("launch", str(a))),
+                     tmp_path / "shaped" / "ground" / "link", during)
+        dropped = link.dropped()
+    finally:
+        link.close()
+    assert dropout.get("up"), "the flight ended before the dropout"
+    assert dropped > 0, "the loss rules dropped nothing"
+    assert shaped["frames_in"] == FRAMES and not shaped["lost"] and shaped["frames_dropped"] == 0
+    assert all(s["counters"].get("unrecoverable", 0) == 0 for s in shaped["stages"].values())
+    assert_same_outputs(tmp_path / "loopback" / "ground" / "link", tmp_path / "shaped" / "ground" / "link")
+    print(f"link: {dropped} packets dropped, link down {dropout['up'] - dropout['down']:.1f} s, "
+          f"{shaped['wall_s']:.1f} s (loopback {clean['wall_s']:.1f} s)")
