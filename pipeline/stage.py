@@ -350,10 +350,28 @@ class StageRunner:
             sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
                                     self._on_sink)
         try:
-            return self._produce_all(sink is not None)
+            done = self._produce_all(sink is not None)
+            if sink is not None and done and not self.live and not self.stop.is_set():
+                self._await_delivery()
+            return done
         finally:
             if sink is not None:
                 sink.undeclare()
+
+    def _await_delivery(self, stall_s: float = 30.0) -> None:
+        """Keep the publication caches up until the last stage has the last frame: across a radio link
+        that went down they are the only copy of what it has not delivered. Bounded: after ``stall_s``
+        without progress the source ends and says so."""
+        last = self.next_seq - 1
+        with self._sink_cv:
+            seen, since = self._sink_seq, time.monotonic()
+            while self._sink_seq < last and time.monotonic() - since < stall_s and not self.stop.is_set():
+                self._sink_cv.wait(0.2)
+                if self._sink_seq != seen:
+                    seen, since = self._sink_seq, time.monotonic()
+        if self._sink_seq < last:
+            self.ctx.log(f"the last stage is at seq {self._sink_seq} of {last} and made no progress for "
+                         f"{stall_s:.0f} s; ending without waiting for it")
 
     def _resume_point(self) -> tuple[int, int]:
         """After a restart: (seqs a replayable source skips, the seq offset of a live one). The skipped
