@@ -234,6 +234,12 @@ class StageRunner:
         self.counters["unrecoverable"] = self._missed
         self.ctx.log(f"{n} samples were lost beyond recovery")
 
+    def _on_rejoin(self) -> None:
+        """An upstream publisher lost with its link (or router) is back; what it sent meanwhile comes from
+        its cache (``unrecoverable`` counts what does not)."""
+        self.counters["upstream_rejoined"] = self.counters.get("upstream_rejoined", 0) + 1
+        self.ctx.log("an upstream publisher is back after its link was lost; recovering from its cache")
+
     # ---- lifecycle ---------------------------------------------------------------------------------
     def run(self) -> int:
         """Run to end of stream (exit code 0) or until stopped (0 too); raises on an adapter failure."""
@@ -287,7 +293,7 @@ class StageRunner:
         for inp in self.cls.inputs:
             by_stage.setdefault(inp.stage, {})[inp.output] = inp
         return [StreamSubscriber(self.session, self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted),
-                                 self._on_miss) for stage, wanted in by_stage.items()]
+                                 self._on_miss, self._on_rejoin) for stage, wanted in by_stage.items()]
 
     def _enqueue(self, wanted: dict[str, Input]):
         def callback(sample: zenoh.Sample) -> None:

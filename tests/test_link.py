@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -111,17 +112,22 @@ def launch_files(folder: Path, ground_host: str, source: str, run: str, lease_ms
     return folder / "ground.toml", folder / "airborne.toml"
 
 
+# Zenoh's warnings, and its lines on links opened and transports closed (how the relay's router saw the dropout)
+TRANSPORT_LOG = "warn,zenoh_transport::unicast::establishment::open=debug,zenoh_transport::unicast::universal::transport=debug"
+
+
 def fly(ground_cmd: list[str], air_cmd: list[str], out: Path, during=None, timeout: float = 400.0) -> dict:
     """Start the ground side, then the airborne side; call ``during(elapsed_s)`` while the flight goes on;
     return the flight's summary once it ended."""
     out.parent.mkdir(parents=True, exist_ok=True)
+    env = {**child_env(), "RUST_LOG": TRANSPORT_LOG}
     with open(out.parent / f"{out.name}-ground.log", "w") as glog, open(out.parent / f"{out.name}-air.log", "w") as alog:
-        ground = subprocess.Popen(ground_cmd, cwd=ROOT, env=child_env(), stdout=glog, stderr=subprocess.STDOUT,
+        ground = subprocess.Popen(ground_cmd, cwd=ROOT, env=env, stdout=glog, stderr=subprocess.STDOUT,
                                   start_new_session=True)
         air = None
         try:
             time.sleep(1.0)
-            air = subprocess.Popen(air_cmd, cwd=ROOT, env=child_env(), stdout=alog, stderr=subprocess.STDOUT,
+            air = subprocess.Popen(air_cmd, cwd=ROOT, env=env, stdout=alog, stderr=subprocess.STDOUT,
                                    start_new_session=True)
             t0 = time.monotonic()
             summary = out / "summary.json"
@@ -157,8 +163,9 @@ def link_ok() -> None:
 @pytest.mark.timeout(900)
 def test_a_flight_over_a_lossy_shaped_link_with_a_dropout_gives_the_loopback_outputs(link_ok, tmp_path):
     """FRAMES simulated frames (JPEG) over 2 Mbit/s with 200 ms of queueing, 5 % packet loss each way and the
-    link down for 5 s mid-flight: every frame arrives, nothing is declared lost, and the outputs equal the same
-    flight's over loopback."""
+    link down for 5 s mid-flight (longer than the routers' lease: the link is lost and dialled again): every
+    frame arrives, nothing is declared lost, denoise counts capture's publishers coming back (recovered from
+    their caches), and the outputs equal the same flight's over loopback."""
     source = f"synthetic:frames={FRAMES},seed=3"
     g, a = launch_files(tmp_path / "loopback", "127.0.0.1", source, "link")
     clean = fly(cli("launch", str(g)), cli("launch", str(a)), tmp_path / "loopback" / "ground" / "link")
@@ -187,5 +194,10 @@ def test_a_flight_over_a_lossy_shaped_link_with_a_dropout_gives_the_loopback_out
     assert shaped["frames_in"] == FRAMES and not shaped["lost"] and shaped["frames_dropped"] == 0
     assert all(s["counters"].get("unrecoverable", 0) == 0 for s in shaped["stages"].values())
     assert_same_outputs(tmp_path / "loopback" / "ground" / "link", tmp_path / "shaped" / "ground" / "link")
-    print(f"link: {dropped} packets dropped, link down {dropout['up'] - dropout['down']:.1f} s, "
+    air_log = (tmp_path / "shaped" / "ground" / "link-air.log").read_text(errors="replace")
+    dials = len(re.findall(rf"New transport link opened from .* src: tcp/{AIR_IP}:", air_log))
+    assert dials >= 2, "the relay's router never lost the link (the dropout was shorter than its lease)"
+    rejoined = shaped["stages"]["denoise/0"]["counters"].get("upstream_rejoined", 0)  # capture, across the link
+    assert rejoined >= 1 and "upstream_rejoined" not in clean["stages"]["denoise/0"]["counters"]
+    print(f"link: dialled {dials} times, capture's publishers rejoined {rejoined} times, {dropped} packets dropped, link down {dropout['up'] - dropout['down']:.1f} s, "
           f"{shaped['wall_s']:.1f} s (loopback {clean['wall_s']:.1f} s)")
