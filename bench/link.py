@@ -87,18 +87,19 @@ def subscribe(connect: str, n: int) -> None:
 
 
 def measure(link, width: int, height: int, encoding: str, n: int, quality: int) -> dict:
-    from test_link import GROUND_IP
+    from test_link import GROUND_IP, router_transport
     gport, aport = free_tcp_port(), free_tcp_port()
     with tempfile.TemporaryDirectory() as tmp:
-        air_conf = Path(tmp) / "air.json5"
-        air_conf.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{aport}"]},
-                                        "connect": {"endpoints": [f"tcp/{GROUND_IP}:{gport}"]},
-                                        "scouting": {"multicast": {"enabled": False}}}))
+        air_conf, ground_conf = Path(tmp) / "air.json5", Path(tmp) / "ground.json5"
+        common = {"mode": "router", "scouting": {"multicast": {"enabled": False}}, **router_transport()}
+        air_conf.write_text(json.dumps({**common, "listen": {"endpoints": [f"tcp/127.0.0.1:{aport}"]},
+                                        "connect": {"endpoints": [f"tcp/{GROUND_IP}:{gport}"]}}))
+        ground_conf.write_text(json.dumps({**common, "listen": {"endpoints": [f"tcp/0.0.0.0:{gport}"]}}))
         me = [sys.executable, __file__]
         procs = []
         try:
             procs.append(subprocess.Popen(link.command(link.ground, [sys.executable, "-m", "pipeline.cli", "router",
-                                                                     "--listen", f"tcp/0.0.0.0:{gport}"]),
+                                                                     "--config", str(ground_conf)]),
                                           cwd=ROOT, env=child_env(), stdout=subprocess.DEVNULL))
             procs.append(subprocess.Popen(link.command(link.air, [sys.executable, "-m", "pipeline.cli", "router",
                                                                   "--config", str(air_conf)]),
