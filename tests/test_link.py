@@ -114,8 +114,6 @@ def launch_files(folder: Path, ground_host: str, source: str, run: str, lease_ms
         text = p.read_text().replace("7447", str(gport)).replace("7448", str(aport))
         if p.name == "airborne-router.json5":
             text = text.replace(f"tcp/127.0.0.1:{gport}", f"tcp/{ground_host}:{gport}")
-        if p.name == "stage-client.json5":  # the ground's stages: recovery queries across a thin, lossy link
-            text = text.replace('mode: "client",', 'mode: "client", queries_default_timeout: 120000,')
         if p.name.endswith("-router.json5"):
             text = text.replace('mode: "router",', 'mode: "router", ' + json.dumps(router_transport(lease_ms))[1:-1] + ",")
         text = text.replace('"out/ground"', json.dumps(str(folder / "ground")))
