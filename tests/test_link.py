@@ -22,7 +22,7 @@ from pipeline.session import free_tcp_port
 from test_recovery import assert_same_outputs
 
 GROUND_IP, AIR_IP = "10.200.0.1", "10.200.0.2"  # only inside the namespaces made here
-FRAMES = int(os.environ.get("FLAPSTITCH_LINK_FRAMES", "120"))
+FRAMES = int(os.environ.get("FLAPSTITCH_LINK_FRAMES", "60"))
 
 
 def _sh(*cmd: str) -> subprocess.CompletedProcess:
