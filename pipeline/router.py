@@ -20,12 +20,21 @@ def config_endpoints(config: str) -> list[str]:
     return list((doc.get("listen") or {}).get("endpoints") or [])
 
 
+def _has_access_control(config: str) -> bool:
+    try:
+        doc = json5.loads(Path(config).read_text())
+    except (OSError, ValueError):
+        return False
+    return bool((doc.get("access_control") or {}).get("enabled"))
+
+
 def serve(listen: list[str] | None, config: str | None) -> int:
     """Run a router until SIGINT/SIGTERM; print its endpoints first."""
     if not listen and not config:
         listen = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
-    # warnings (lost links), and every message an access-control list denies (Zenoh says so at trace level)
-    zenoh.init_log_from_env_or("warn,zenoh::net::routing::interceptor::access_control=trace")
+    if config and _has_access_control(config):
+        # every message the access-control list denies (Zenoh says so at trace level), on stdout
+        zenoh.init_log_from_env_or("warn,zenoh::net::routing::interceptor::access_control=trace")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

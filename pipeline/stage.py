@@ -234,12 +234,6 @@ class StageRunner:
         self.counters["unrecoverable"] = self._missed
         self.ctx.log(f"{n} samples were lost beyond recovery")
 
-    def _on_rejoin(self) -> None:
-        """An upstream publisher lost with its link (or router) is back; what it sent meanwhile comes from
-        its cache (``unrecoverable`` counts what does not)."""
-        self.counters["upstream_rejoined"] = self.counters.get("upstream_rejoined", 0) + 1
-        self.ctx.log("an upstream publisher is back after its link was lost; recovering from its cache")
-
     # ---- lifecycle ---------------------------------------------------------------------------------
     def run(self) -> int:
         """Run to end of stream (exit code 0) or until stopped (0 too); raises on an adapter failure."""
@@ -293,7 +287,7 @@ class StageRunner:
         for inp in self.cls.inputs:
             by_stage.setdefault(inp.stage, {})[inp.output] = inp
         return [StreamSubscriber(self.session, self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted),
-                                 self._on_miss, self._on_rejoin) for stage, wanted in by_stage.items()]
+                                 self._on_miss) for stage, wanted in by_stage.items()]
 
     def _enqueue(self, wanted: dict[str, Input]):
         def callback(sample: zenoh.Sample) -> None:
@@ -356,28 +350,10 @@ class StageRunner:
             sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
                                     self._on_sink)
         try:
-            done = self._produce_all(sink is not None)
-            if sink is not None and done and not self.live and not self.stop.is_set():
-                self._await_delivery()
-            return done
+            return self._produce_all(sink is not None)
         finally:
             if sink is not None:
                 sink.undeclare()
-
-    def _await_delivery(self, stall_s: float = 30.0) -> None:
-        """Keep the publication caches up until the last stage has the last frame: across a radio link
-        that went down they are the only copy of what it has not delivered. Bounded: after ``stall_s``
-        without progress the source ends and says so."""
-        last = self.next_seq - 1
-        with self._sink_cv:
-            seen, since = self._sink_seq, time.monotonic()
-            while self._sink_seq < last and time.monotonic() - since < stall_s and not self.stop.is_set():
-                self._sink_cv.wait(0.2)
-                if self._sink_seq != seen:
-                    seen, since = self._sink_seq, time.monotonic()
-        if self._sink_seq < last:
-            self.ctx.log(f"the last stage is at seq {self._sink_seq} of {last} and made no progress for "
-                         f"{stall_s:.0f} s; ending without waiting for it")
 
     def _resume_point(self) -> tuple[int, int]:
         """After a restart: (seqs a replayable source skips, the seq offset of a live one). The skipped

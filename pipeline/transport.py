@@ -29,32 +29,17 @@ def stream_publisher(session: zenoh.Session, key: str, depth: int):
 
 class StreamSubscriber:
     """A subscriber that receives the publishers' caches on joining (and from publishers that appear
-    later), recovers missed samples, and calls ``on_miss(n)`` for samples no cache holds any more, and
-    ``on_rejoin()`` when a publisher it had lost (a link down, a router restarted) is back: its cache
-    then fills the gap."""
+    later), recovers missed samples, and calls ``on_miss(n)`` for samples no cache holds any more."""
 
     def __init__(self, session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None],
-                 on_miss: Callable[[int], None] | None = None, on_rejoin: Callable[[], None] | None = None) -> None:
+                 on_miss: Callable[[int], None] | None = None) -> None:
         self._sub = declare_advanced_subscriber(session, key, callback,
                                                 history=HistoryConfig(detect_late_publishers=True),
                                                 recovery=RecoveryConfig(heartbeat=True), subscriber_detection=True)
         self._misses = None if on_miss is None else \
             self._sub.sample_miss_listener(lambda miss: on_miss(int(miss.nb)))
-        self._seen: set[str] = set()
-        self._publishers = None if on_rejoin is None else self._sub.detect_publishers(
-            lambda token: self._on_token(token, on_rejoin))
-
-    def _on_token(self, token: zenoh.Sample, on_rejoin: Callable[[], None]) -> None:
-        """A publisher's liveliness token appeared: one seen before means that publisher is back."""
-        if token.kind == zenoh.SampleKind.PUT:
-            key = str(token.key_expr)
-            if key in self._seen:
-                on_rejoin()
-            self._seen.add(key)
 
     def undeclare(self) -> None:
-        if self._publishers is not None:
-            self._publishers.undeclare()
         if self._misses is not None:
             self._misses.undeclare()
         self._sub.undeclare()

@@ -175,7 +175,6 @@ def loopback(link_ok, tmp_path_factory) -> Path:
     g, a = launch_files(folder, "127.0.0.1", SOURCE, "link")
     clean = fly(cli("launch", str(g)), cli("launch", str(a)), folder / "ground" / "link")
     assert clean["frames_placed"] + clean["frames_failed"] == FRAMES
-    assert "upstream_rejoined" not in clean["stages"]["denoise/0"]["counters"]
     return folder / "ground" / "link"
 
 
