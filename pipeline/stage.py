@@ -411,10 +411,28 @@ class StageRunner:
             sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
                                     self._on_sink)
         try:
-            return self._produce_all(sink is not None)
+            done = self._produce_all(sink is not None)
+            if sink is not None and done and not self.live:
+                self._await_delivery()
+            return done
         finally:
             if sink is not None:
                 sink.undeclare()
+
+    def _await_delivery(self, stall_s: float = 30.0) -> None:
+        """An offline source ends (and may be stopped) only once the last stage has its last frame: across a
+        thin link its publication caches are the only copy of what is still in flight. Bounded: after
+        ``stall_s`` without progress it ends and says so."""
+        last = self.next_seq - 1
+        with self._sink_cv:
+            seen, since = self._sink_seq, time.monotonic()
+            while self._sink_seq < last and time.monotonic() - since < stall_s and not self.stop.is_set():
+                self._sink_cv.wait(0.2)
+                if self._sink_seq != seen:
+                    seen, since = self._sink_seq, time.monotonic()
+        if self._sink_seq < last:
+            self.ctx.log(f"the last stage is at seq {self._sink_seq} of {last} after {stall_s:.0f} s without "
+                         "progress; ending without waiting for it")
 
     def _resume_point(self) -> tuple[int, int]:
         """After a restart: (seqs a replayable source skips, the seq offset of a live one). The skipped
