@@ -12,6 +12,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -122,18 +123,19 @@ def test_a_stitch_with_view_shows_the_map_growing_and_every_stage_in_chromium(tm
         http_get(f"{base}/api/status", 1.0)
 
 
-async def _foxglove_topics(url: str, wanted: set[str], timeout: float) -> tuple[dict[str, bytes], dict[str, dict]]:
-    """Connect as a Foxglove client, subscribe to the ``wanted`` channels once advertised, and return the
-    first message of each and every advertised channel."""
+async def _foxglove_topics(url: str, wanted: set[str], timeout: float,
+                           done: Callable[[dict[str, list[bytes]]], bool]) -> tuple[dict[str, list[bytes]], dict[str, dict]]:
+    """Connect as a Foxglove client, subscribe to the ``wanted`` channels once advertised, and collect their
+    messages until ``done(messages)`` holds (or ``timeout``); return them and every advertised channel."""
     import aiohttp
-    got: dict[str, bytes] = {}
+    got: dict[str, list[bytes]] = {}
     topics: dict[int, str] = {}
     channels: dict[str, dict] = {}
     async with aiohttp.ClientSession() as http:
         async with http.ws_connect(url, protocols=("foxglove.sdk.v1", "foxglove.websocket.v1"),
                                    timeout=aiohttp.ClientWSTimeout(ws_close=5)) as ws:
             deadline = time.monotonic() + timeout
-            while set(got) != wanted and time.monotonic() < deadline:
+            while not done(got) and time.monotonic() < deadline:
                 try:
                     msg = await ws.receive(timeout=max(0.1, deadline - time.monotonic()))
                 except asyncio.TimeoutError:
@@ -148,10 +150,25 @@ async def _foxglove_topics(url: str, wanted: set[str], timeout: float) -> tuple[
                             await ws.send_json({"op": "subscribe", "subscriptions": subs})
                 elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 1:  # message data
                     sub_id = struct.unpack_from("<I", msg.data, 1)[0]
-                    got.setdefault(topics[sub_id], bytes(msg.data[13:]))
+                    got.setdefault(topics[sub_id], []).append(bytes(msg.data[13:]))
                 elif msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
                     break
     return got, channels
+
+
+def _same_preview_pair(got: dict[str, list[bytes]], preview: str) -> tuple[MosaicPreview, CompressedImage] | None:
+    """A preview and its Foxglove twin with the same capture stamp (the two channels interleave freely)."""
+    images = []
+    for raw in got.get(preview + "/foxglove", []):
+        image = CompressedImage()
+        image.ParseFromString(raw)
+        images.append(image)
+    for raw in got.get(preview, []):
+        msg = decode(raw, MosaicPreview)
+        for image in images:
+            if image.timestamp.ToNanoseconds() == msg.stamp_ns:
+                return msg, image
+    return None
 
 
 def test_view_serves_the_mosaic_channels_to_a_foxglove_client(router, tmp_path):
@@ -165,17 +182,17 @@ def test_view_serves_the_mosaic_channels_to_a_foxglove_client(router, tmp_path):
         launched = Launched(synthetic_launch(tmp_path, router, run, 300))
         preview = f"fs/{run}/main/mosaic/preview"
         got, channels = asyncio.run(_foxglove_topics(f"ws://127.0.0.1:{fox}", {preview, preview + "/foxglove"},
-                                                     90.0))
+                                                     90.0, lambda got: _same_preview_pair(got, preview) is not None))
         assert set(got) == {preview, preview + "/foxglove"}, (got.keys(), launched.lines)
         # as the recorder names and types them (pipeline/recorder.py)
         assert (channels[preview]["encoding"], channels[preview]["schemaName"], channels[preview]["schemaEncoding"]) \
             == ("msgpack", "flapstitch.MosaicPreview/1", "jsonschema")
         fox_ch = channels[preview + "/foxglove"]
         assert (fox_ch["encoding"], fox_ch["schemaName"]) == ("protobuf", "foxglove.CompressedImage")
-        msg = decode(got[preview], MosaicPreview)  # the recording's msgpack, byte for byte
-        image = CompressedImage()
-        image.ParseFromString(got[preview + "/foxglove"])
-        assert image.format == "jpeg" and image.frame_id == "mosaic"
+        pair = _same_preview_pair(got, preview)  # the recording's msgpack, byte for byte, and its twin
+        assert pair is not None, "no Foxglove image carries the stamp of a preview"
+        msg, image = pair
+        assert image.format == "jpeg" and image.frame_id == "mosaic" and image.data == msg.image.data
         jpeg = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
         assert jpeg is not None and jpeg.shape[:2] == (msg.image.height, msg.image.width)
         assert launched.proc.wait(120) == 0, launched.lines
