@@ -68,31 +68,32 @@ def stitch_folder(folder: Path, out: Path) -> dict[str, dict]:
 
 
 def test_damaged_images_fail_with_their_reason_and_good_frames_are_placed_as_without_them(tmp_path, frames):
-    """'Exactly' is bit for bit where the good frames keep their seqs: RANSAC draws are seeded by
-    (configuration, seq) so that a replay repeats them, and a bad file sorted before a good frame shifts that
-    frame's seq and so its draws (and the final loop closure then moves every frame a little). So: bad files
-    sorted after the good frames leave every good placement bit-identical; sorted between them, each good
-    frame is still placed (status ok) and each bad one fails with its reason."""
-    clean, between, after = (tmp_path / n for n in ("clean", "between", "after"))
-    for folder in (clean, between, after):
+    """Bit for bit wherever the bad files sort: before every good frame, between them, after them. A bad file
+    shifts the seqs of the good frames after it, so nothing a good frame gets (RANSAC draws, in register and
+    in the mosaic's refinement) may come from its seq: the seeds come from its file name."""
+    layouts = {"clean": [], "first": ["a" + n for n in BAD], "between": list(BAD), "after": ["z" + n for n in BAD]}
+    for name, targets in layouts.items():
+        folder = tmp_path / name
         folder.mkdir()
         for i, data in enumerate(frames):
             (folder / f"f{i:03d}.jpg").write_bytes(data)
-    write_bad(between, frames[10], list(BAD))
-    write_bad(after, frames[10], [f"z{n}" for n in BAD])
-    base = stitch_folder(clean, tmp_path / "out-clean")
-    assert all(r["status"] == "ok" for r in base.values())
-    for folder, prefix in ((between, ""), (after, "z")):
-        got = stitch_folder(folder, tmp_path / f"out-{folder.name}")
-        summary = json.loads((tmp_path / f"out-{folder.name}" / "summary.json").read_text())
+        if targets:
+            write_bad(folder, frames[10], targets)
+    assert sorted(p.name for p in (tmp_path / "first").iterdir())[: len(BAD)] == layouts["first"]
+    base = stitch_folder(tmp_path / "clean", tmp_path / "out-clean")
+    assert len(base) == len(frames) and all(r["status"] == "ok" for r in base.values())
+    for name, targets in layouts.items():
+        if not targets:
+            continue
+        got = stitch_folder(tmp_path / name, tmp_path / f"out-{name}")
+        summary = json.loads((tmp_path / f"out-{name}" / "summary.json").read_text())
         assert summary["frames_in"] == 24 and summary["frames_placed"] == 18 and summary["frames_unreadable"] == 6
-        for name, reason in BAD.items():
-            r = got[prefix + name]
+        for bad, target in zip(BAD, targets):
+            r = got[target]
             assert r["status"] == "failed" and r["H"] is None, r
-            assert r["reason"].startswith(f"{prefix}{name}: {reason}"), r
-        assert all(got[name]["status"] == "ok" for name in base)
-        if prefix:
-            assert all(got[name]["H"] == base[name]["H"] for name in base)
+            assert r["reason"].startswith(f"{target}: {BAD[bad]}"), r
+        differ = [n for n in base if (got[n]["status"], got[n]["H"]) != ("ok", base[n]["H"])]
+        assert not differ, (name, differ)
 
 
 @pytest.mark.parametrize("damage, words", [

@@ -1,6 +1,7 @@
 """``flapstitch fuse A B -o OUT.png``: register B onto A, fuse the pair, report fusion quality."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -30,7 +31,7 @@ def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_va
     if A.shape != B.shape:
         raise UserError(f"{a} and {b} differ in size; fuse needs two frames of one camera")
     ga, gb = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (A, B))
-    reg = register_pair(ga, gb, core_config(rp), seed=seed_of(rp, 1))
+    reg = register_pair(ga, gb, core_config(rp), seed=seed_of(rp, Path(b).name))
     if reg.status != "ok":
         raise UserError(f"{b} does not register onto {a}: {reg.reason}")
     h, w = A.shape[:2]

@@ -30,7 +30,8 @@ from stages.mosaic import adjust, blend, compare
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.register import features
-from stages.register.core import RegisterConfig, overlap_fraction, placement_problem, register_pair, warm_up
+from stages.register.core import (RegisterConfig, overlap_fraction, placement_problem, register_pair, source_seed,
+                                  warm_up)
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -139,7 +140,8 @@ class MosaicStage(Stage):
             self.P0 = P
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
-            refined = self._refine(img, H, seq, anchored, P if constrained else None, on)
+            seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
+            refined = self._refine(img, H, seed, anchored, P if constrained else None, on)
             if refined is not None:
                 correction = corner_shift(self.S @ H, self.S @ refined, img.shape[:2])
                 H = refined
@@ -207,7 +209,7 @@ class MosaicStage(Stage):
                                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         return view, valid
 
-    def _refine(self, img: np.ndarray, H: np.ndarray, seq: int, anchored: bool, P: np.ndarray | None,
+    def _refine(self, img: np.ndarray, H: np.ndarray, seed: int, anchored: bool, P: np.ndarray | None,
                 on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
         """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
         if that fails or asks for an implausible correction. With the frame's gyro rectifier ``P`` the
@@ -226,7 +228,7 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        res = register_pair(seen[0], grey(img), cfg, seed=seq, ref_valid=seen[1], rectify=fixed)
+        res = register_pair(seen[0], grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None
         refined = H @ res.H

@@ -6,6 +6,7 @@ global Euclidean transform), extended with the models up to a homography.
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, replace
 
 import cv2
@@ -445,6 +446,13 @@ def rectifier(q: np.ndarray, focal_px: float, shape: tuple[int, int], world_to_c
     K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
     R = quaternion_matrix(q)
     return K @ (R.T if world_to_camera else R) @ np.linalg.inv(K)
+
+
+def source_seed(source: str, salt: bytes = b"") -> int:
+    """A 32-bit RANSAC seed from a frame's source identity (its file name, or ``video#index`` as capture
+    names it) and ``salt`` (e.g. the encoded configuration): never from the seq, which a bad file sorted
+    before a good frame shifts. A replay sees the same names, so it draws the same samples."""
+    return int(hashlib.sha256(salt + b"\0" + source.encode()).hexdigest()[:8], 16)
 
 
 def warm_up(cfg: RegisterConfig) -> None:

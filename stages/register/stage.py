@@ -5,7 +5,6 @@ the rest of the chain).
 Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
 from __future__ import annotations
 
-import hashlib
 from collections import deque
 from typing import Iterable, Literal
 
@@ -17,7 +16,7 @@ from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.imagemsg import ImageError, grey, to_array
 from stages.register.core import (RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
-                                  register_pair, rotation_quaternion, warm_up)
+                                  register_pair, rotation_quaternion, source_seed, warm_up)
 
 
 class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -65,10 +64,10 @@ def core_config(params: RegisterParams) -> RegisterConfig:
     return RegisterConfig(**values)
 
 
-def seed_of(params: RegisterParams, seq: int) -> int:
-    """RANSAC seed of a pair: from the configuration and the seq only (replay gets the same draws)."""
-    base = int(hashlib.sha256(msgspec.json.encode(params)).hexdigest()[:8], 16)
-    return (base + seq) & 0xFFFFFFFF
+def seed_of(params: RegisterParams, source: str) -> int:
+    """RANSAC seed of a pair: from the configuration and the current frame's source identity only (see
+    ``source_seed``): a replay gets the same draws, and so does a good frame whatever bad files sort before it."""
+    return source_seed(source, msgspec.json.encode(params))
 
 
 def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
@@ -149,9 +148,10 @@ class RegisterStage(Stage):
                 if p.model == "attitude":
                     rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
                             rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
-            res = register_pair(ref, cur, self.cfg, seed=seed_of(p, seq), prior=prior, rectify=rect)
+            seed = seed_of(p, frame.source or f"#{seq}")
+            res = register_pair(ref, cur, self.cfg, seed=seed, prior=prior, rectify=rect)
             if res.status != "ok" and prior is not None:  # a gyro must never make a pair fail: ask the images
-                free = register_pair(ref, cur, self.cfg, seed=seed_of(p, seq))
+                free = register_pair(ref, cur, self.cfg, seed=seed)
                 if free.status == "ok":
                     self.count("gyro_ignored")
                     res, rect = free, None

@@ -1,6 +1,7 @@
 """``flapstitch motion A B`` and ``flapstitch register A B``: the register stage's core on two image files."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,7 +54,7 @@ def register(a: str, b: str, values: dict[str, Any]) -> dict[str, Any]:
     p: RegisterParams = resolve("register", RegisterParams, values)  # type: ignore[assignment]
     check_finite("register", p)
     ref, cur = _pair(a, b, p)
-    res = register_pair(ref, cur, core_config(p), seed=seed_of(p, 1))
+    res = register_pair(ref, cur, core_config(p), seed=seed_of(p, Path(b).name))
     return {"status": res.status, "reason": res.reason, "kind": res.kind, "ncc": res.ncc, "model": p.model,
             "H": [round(float(v), 9) for v in res.H.ravel()], "inliers": res.inliers, "blocks": res.blocks,
             "residual_px": res.residual, "confidence": res.confidence,
