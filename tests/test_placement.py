@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from conftest import DATA, need, run_cli
-from stages.register.core import (RegisterConfig, normalise_pair, overlap_ncc, placement_problem, plausible,
-                                  register_pair)
+from stages.register.core import (RegisterConfig, motion_problem, normalise_pair, overlap_ncc, placement_problem,
+                                  plausible, register_pair)
 
 SHAPE = (240, 320)
 
@@ -152,3 +152,42 @@ def test_a_frame_of_another_place_is_failed_with_its_kind_and_counted(tmp_path, 
     counters = json.loads((out / "summary.json").read_text())["stages"]["register/0"]["counters"]
     rejected = {k: v for k, v in counters.items() if k.startswith("rejected_")}
     assert sum(rejected.values()) == counters["failed"] >= 1, counters
+
+
+def _shift(dx: float, dy: float = 0.0) -> np.ndarray:
+    return np.array([[1.0, 0, dx], [0, 1, dy], [0, 0, 1]])
+
+
+def test_a_jump_against_the_flight_so_far_is_named_and_a_steady_or_turning_flight_is_not():
+    steady = [_shift(6.0 * k) for k in range(9)]
+    assert motion_problem(_shift(6.0 * 9), steady, SHAPE) == ""
+    assert motion_problem(_shift(6.0 * 8, -6.0), steady, SHAPE) == ""       # a turn at the same speed
+    assert motion_problem(_shift(6.0 * 8 + 70), steady, SHAPE) == ""        # under a fifth of the diagonal
+    why = motion_problem(_shift(6.0 * 8 + 120), steady, SHAPE)
+    assert why.startswith("implausible jump") and "120 px" in why, why
+    survey = [_shift(150.0 * k) for k in range(5)]                          # half-frame steps: a big one is fine
+    assert motion_problem(_shift(150.0 * 4 + 20, 180.0), survey, SHAPE) == ""
+    assert motion_problem(_shift(500.0), steady[:3], SHAPE) == ""           # too little history to judge
+
+
+def test_a_frame_that_jumps_is_failed_counted_and_the_flight_goes_on(tmp_path):
+    """Crops of a real orthophoto moving 4 px a frame, one of them displaced by 120 px (a glitched frame: its
+    pair still registers, the overlap agrees): that frame fails as an implausible jump, is counted, and the
+    frames after it are re-anchored on the canvas where they belong."""
+    ortho = cv2.imread(str(need(DATA / "maps" / "odm_aukerman_orthophoto_preview_1053x810.png")), cv2.IMREAD_GRAYSCALE)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    x = [4 * k + (120 if k == 10 else 0) for k in range(16)]
+    for k, x0 in enumerate(x):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), ortho[300:540, 200 + x0: 520 + x0])
+    out = tmp_path / "out"
+    r = run_cli("stitch", str(folder), "-o", str(out), "--record", "off", "--set", "mosaic.adjust=false")
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
+    assert recs[10]["status"] == "failed" and recs[10]["reason"].startswith("implausible jump"), recs[10]
+    for k, rec in enumerate(recs):
+        if k != 10:
+            assert rec["status"] == "ok", (k, rec["reason"])
+            assert abs(np.reshape(rec["H"], (3, 3))[0, 2] - x[k]) < 1.0, (k, rec["H"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rejected_implausible"].get("motion") == 1, summary["rejected_implausible"]

@@ -30,8 +30,8 @@ from stages.mosaic import adjust, blend, compare
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.register import features
-from stages.register.core import (RegisterConfig, overlap_fraction, placement_problem, register_pair, source_seed,
-                                  warm_up)
+from stages.register.core import (RegisterConfig, motion_problem, overlap_fraction, placement_problem,
+                                  register_pair, source_seed, warm_up)
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -159,6 +159,12 @@ class MosaicStage(Stage):
             self.count("rejected_placement")
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
             return
+        # a re-anchored placement was matched against the canvas itself: the flight's motion does not judge it
+        jump = "" if anchored else motion_problem(H, self._recent(), img.shape[:2])
+        if jump:
+            self.count("rejected_motion")
+            yield "update", self._failed(seq, f.stamp_ns, f.source, jump)
+            return
         self._paste(seq, img, H)
         self.placed[seq] = H
         self.last = H
@@ -175,6 +181,11 @@ class MosaicStage(Stage):
                                      canvas=list(self.canvas.box))
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
+
+    def _recent(self, n: int = 8) -> list[np.ndarray]:
+        """The last ``n`` + 1 placements (oldest first) among the last 64 records."""
+        out = [r["H"] for r in reversed(self.records[-64:]) if r["H"] is not None][: n + 1]
+        return out[::-1]
 
     # ---- drift correction -------------------------------------------------------------------------
     def _canvas_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

@@ -265,6 +265,36 @@ def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: fl
     return ""
 
 
+def corner_step(H_from: np.ndarray, H_to: np.ndarray, shape: tuple[int, int]) -> float:
+    """How far a frame moved between two placements (its pixels -> a map's): the largest distance of its
+    corners under ``H_to`` from where ``H_from`` puts them, in the pixels of the frame placed by ``H_from``
+    (so the map's own scale does not count)."""
+    h, w = shape
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+    M = np.linalg.solve(H_from, H_to)
+    return float(np.linalg.norm(globalmotion.apply(M, corners) - corners, axis=1).max())
+
+
+def motion_problem(H: np.ndarray, recent: list[np.ndarray], shape: tuple[int, int], *, factor: float = 4.0,
+                   floor: float = 0.2, history: int = 3) -> str:
+    """Empty if placement ``H`` of a frame continues the flight so far, else why not. ``recent`` are the
+    last placements, oldest first (the last is the frame placed just before). A camera has inertia, and a
+    wing beat or a hand shakes it within bounds, so its step (``corner_step`` from the last placement)
+    grows smoothly; a step over ``factor`` times the largest of the recent ones *and* over ``floor`` of the
+    frame's diagonal is a pair that looked right but is not (repeated texture, a glitched frame). Judged
+    once ``history`` steps are known; lenient on purpose (survey photos turn between flight lines, a
+    zoom starts from rest): on the clips of ../shared/data no placed frame comes near it."""
+    if len(recent) < history + 1:
+        return ""
+    steps = [corner_step(a, b, shape) for a, b in zip(recent[:-1], recent[1:])]
+    step = corner_step(recent[-1], H, shape)
+    limit = max(factor * max(steps), floor * float(np.hypot(*shape)))
+    if step <= limit:
+        return ""
+    return f"implausible jump: the corners moved {step:.0f} px from the frame before, the flight so far at " \
+           f"most {max(steps):.0f} px (limit {limit:.0f} px)"
+
+
 def overlap_ncc(ref: np.ndarray, cur: np.ndarray, H: np.ndarray, ref_valid: np.ndarray | None = None,
                 width: int = 240, shift: int = 0) -> tuple[float, float]:
     """Photometric agreement of a placement: zero-mean normalised cross-correlation of ``ref`` and ``cur``
