@@ -1,0 +1,68 @@
+"""The gyro's mounting, convention and clock offset are recovered from the frames' registrations: a simulated
+flapping flight's exact pair homographies (rotation and translation over a plane, as the register stage
+measures them, plus measurement noise) against its attitude log as an IMU with its own axes, convention and
+clock would write it."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stages.capture.simulate import Flight, FlightConfig, quaternion
+from stages.register.handeye import axis_aligned, axis_map, estimate, visual_rotation
+from stages.register.core import parse_rotation
+
+CFG = FlightConfig(frames=60, legs="300/90/300/90")
+
+
+@pytest.fixture(scope="module")
+def flight() -> tuple[Flight, list[tuple[int, int, np.ndarray]]]:
+    f = Flight(CFG, np.zeros((8, 8, 3), np.uint8))
+    rng = np.random.default_rng(5)
+    pairs = []
+    for k in range(1, CFG.frames):
+        H = np.linalg.inv(f.frame_to_map(k - 1)) @ f.frame_to_map(k)
+        J = np.eye(3) + rng.normal(0, 2e-4, (3, 3)) * [[1, 1, 100], [1, 1, 100], [0.01, 0.01, 0]]  # ~0.05 px noise
+        pairs.append((int(round((k - 1) / CFG.fps * 1e9)), int(round(k / CFG.fps * 1e9)), H @ J))
+    return f, pairs
+
+
+def imu_log(f: Flight, M: np.ndarray, convention: str, clock_ms: float) -> tuple[np.ndarray, np.ndarray]:
+    """What an IMU mounted so that camera = M imu logs at 200 Hz, its clock ``clock_ms`` ahead of the frames'."""
+    t = np.arange(-0.2, CFG.frames / CFG.fps + 0.2, 1 / 200)
+    qs = []
+    for s in t:
+        R = M.T @ f.pose(float(s))[1]                     # world -> imu
+        qs.append(quaternion(R if convention == "world_to_body" else R.T))
+    return np.round((t + clock_ms / 1000) * 1e9).astype(np.int64), np.array(qs)
+
+
+def test_the_camera_rotation_is_read_off_a_registration(flight):
+    """Within a fraction of the wing beat's rotation per frame (degrees): what is left is the climb of the
+    altitude bob seen through a camera tilted by the beat."""
+    f, _ = flight
+    R0, R1 = f.pose(0.0)[1], f.pose(1 / CFG.fps)[1]
+    H = np.linalg.inv(f.frame_to_map(0)) @ f.frame_to_map(1)
+    err = np.degrees(np.linalg.norm(cv2.Rodrigues(visual_rotation(H, f.K[0, 0], (240, 320)) @ (R0 @ R1.T).T)[0]))
+    assert err < 0.25, err
+
+
+def test_every_axis_aligned_mounting_is_an_axis_map_the_stage_parses():
+    rots = axis_aligned()
+    assert len(rots) == 24 and len({axis_map(R) for R in rots}) == 24
+    assert all(np.array_equal(parse_rotation(axis_map(R)), R) for R in rots)
+
+
+@pytest.mark.parametrize("convention", ["world_to_body", "body_to_world"])
+def test_mounting_convention_and_offset_are_recovered(flight, convention):
+    """Each of the 24 axis-aligned mountings, the IMU's clock off by -40 to +40 ms."""
+    f, pairs = flight
+    clocks = [-40.0, -13.0, 0.0, 23.0, 40.0]
+    for i, M in enumerate(axis_aligned()):
+        clock_ms = clocks[i % len(clocks)]
+        t, q = imu_log(f, M, convention, clock_ms)
+        got = estimate(pairs, t, q, f.K[0, 0], (240, 320))
+        assert got is not None
+        assert got.convention == convention and got.axis_map == axis_map(M), (axis_map(M), clock_ms, got)
+        assert abs(got.offset_ms + clock_ms) <= 2.0, (axis_map(M), clock_ms, got)  # puts the log on the frames' clock
+        assert got.residual_deg < 0.2, got
