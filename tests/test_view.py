@@ -308,9 +308,9 @@ def test_the_run_picker_shows_each_run_on_the_router(router, tmp_path):
         shown = driver.execute_script("return window.flapview.run")
         other = "t-pick-a/main" if shown != "t-pick-a/main" else "t-pick-b/main"
         driver.execute_script(f"const s = document.getElementById('run'); s.value = '{other}'; s.onchange();")
-        st = wait_page(driver, lambda s: driver.execute_script("return window.flapview.run") == other
-                       and s["previews"] >= 1 and s["points"] == 100, view)
-        assert st["rect"] is not None
+        # the preview counter is the page's total, so the switch is done once the other run's own preview is in
+        wait_page(driver, lambda s: driver.execute_script("return window.flapview.run") == other
+                  and s["rect"] is not None and s["points"] == 100, view)
     finally:
         driver.quit()
         view.terminate()
