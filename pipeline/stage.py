@@ -195,8 +195,13 @@ class StageRunner:
         self.rate = rate
         self.live = live
         self.linger = linger  # after the end of stream, stay (serving the caches) until stopped
-        self.restart_grace_s = 8.0  # how long a missing seq's dead producers get to come back
+        # how long a missing seq's dead producers get to come back: a restart on a loaded machine (imports,
+        # kernels, the re-observed history) has been seen to take over 8 s
+        self.restart_grace_s = 30.0
+        self.max_refetches = 10  # cache fetches (3 s apart, doubling to 24 s: ~165 s) for a seq that does not come
         self._sink_seq = -1
+        self._sink_ended = False  # the last stage has ended its stream (a source then knows it may go)
+        self._sink: StreamSubscriber | None = None
         self._sink_cv = threading.Condition()
         self._missed = 0
         self.stop = threading.Event()
@@ -214,9 +219,11 @@ class StageRunner:
         self._down: deque[tuple[int, float]] = deque()  # siblings whose token went away, and when
         self._finished: set[int] = set()  # siblings that ended their stream (not down: done)
         self.adapter: Stage | None = None
-        self._subs: list[Any] = []
+        self._subs: dict[str, Any] = {}  # upstream stage -> its stream subscriber
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
+        self._tokens: set[str] = set()  # the pipeline's instances holding a liveliness token ("stage/i")
+        self._tokens_lock = threading.Lock()  # not _lock: that one is held across (blocking) publications
 
     # ---- bus helpers -------------------------------------------------------------------------------
     def _publisher(self, key: str, stream: bool = False):
@@ -257,10 +264,11 @@ class StageRunner:
             self._publish_status()
 
     def _on_miss(self, n: int) -> None:
-        """Samples no publication cache holds any more: a real loss (the holes are declared, not waited for)."""
+        """Samples the transport's recovery did not bring: the caches are fetched again at once, and a seq is
+        given up (counted in ``missing``) only if that does not bring it either."""
         self._missed += n
-        self.counters["unrecoverable"] = self._missed
-        self.ctx.log(f"{n} samples were lost beyond recovery")
+        self.counters["transport_misses"] = self._missed
+        self.ctx.log(f"the transport missed {n} samples; fetching the caches again")
 
     # ---- lifecycle ---------------------------------------------------------------------------------
     def run(self) -> int:
@@ -271,6 +279,7 @@ class StageRunner:
         self._subs = self._subscribe()
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
                                                                                   self.ctx.instance))
+        tokens = self._watch_tokens()
         barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
         siblings = self._watch_siblings() if self.ctx.count > 1 else None
         beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
@@ -290,6 +299,8 @@ class StageRunner:
                     self.publish(*out)
                 self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance,
                                                 count=self.next_seq))
+                if self._sink is not None and not self.live and not self.stop.is_set():
+                    self._await_sink_end()
             self.state = "finished" if finished else "stopped"
             if finished and self.linger:  # the caches stay up for a consumer that may still restart
                 self._publish_status()
@@ -306,10 +317,11 @@ class StageRunner:
             if finished and self.state_file:
                 self.state_file.unlink(missing_ok=True)
             barrier.undeclare()
+            tokens.undeclare()
             for sub in siblings or ():
                 sub.undeclare()
             token.undeclare()
-            for sub in self._subs:
+            for sub in [*self._subs.values()] + ([self._sink] if self._sink is not None else []):
                 sub.undeclare()
             for pub in self._pubs.values():
                 pub.undeclare()
@@ -340,15 +352,16 @@ class StageRunner:
                                                              on_token),
                 self.session.declare_subscriber(self.ctx.ns.key(self.cls.name, "eos"), on_eos)]
 
-    def _subscribe(self) -> list[Any]:
-        """One subscriber per upstream stage, on all its outputs and its end of stream: one publisher
-        session's messages stay in order, and one subscriber's callbacks run in that order, so an end of
-        stream never overtakes the data before it (with one subscriber per key it could)."""
+    def _subscribe(self, stages: set[str] | None = None) -> dict[str, Any]:
+        """One subscriber per upstream stage (or those of ``stages``), on all its outputs and its end of
+        stream: one publisher session's messages stay in order, and one subscriber's callbacks run in that
+        order, so an end of stream never overtakes the data before it (with one subscriber per key it could)."""
         by_stage: dict[str, dict[str, Input]] = {}
         for inp in self.cls.inputs:
-            by_stage.setdefault(inp.stage, {})[inp.output] = inp
-        return [StreamSubscriber(self.session, self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted),
-                                 self._on_miss) for stage, wanted in by_stage.items()]
+            if stages is None or inp.stage in stages:
+                by_stage.setdefault(inp.stage, {})[inp.output] = inp
+        return {stage: StreamSubscriber(self.session, self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted),
+                                        self._on_miss) for stage, wanted in by_stage.items()}
 
     def _enqueue(self, wanted: dict[str, Input]):
         def callback(sample: zenoh.Sample) -> None:
@@ -366,10 +379,27 @@ class StageRunner:
                     continue
         return callback
 
+    def _watch_tokens(self):
+        """Follow the pipeline's liveliness tokens as they come and go (``_tokens``): pushed, so a loaded
+        machine or a slow link cannot make a live producer look dead, as a query with a timeout can."""
+        def on_token(sample: zenoh.Sample) -> None:
+            name = "/".join(str(sample.key_expr).split("/")[-2:])
+            with self._tokens_lock:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self._tokens.discard(name)
+                else:
+                    self._tokens.add(name)
+        return self.session.liveliness().declare_subscriber(self.ctx.ns.liveliness_key("*", "*"), on_token,
+                                                            history=True)
+
     def _alive(self, stage: str = "*") -> set[str]:
-        """The instances ("stage/i") holding a liveliness token in this pipeline."""
+        """The instances ("stage/i") holding a liveliness token in this pipeline: those followed, and those
+        a query finds (the followed set may not have its history yet)."""
         replies = self.session.liveliness().get(self.ctx.ns.liveliness_key(stage, "*"), timeout=1.0)
-        return {"/".join(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
+        found = {"/".join(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
+        with self._tokens_lock:
+            followed = {t for t in self._tokens if stage == "*" or t.split("/")[0] == stage}
+        return found | followed
 
     def _wait_for_peers(self) -> None:
         """Sources wait until the named stages ("stage": any instance, "stage/i": that one) are alive (their
@@ -392,10 +422,12 @@ class StageRunner:
             head = peek(sample.payload.to_bytes())
         except DecodeError:
             return
-        if head.type != EndOfStream.__struct_config__.tag:
-            with self._sink_cv:
+        with self._sink_cv:
+            if head.type == EndOfStream.__struct_config__.tag:
+                self._sink_ended = True
+            else:
                 self._sink_seq = max(self._sink_seq, head.seq)
-                self._sink_cv.notify_all()
+            self._sink_cv.notify_all()
 
     def _await_credit(self, seq: int) -> None:
         """Offline sources stay at most ``window`` frames ahead of the last stage they wait for, so no
@@ -406,18 +438,13 @@ class StageRunner:
 
     # ---- sources -----------------------------------------------------------------------------------
     def _run_source(self) -> bool:
-        sink = None
-        if self.wait_for and self.window > 0:
-            sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
-                                    self._on_sink)
-        try:
-            done = self._produce_all(sink is not None)
-            if sink is not None and done and not self.live:
-                self._await_delivery()
-            return done
-        finally:
-            if sink is not None:
-                sink.undeclare()
+        if self.wait_for and self.window > 0:  # watched until the end of stream has gone through (run)
+            self._sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
+                                          self._on_sink)
+        done = self._produce_all(self._sink is not None)
+        if self._sink is not None and done and not self.live:
+            self._await_delivery()
+        return done
 
     def _await_delivery(self, stall_s: float = 30.0) -> None:
         """An offline source ends (and may be stopped) only once the last stage has its last frame: across a
@@ -433,6 +460,17 @@ class StageRunner:
         if self._sink_seq < last:
             self.ctx.log(f"the last stage is at seq {self._sink_seq} of {last} after {stall_s:.0f} s without "
                          "progress; ending without waiting for it")
+
+    def _await_sink_end(self, bound_s: float = 30.0) -> None:
+        """An offline source reports itself finished (and a launcher may stop it) only once the last stage
+        has ended its stream too: until then, its end of stream may still be in flight (a thin link, a
+        restarting router) and its cache is the only copy. Bounded by ``bound_s``, said if reached."""
+        deadline = time.monotonic() + bound_s
+        with self._sink_cv:
+            while not self._sink_ended and time.monotonic() < deadline and not self.stop.is_set():
+                self._sink_cv.wait(0.2)
+        if not self._sink_ended and not self.stop.is_set():
+            self.ctx.log(f"the last stage has not ended its stream {bound_s:.0f} s after this one; going anyway")
 
     def _resume_point(self) -> tuple[int, int]:
         """After a restart: (seqs a replayable source skips, the seq offset of a live one). The skipped
@@ -517,7 +555,8 @@ class StageRunner:
         if self.resume:
             observe_until = self._resume(pending, totals, names)
         next_seq = self._deliver_ready(self.next_seq, pending, names, observe_until)
-        stalled_at, stalled_since, refetched = -1, 0.0, 0.0  # where and since when the stream stands at a hole
+        # where and since when the stream stands at a hole, when its caches were last fetched, and how often
+        stalled_at, stalled_since, refetched, tries = -1, 0.0, 0.0, 0
         while not self.stop.is_set():
             if len(totals) == len(by_stage) and next_seq >= min(totals.values()):
                 return True
@@ -531,14 +570,17 @@ class StageRunner:
                 if hole is None:
                     continue
                 if stalled_at != next_seq:
-                    stalled_at, stalled_since = next_seq, now
-                if hole == "lost" or hole == "gone" and now - stalled_since > self.restart_grace_s:
-                    self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names,
-                                             "the transport lost it" if hole == "lost" else "its producers are gone")
+                    stalled_at, stalled_since, tries = next_seq, now, 0
+                why = self._verdict(hole, now - stalled_since, tries)
+                if why:
+                    self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, why)
                     next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
-                elif now - stalled_since > 3.0 and now - refetched > 3.0:
-                    self._refetch(next_seq)  # a history fetch can come back short under load: ask again
-                    refetched = now
+                elif now - refetched > min(3.0 * 2 ** tries, 24.0) and (hole == "lost" or now - stalled_since > 3.0):
+                    # a reported miss, or a history fetch come back short: ask again what is missing, ever
+                    # less often (a thin link needs the time to carry the replies)
+                    got = pending.get(next_seq, {})
+                    self._refetch(next_seq, {inp.stage for inp in self.cls.inputs if inp.name not in got})
+                    refetched, tries = now, tries + 1
                 continue
             if kind == "eos":
                 self._take_eos(key, payload, totals)
@@ -578,8 +620,8 @@ class StageRunner:
               by_stage: set[str]) -> str | None:
         """Whether the stream stands at a seq that has not come while later seqs (or every end of stream)
         have: None if not; "lost" if the transport reported a loss; "gone" if no producer of the missing input
-        is alive (a restart gets its grace); "alive" if one is, or if the router does not answer (not even
-        with this instance's own token: it is restarting), and the seq may still come."""
+        is alive (a restart gets its grace); "alive" if one is, or if the router is not reachable (restarting),
+        and the seq may still come."""
         ahead = any(s > next_seq for s in pending)
         if len(totals) < len(by_stage) and not ahead:
             return None
@@ -588,15 +630,31 @@ class StageRunner:
         got = pending.get(next_seq, {})
         missing = {inp.stage for inp in self.cls.inputs if inp.name not in got}
         alive = {a.split("/")[0] for a in self._alive()}
-        return "alive" if self.cls.name not in alive or alive & missing else "gone"
+        connected = bool(self.session.info.routers_zid() or self.session.info.peers_zid())
+        return "alive" if not connected or self.cls.name not in alive or alive & missing else "gone"
 
-    def _refetch(self, seq: int) -> None:
-        """Subscribe again, so the publishers' caches come again as history (consumers drop duplicates)."""
-        self.ctx.log(f"the inputs before seq {seq} have not come; fetching the upstream caches again")
+    def _verdict(self, hole: str, stalled_s: float, tries: int) -> str | None:
+        """Why the seq the stream stands at is to be given up, or None to keep waiting (bounded). A reported
+        miss is only a hint: after a router restart the recovery query can time out while the caches still
+        hold the samples, so a seq is lost only once fetching the caches again has not brought it."""
+        if hole == "gone" and stalled_s > self.restart_grace_s:
+            return "its producers are gone"
+        if hole == "lost" and tries >= 2:
+            return "the transport lost it and no cache holds it any more"
+        if tries >= self.max_refetches:
+            return f"it did not come in {stalled_s:.0f} s although its producers are alive"
+        return None
+
+    def _refetch(self, seq: int, stages: set[str] | None = None) -> None:
+        """Subscribe again to ``stages`` (default: every upstream stage), so their caches come again as
+        history (consumers drop duplicates). Only those: across a thin link a cache is megabytes."""
+        stages = set(self._subs) if stages is None else stages & set(self._subs)
+        self.ctx.log(f"the inputs before seq {seq} have not come; fetching the caches of "
+                     f"{', '.join(sorted(stages))} again")
         self.counters["refetches"] = self.counters.get("refetches", 0) + 1
-        for sub in self._subs:
-            sub.undeclare()
-        self._subs = self._subscribe()
+        for stage in stages:
+            self._subs.pop(stage).undeclare()
+        self._subs.update(self._subscribe(stages))
 
     def _resume(self, pending: dict[int, dict[str, Message]], totals: dict[str, int], names: set[str]) -> int:
         """A restart: restore the checkpoint (a stage with whole-stream memory) or collect the upstream

@@ -6,6 +6,7 @@ import json
 import os
 import re
 import signal
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -131,6 +132,19 @@ set = {{ output_dir = "{{out}}" }}
     return f
 
 
+def start_launch(flight: Path) -> tuple[subprocess.Popen, Lines]:
+    """``flapstitch launch FLIGHT``, returned once it says its router is up."""
+    proc = flapstitch("launch", str(flight))
+    lines = Lines(proc)
+    deadline = time.monotonic() + 60
+    while not any("router up" in line for line in lines.lines):
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            raise AssertionError(lines.lines)
+        time.sleep(0.05)
+    return proc, lines
+
+
 class Placed:
     """Counts the distinct frames a run's mosaic has placed, from the bus."""
 
@@ -176,14 +190,9 @@ LAUNCH_KILLS = [("capture", "0", 1), ("denoise", "0", 1), ("register", "0", 1), 
 @pytest.mark.parametrize("victim,instance,instances", LAUNCH_KILLS, ids=[f"{s}{i}of{n}" for s, i, n in LAUNCH_KILLS])
 def test_launch_survives_sigkills_and_gives_the_clean_outputs(clean, tmp_path, victim, instance, instances):
     port, run, out = free_tcp_port(), f"launch-{victim}-{instance}", tmp_path / "out"
-    proc = flapstitch("launch", str(launch_file(tmp_path, port, run, out, instances=instances)))
-    lines = Lines(proc)
+    proc, lines = start_launch(launch_file(tmp_path, port, run, out, instances=instances))
     placed = None
     try:
-        deadline = time.monotonic() + 60
-        while not any("router up" in line for line in lines.lines):
-            assert time.monotonic() < deadline and proc.poll() is None, lines.lines
-            time.sleep(0.05)
         placed = Placed(f"tcp/127.0.0.1:{port}", run)
         points = (120,) if victim == "router" else (10, 60, 110) if victim == "capture" else (30, 120, 210)
         for point in points:  # a router crash: once (see the README)
@@ -203,25 +212,15 @@ def test_launch_survives_sigkills_and_gives_the_clean_outputs(clean, tmp_path, v
         text[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ended"] == "eos"
-    if victim == "router" and summary["lost"]:
-        # not yet always lossless (README): after a router restart a producer's liveliness can stay unseen, and
-        # a stage then declares the seqs it waited for lost; they must be reported and flow on as failed frames
-        records = [json.loads(r) for r in (out / "transforms.jsonl").read_text().splitlines()]
-        assert len(records) == 300 and any(r["status"] == "failed" for r in records)
-        return
+    assert summary["lost"] == {}, summary["lost"]
     assert_same_outputs(clean, out)
 
 
 def test_the_surviving_instance_takes_over_the_share_of_one_that_stays_down(clean, tmp_path):
     port, run, out = free_tcp_port(), "takeover", tmp_path / "out"
-    proc = flapstitch("launch", str(launch_file(tmp_path, port, run, out, instances=2, restarts=0)))
-    lines = Lines(proc)
+    proc, lines = start_launch(launch_file(tmp_path, port, run, out, instances=2, restarts=0))
     placed = None
     try:
-        deadline = time.monotonic() + 60
-        while not any("router up" in line for line in lines.lines):
-            assert time.monotonic() < deadline and proc.poll() is None, lines.lines
-            time.sleep(0.05)
         placed = Placed(f"tcp/127.0.0.1:{port}", run)
         placed.wait(100)
         os.kill(stage_pid(run, "register", "1"), signal.SIGKILL)
