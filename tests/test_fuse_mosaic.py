@@ -7,8 +7,9 @@ import json
 import cv2
 import numpy as np
 import pytest
+import pywt
 
-from conftest import SAMPLE, run_cli
+from conftest import DATA, SAMPLE, need, run_cli
 from stages.capture.simulate import Flight, FlightConfig
 from stages.fuse import core as fusion
 from stages.mosaic import blend
@@ -46,11 +47,44 @@ def test_wavelet_fusion_recovers_clarity_better_than_averaging(colour_frame):
     assert fusion.fuse([a, b], masks, "none") is a
 
 
+def naive_dwt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The baseline to beat: db2, 3 levels, approximation averaged, each detail the larger in magnitude."""
+    ya, yb = (cv2.cvtColor(x.astype(np.float32), cv2.COLOR_BGR2YCrCb) for x in (a, b))
+    ca, cb = pywt.wavedec2(ya[..., 0], "db2", level=3), pywt.wavedec2(yb[..., 0], "db2", level=3)
+    coefs = [(ca[0] + cb[0]) / 2] + [tuple(np.where(np.abs(p) >= np.abs(q), p, q) for p, q in zip(da, db))
+                                     for da, db in zip(ca[1:], cb[1:])]
+    f = (ya + yb) / 2
+    f[..., 0] = pywt.waverec2(coefs, "db2")[:a.shape[0], :a.shape[1]]
+    return np.clip(np.rint(cv2.cvtColor(f, cv2.COLOR_YCrCb2BGR)), 0, 255).astype(np.uint8)
+
+
+def test_region_fusion_beats_averaging_and_the_naive_dwt_on_real_multifocus_pairs(colour_frame):
+    """Complementary blur at known masks of two real images (the sample's 320x240 frame, a 640x480 crop of
+    a harbour photo): region fusion must score a higher Q^AB/F than both baselines on each, and come closer
+    to the all-in-focus original."""
+    harbour = cv2.imread(str(need(DATA / "panorama" / "boat1.jpg")))[600:1080, 900:1540]
+    yy, xx = np.mgrid[0:480, 0:640]
+    ellipse = ((xx - 320) / 190.0) ** 2 + ((yy - 240) / 140.0) ** 2 < 1
+    soft = cv2.GaussianBlur(harbour, (0, 0), 2.5)
+    pairs = [(colour_frame, *complementary_blur(colour_frame)),
+             (harbour, np.where(ellipse[..., None], harbour, soft), np.where(ellipse[..., None], soft, harbour))]
+    for truth, a, b in pairs:
+        masks = [np.ones(a.shape[:2], bool)] * 2
+        region = fusion.fuse([a, b], masks, "region", [1.0, 1.0])
+        average = fusion.fuse([a, b], masks, "average", [1.0, 1.0])
+        naive = naive_dwt(a, b)
+        q = {name: fusion.qabf(a, b, f) for name, f in (("region", region), ("average", average), ("naive", naive))}
+        assert q["region"] > q["naive"] > q["average"], q
+        assert q["region"] >= 0.70, q
+        err = lambda f: np.abs(f.astype(float) - truth.astype(float)).mean()  # noqa: E731
+        assert err(region) < 0.5 * err(naive), (err(region), err(naive))
+
+
 def test_fusion_never_invents_content_outside_a_neighbour(colour_frame):
     a, b = complementary_blur(colour_frame)
     mask_b = np.zeros(a.shape[:2], bool)
     mask_b[:, :100] = True  # b only valid on the left
-    for method in ("average", "wavelet"):
+    for method in ("average", "region", "wavelet"):
         out = fusion.fuse([a, b], [np.ones_like(mask_b), mask_b], method, [1.0, 1.0])
         assert np.abs(out[:, 160:].astype(int) - a[:, 160:].astype(int)).max() <= 2
 
@@ -140,6 +174,7 @@ def test_frozen_tiles_render_the_same_hold_less_and_thaw_on_a_revisit(colour_fra
 
 
 @pytest.mark.parametrize("sets", [["fuse.method=average"], ["fuse.method=wavelet", "fuse.window=2"],
+                                  ["fuse.method=region", "fuse.sharper=0", "fuse.window=2"],
                                   ["mosaic.blend=overwrite"], ["mosaic.blend=average"], ["mosaic.blend=hat"],
                                   ["mosaic.blend=contrast"], ["mosaic.blend=multiband"]])
 def test_every_fusion_and_blend_runs_in_stitch(tmp_path, sets):

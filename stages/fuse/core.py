@@ -1,5 +1,12 @@
-"""Clarity fusion of registered frames: weighted averaging and wavelet fusion, and the quality measures
-used to compare them.
+"""Clarity fusion of registered frames: weighted averaging, region-based selection, wavelet fusion, and the
+quality measures used to compare them.
+
+Region fusion (``region``, chosen by measurement: bench/fusion.py) applies Li, Manjunath & Mitra 1995's
+window-based activity and consistency verification to a per-pixel decision map in the image domain: each
+pixel comes from the source with the most energy of the Laplacian in a small window (the local focus), the
+choice is made consistent by a majority vote over a larger window, and the chosen sources are blended with
+slightly feathered weights. Multi-focus sources are each sharp somewhere, so selecting whole regions keeps
+the sharp pixels themselves instead of recombining coefficients.
 
 Wavelet fusion follows Li, Manjunath & Mitra 1995 ("Multisensor image fusion using the wavelet
 transform"): the approximation band is averaged (weighted by sharpness), each detail coefficient is taken
@@ -18,7 +25,7 @@ import cv2
 import numpy as np
 import pywt
 
-METHODS = ("none", "average", "wavelet")
+METHODS = ("none", "average", "region", "wavelet")
 
 
 def _stack(images: list[np.ndarray]) -> np.ndarray:
@@ -41,6 +48,45 @@ def average(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
     total = w.sum(0)
     out = np.where(total > 0, (x * w).sum(0) / np.maximum(total, 1e-12), x[0])
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def _grey32(img: np.ndarray) -> np.ndarray:
+    return (img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)).astype(np.float32)
+
+
+def _most(values: list[np.ndarray]) -> np.ndarray:
+    """Per pixel, the index of the largest of ``values`` (ties go to the earlier one)."""
+    best, index = values[0], np.zeros(values[0].shape, np.uint8)
+    for k, v in enumerate(values[1:], 1):
+        np.putmask(index, v > best, k)
+        best = np.maximum(best, v)
+    return index
+
+
+def region(images: list[np.ndarray], masks: list[np.ndarray], *, window: int = 5, consistency: int = 15,
+           feather: float = 1.0) -> np.ndarray:
+    """Region-based fusion of aligned images (grey or BGR uint8) after Li, Manjunath & Mitra 1995: activity is
+    the energy of the Laplacian in a ``window`` box, each pixel's source is the most active valid one, a
+    majority vote over a ``consistency`` box makes the choice consistent, and the one-hot choice is feathered
+    by a Gaussian of ``feather`` px (0: hard). Where no neighbour is valid, images[0] is kept."""
+    inner = np.ones((window + 2, window + 2), np.uint8)  # activity counts only where its window is all valid:
+    valid = [cv2.erode(m.astype(np.uint8), inner) > 0 for m in masks]  # a warp's edge is no detail
+    act = [np.where(v, cv2.boxFilter(cv2.Laplacian(_grey32(i), cv2.CV_32F) ** 2, -1, (window, window)), -1.0)
+           for i, v in zip(images, valid)]
+    choice = _most(act)
+    if consistency > 1:
+        box = (consistency, consistency)
+        choice = _most([np.where(v, cv2.boxFilter((choice == k).astype(np.float32), -1, box), -1.0)
+                        for k, v in enumerate(valid)])
+    weights = [(choice == k).astype(np.float32) for k in range(len(images))]
+    if feather > 0:
+        weights = [cv2.GaussianBlur(w, (0, 0), feather) * v for w, v in zip(weights, valid)]
+    total = weights[0] + (sum(weights) < 1e-3)  # weight blended so far; images[0] where no source has any
+    out = images[0]
+    for img, w in zip(images[1:], weights[1:]):
+        out = cv2.blendLinear(out, img, total, w)
+        total = total + w
+    return out
 
 
 def _pair_weights(a: np.ndarray, b: np.ndarray, s: np.ndarray, match: float) -> np.ndarray:
@@ -124,12 +170,15 @@ def wavelet(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
 
 
 def fuse(images: list[np.ndarray], masks: list[np.ndarray], method: str, sharpness: list[float] | None = None,
-         *, wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0) -> np.ndarray:
+         *, wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0,
+         window: int = 5, consistency: int = 15, feather: float = 1.0) -> np.ndarray:
     """Fuse images[0] with its aligned neighbours images[1:] by ``method``."""
     if method == "none" or len(images) == 1:
         return images[0]
     if method == "average":
         return average(images, masks, sharpness)
+    if method == "region":
+        return region(images, masks, window=window, consistency=consistency, feather=feather)
     if method == "wavelet":
         return wavelet(images, masks, sharpness, wavelet_name=wavelet_name, level=level, transform=transform,
                        match=match)

@@ -20,8 +20,12 @@ from stages.imagemsg import ImageError, from_array, to_array
 
 
 class FuseParams(msgspec.Struct, forbid_unknown_fields=True):
-    method: Literal["none", "average", "wavelet"] = "none"
+    method: Literal["none", "average", "region", "wavelet"] = "none"
     window: int = 1                 # earlier frames fused into each frame
+    sharper: float = 1.0            # region: a neighbour joins only if its sharpness is above this factor of the frame's
+    activity: int = 5               # region: side of the box in which the Laplacian's energy is the activity
+    consistency: int = 15           # region: side of the majority-vote box (1: no consistency verification)
+    feather: float = 1.0            # region: Gaussian sigma (px) of the seams between chosen sources (0: hard)
     wavelet: str = "haar"
     level: int = 3
     transform: Literal["swt", "dwt"] = "swt"   # stationary (shift-invariant) or decimated wavelet transform
@@ -32,6 +36,8 @@ class FuseParams(msgspec.Struct, forbid_unknown_fields=True):
         import pywt
         if self.window < 0 or self.level < 1:
             raise ValueError("fuse.window must be >= 0 and fuse.level >= 1")
+        if self.sharper < 0 or self.activity < 1 or self.consistency < 1 or self.feather < 0:
+            raise ValueError("fuse.sharper and fuse.feather must be >= 0, fuse.activity and fuse.consistency >= 1")
         if not -1.0 <= self.match < 1.0:
             raise ValueError("fuse.match must be in [-1, 1)")
         if self.wavelet not in pywt.wavelist(kind="discrete"):
@@ -113,8 +119,9 @@ class FuseStage(Stage):
             return
         fused, used = self._fuse(seq, img, frame.sharpness or 0.0)
         self.count("fused" if len(used) > 1 else "alone")
+        image = from_array(fused) if len(used) > 1 else frame.image  # alone: the frame as it came, not re-encoded
         yield "frame", FusedFrame(seq=seq, stamp_ns=stamp, source=frame.source, status="ok", registration=reg,
-                                  image=from_array(fused), sharpness=frame.sharpness, fused_with=used)
+                                  image=image, sharpness=frame.sharpness, fused_with=used)
 
     def _fuse(self, seq: int, img: np.ndarray, sharp: float) -> tuple[np.ndarray, list[int]]:
         p: FuseParams = self.params
@@ -124,8 +131,8 @@ class FuseStage(Stage):
             if s not in self.frames:
                 continue
             other, s_sharp = self.frames[s]
-            if other.shape != img.shape:
-                continue
+            if other.shape != img.shape or (p.method == "region" and s_sharp <= p.sharper * sharp):
+                continue  # region fusion takes only what a sharper neighbour adds
             warped = cv2.warpPerspective(other, M, (w, h), flags=cv2.INTER_LINEAR)
             mask = cv2.warpPerspective(np.full((h, w), 255, np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
             if mask.mean() < p.min_overlap:
@@ -135,4 +142,5 @@ class FuseStage(Stage):
             weights.append(max(s_sharp, 1e-6))
             used.append(s)
         return core.fuse(images, masks, p.method, weights, wavelet_name=p.wavelet, level=p.level,
-                         transform=p.transform, match=p.match), used
+                         transform=p.transform, match=p.match, window=p.activity, consistency=p.consistency,
+                         feather=p.feather), used
