@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pipeline import __version__
 from pipeline.errors import RunFailed, UserError
 from pipeline.keys import Namespace, run_wildcard
@@ -21,7 +23,7 @@ from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
 from pipeline.tap import Tap
 from pipeline.view import start_view, stop_view
-from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
+from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode, peek
 from stages.registry import ORDER, load
 
 # `--record lean`: the images after capture are left out (replay regenerates them); everything else stays
@@ -39,7 +41,9 @@ class Watch:
     last_update: float = 0.0    # and of the latest mosaic update
     done: threading.Event = field(default_factory=threading.Event)
     errors: int = 0
+    latency_s: list[float] = field(default_factory=list)  # per frame: its capture frame to its mosaic update
     _seen: set[int] = field(default_factory=set)
+    _captured: dict[int, float] = field(default_factory=dict)  # seq -> monotonic time its frame was seen
 
     def on_message(self, key: str, payload: bytes) -> None:
         """One message of the pipeline's namespace (the rest of the run is ignored)."""
@@ -55,12 +59,15 @@ class Watch:
                 self.errors += 1
             elif parts == ["capture", "frame"]:
                 self.first_frame = self.first_frame or time.monotonic()
+                self._captured.setdefault(peek(payload).seq, time.monotonic())
             elif parts == ["mosaic", "update"]:
                 seq = decode(payload, MosaicUpdate).seq
                 if seq not in self._seen:
                     self._seen.add(seq)
                     self.last_update = time.monotonic()
                     self.updates += 1
+                    if seq in self._captured:
+                        self.latency_s.append(self.last_update - self._captured.pop(seq))
             elif parts == ["mosaic", "eos"]:
                 decode(payload, EndOfStream)
                 self.done.set()
@@ -153,6 +160,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             stream = watch.last_update - watch.first_frame  # from the first frame in to the last placement out
             summary["startup_s"] = round(watch.first_frame - t0, 3)
             summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
+        summary["latency_ms"] = latency(watch.latency_s)
         if ended.startswith("failed") and recorder:
             summary["rebuild"] = f"flapstitch replay {recorder.path} -o {out}-replay"
         write_json(out / "summary.json", summary)
@@ -246,6 +254,15 @@ def _wait_alive(router, ns: Namespace, instances: list[str], sup: Supervisor, de
             raise RunFailed(f"stage instances {', '.join(sorted(missing))} did not start; see their logs")
         if missing:
             time.sleep(0.05)
+
+
+def latency(values: list[float]) -> dict[str, Any]:
+    """p50/p95 (ms) of capture-frame-to-mosaic-update times, as the orchestrator's tap saw both messages
+    (one clock). Operational data like the stages' timings: it never enters a replayed result."""
+    if not values:
+        return {"frames": 0, "p50": None, "p95": None}
+    p50, p95 = np.percentile(np.asarray(values) * 1000.0, [50, 95])
+    return {"frames": len(values), "p50": round(float(p50), 2), "p95": round(float(p95), 2)}
 
 
 def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | None) -> dict[str, Any]:
