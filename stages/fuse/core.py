@@ -50,10 +50,6 @@ def average(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def _grey32(img: np.ndarray) -> np.ndarray:
-    return (img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)).astype(np.float32)
-
-
 def _most(values: list[np.ndarray]) -> np.ndarray:
     """Per pixel, the index of the largest of ``values`` (ties go to the earlier one)."""
     best, index = values[0], np.zeros(values[0].shape, np.uint8)
@@ -70,17 +66,24 @@ def region(images: list[np.ndarray], masks: list[np.ndarray], *, window: int = 5
     majority vote over a ``consistency`` box makes the choice consistent, and the one-hot choice is feathered
     by a Gaussian of ``feather`` px (0: hard). Where no neighbour is valid, images[0] is kept."""
     inner = np.ones((window + 2, window + 2), np.uint8)  # activity counts only where its window is all valid:
-    valid = [cv2.erode(m.astype(np.uint8), inner) > 0 for m in masks]  # a warp's edge is no detail
-    act = [np.where(v, cv2.boxFilter(cv2.Laplacian(_grey32(i), cv2.CV_32F) ** 2, -1, (window, window)), -1.0)
-           for i, v in zip(images, valid)]
+    full = [bool(m.all()) for m in masks]  # a warp's edge is no detail
+    valid = [m if f else cv2.erode(m.astype(np.uint8), inner) > 0 for m, f in zip(masks, full)]
+    act = []
+    for img, v, f in zip(images, valid, full):
+        grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        a = cv2.sqrBoxFilter(cv2.Laplacian(grey, cv2.CV_32F), -1, (window, window))
+        if not f:
+            np.putmask(a, ~v, -1.0)
+        act.append(a)
     choice = _most(act)
-    if consistency > 1:
+    if consistency > 1:  # votes: how many of the box's pixels chose k (+1 where k is valid, 0 where not)
         box = (consistency, consistency)
-        choice = _most([np.where(v, cv2.boxFilter((choice == k).astype(np.float32), -1, box), -1.0)
-                        for k, v in enumerate(valid)])
+        choice = _most([cv2.boxFilter((choice == k).view(np.uint8), cv2.CV_16U, box, normalize=False)
+                        * v.view(np.uint8) + v.view(np.uint8) for k, v in enumerate(valid)])
     weights = [(choice == k).astype(np.float32) for k in range(len(images))]
     if feather > 0:
-        weights = [cv2.GaussianBlur(w, (0, 0), feather) * v for w, v in zip(weights, valid)]
+        weights = [cv2.GaussianBlur(w, (0, 0), feather) for w in weights]
+        weights = [w if f else w * v for w, v, f in zip(weights, valid, full)]
     total = weights[0] + (sum(weights) < 1e-3)  # weight blended so far; images[0] where no source has any
     out = images[0]
     for img, w in zip(images[1:], weights[1:]):
