@@ -55,6 +55,8 @@ def test_stitch_of_the_bundled_sample(tmp_path):
     pids = {v["pid"] for v in summary["stages"].values()}
     assert len(summary["stages"]) == 5 and len(pids) == 5
     assert all(v["ms_p95"] >= v["ms_p50"] > 0 for v in summary["stages"].values())
+    lat = summary["latency_ms"]  # every frame's capture message to its mosaic update
+    assert lat["frames"] == 120 and 0 < lat["p50"] <= lat["p95"] < 1000 * summary["wall_s"]
     assert [rec["seq"] for rec in records] == list(range(120))
     assert all(rec["status"] == "ok" and len(rec["H"]) == 9 and rec["source"] for rec in records)
     assert mosaic.shape[0] > 240 or mosaic.shape[1] > 320  # it grew beyond one frame
