@@ -95,7 +95,7 @@ def profile(clip: Path, sets: list[str], rate: int, top: int) -> list[str]:
              f"{summary['frames_in']} frames, {summary['wall_s']:.1f} s wall, {summary['fps']:.1f} fps "
              f"({summary.get('stream_fps', 0):.1f} streaming), latency p50 {lat.get('p50')} ms, p95 {lat.get('p95')} ms; "
              f"py-spy at {rate} Hz; load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after, on 2 cores.", "",
-             "| stage | CPU ms per frame (sampled) | stage's own ms p50 / p95 (summary.json) | where (ms per frame) |",
+             "| stage | ms per frame working (sampled) | stage's own ms p50 / p95 (summary.json) | where (ms per frame) |",
              "|---|---|---|---|"]
     for proc in sorted(samples, key=lambda p: ORDER.index(p) if p in ORDER else len(ORDER)):
         c = samples[proc]
@@ -122,9 +122,11 @@ def main() -> None:
     a = ap.parse_args()
     clips = [Path(c) for c in a.clip] if a.clip else [DATA / "video" / "test3.mp4", DATA / "video" / "airplane01.mjpeg"]
     lines = ["# Profile: where each millisecond of a frame goes", "",
-             "`bench/profile_stages.py`: `flapstitch stitch` (recording on) under `py-spy record --subprocesses`; CPU time "
-             "of each process by the innermost project function of each sample (library time under it counts in "
-             "it), divided by the frames. The stage's own ms is its wall time per frame (summary.json).", ""]
+             "`bench/profile_stages.py`: `flapstitch stitch` (recording on) under `py-spy record --subprocesses`; the "
+             "samples of each process's working threads (waits left out) by the innermost project function of each "
+             "sample (library time under it counts in it), divided by the frames. A working thread that waits for "
+             "a core is sampled too, so under load these are wall milliseconds of work, not pure CPU. The stage's "
+             "own ms is its wall time per frame (summary.json).", ""]
     for clip in clips:
         if not clip.exists():
             lines += [f"(skipped: {clip} not present)", ""]
