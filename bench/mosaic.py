@@ -4,7 +4,9 @@
    entropy of wavelet fusion against plain averaging;
 3. global corner error of every frame against ground truth on 300-frame synthetic flapping flights (4 seeds):
    the stitch pipeline with and without the gyro's rotation and with each drift correction, beside chained
-   cv2.findTransformECC and ORB + RANSAC.
+   cv2.findTransformECC and ORB + RANSAC;
+4. loop closure live on a two-lap racetrack: how far the second lap's frames are from the first lap's at the
+   crossing, in the updates and revisions the mosaic stage published, with and without the gyro.
 
 Usage: .venv/bin/python bench/mosaic.py [--frames N] [--out FILE]
 """
@@ -165,10 +167,10 @@ def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray]) -> tuple[np.n
 def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
     gyro = ["--set", "register.model=attitude", "--set", "register.focal_px={focal}"]
     variants = [
-        ("gyro rotation + keyframe refinement (register.model=attitude; the default refinement)", gyro, []),
+        ("gyro rotation + keyframe refinement and graph (register.model=attitude; the default)", gyro, []),
         ("gyro rotation + canvas refinement (mosaic.refine=canvas)", gyro, ["--set", "mosaic.refine=canvas"]),
         ("gyro rotation, chained (mosaic.refine=none)", gyro, ["--set", "mosaic.refine=none"]),
-        ("homography + keyframe refinement (no gyro)", [], []),
+        ("homography + keyframe refinement and graph (no gyro; the default)", [], []),
         ("homography + canvas refinement (no gyro)", [], ["--set", "mosaic.refine=canvas"]),
         ("homography, chained (no gyro)", [], ["--set", "mosaic.refine=none"]),
     ]
@@ -227,6 +229,57 @@ def gyro_noise_rows(n: int, seed: int = 1) -> list[str]:
     return rows
 
 
+def live_placements(recording: Path) -> dict[int, dict[int, np.ndarray]]:
+    """Per published seq, the latest placement of every frame a live viewer knew then (updates, revisions)."""
+    from pipeline.recording import read
+    from schemas import decode_any
+    from schemas.messages import MosaicRevision
+    events = []
+    for m in read(recording).messages:
+        if m.topic.endswith(("/mosaic/update", "/mosaic/revision")):
+            msg = decode_any(m.data)
+            events.append((msg.seq, isinstance(msg, MosaicRevision), msg))
+    known: dict[int, np.ndarray] = {}
+    out = {}
+    for seq, revision, msg in sorted(events, key=lambda e: (e[0], e[1])):
+        if revision:
+            known.update({s: np.reshape(H, (3, 3)) for s, H in zip(msg.frames, msg.H)})
+        elif msg.H is not None:
+            known[seq] = np.reshape(msg.H, (3, 3))
+        out[seq] = dict(known)
+    return out
+
+
+def racetrack_rows(lap: int = 200) -> list[str]:
+    """Two laps (legs 300/180/300/180 at 90 deg/s: one lap is 200 frames, the wing beat in phase): the
+    largest corner error of frame k + lap placed relative to frame k, k over the first 20 frames."""
+    spec = f"synthetic:frames={2 * lap},seed=1,legs=300/180/300/180,turn_rate_deg=90"
+    flight = Flight(FlightConfig(frames=2 * lap, seed=1, legs="300/180/300/180", turn_rate_deg=90.0))
+    c = np.array([[0, 0, 1], [320, 0, 1], [320, 240, 1], [0, 240, 1]], float).T
+    rows = ["| registration | live, 40 frames into lap 2: median / worst px | at the end: median / worst px "
+            "| loop edges | revisions |", "|---|---|---|---|---|"]
+    for label, sets in (("homography (no gyro)", []), ("gyro rotation (register.model=attitude)",
+                        ["--set", "register.model=attitude", "--set", f"register.focal_px={flight.K[0, 0]:.4f}"])):
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", spec, "-o", tmp, "--record", "lean",
+                            *sets], check=True, cwd=ROOT, capture_output=True)
+            timeline = live_placements(Path(tmp) / "recording.mcap")
+            counters = json.loads((Path(tmp) / "summary.json").read_text())["stages"]["mosaic/0"]["counters"]
+        cells = []
+        for known in (timeline[lap + 40], timeline[max(timeline)]):
+            e = []
+            for k in range(20):
+                a = np.linalg.inv(known[k]) @ known[k + lap]
+                b = np.linalg.inv(flight.frame_to_map(k)) @ flight.frame_to_map(k + lap)
+                pa, pb = a @ c, b @ c
+                e.append(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max())
+            cells.append(f"{np.median(e):.2f} / {np.max(e):.2f}")
+        rows.append(f"| {label} | " + " | ".join(cells) + f" | {counters.get('loop_edges', 0)} | "
+                    f"{counters.get('graph_solves', 0)} solves, {counters.get('revised_frames', 0)} frames moved |")
+        print(f"  racetrack {label}: {cells}", file=sys.stderr)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300, help="frames of the synthetic flight (default 300)")
@@ -249,6 +302,12 @@ def main() -> None:
               "default with the gyro: mosaic.frame=level) has no such lever. \"Up to one homography\" takes out "
               "the best single projective distortion: what remains is the mosaic's inconsistency.", ""]
     lines += gyro_noise_rows(a.frames)
+    lines += ["", "## Loop closure live: a racetrack flown twice", "",
+              "Two laps of one loop (300 px legs, 180 deg turns; 200 frames a lap). For the first 20 frames k: "
+              "the largest corner error of frame k + 200 placed relative to frame k against the truth, as a live "
+              "viewer knew it (the MosaicUpdate of each frame, then the MosaicRevisions the keyframe graph sent) "
+              "40 frames into the second lap, and at the end. Target: within 1 px.", ""]
+    lines += racetrack_rows()
     report(lines, a.out)
 
 

@@ -136,6 +136,27 @@ class MosaicUpdate(Message, tag="flapstitch.MosaicUpdate/1"):
         default_factory=lambda: [0, 0, 0, 0])
 
 
+class MosaicRevision(Message, tag="flapstitch.MosaicRevision/1"):
+    """After frame ``seq`` the keyframe graph moved earlier frames: each of ``frames`` now has placement ``H``
+    (row-major, its pixels into the reference coordinates, as in MosaicUpdate), its corners moved by up to
+    ``shift_px`` canvas pixels; ``tiles`` canvas tiles were painted again. It supersedes those frames'
+    earlier updates and revisions."""
+
+    seq: Seq
+    stamp_ns: Stamp
+    frames: list[Annotated[int, Meta(ge=0)]]
+    H: list[Matrix3]
+    shift_px: list[float]
+    tiles: Annotated[int, Meta(ge=0)] = 0
+    loop_edges: Annotated[int, Meta(ge=0)] = 0
+    canvas: Annotated[list[int], Meta(min_length=4, max_length=4, description="x0, y0, x1, y1")] = msgspec.field(
+        default_factory=lambda: [0, 0, 0, 0])
+
+    def __post_init__(self) -> None:
+        if not len(self.frames) == len(self.H) == len(self.shift_px):
+            raise ValueError("a revision needs one H and one shift per frame")
+
+
 class MosaicPreview(Message, tag="flapstitch.MosaicPreview/1"):
     """A low-resolution JPEG preview of the canvas after frame ``seq``."""
 
@@ -181,7 +202,7 @@ class EndOfStream(Message, tag="flapstitch.EndOfStream/1"):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    Frame, Attitude, Registration, FusedFrame, MosaicUpdate, MosaicPreview, StageStatus, ErrorReport,
+    Frame, Attitude, Registration, FusedFrame, MosaicUpdate, MosaicRevision, MosaicPreview, StageStatus, ErrorReport,
     EndOfStream,
 )
 

@@ -1,6 +1,6 @@
 """A real nadir survey: the 18 Brighton beach photos (4000x2250, three flight lines over forest, a park and
 the shore) stitched into one mosaic, checked against ORB correspondences of every overlapping pair,
-including the pairs across flight lines that only the final loop closure compares."""
+including the pairs across flight lines that only the keyframe graph's loop edges compare."""
 from __future__ import annotations
 
 import json
@@ -51,11 +51,12 @@ def test_brighton_beach_survey_gives_one_coherent_mosaic(tmp_path):
     errs = {pair: e / k for pair, e in pair_errors(images, H).items()}  # full-resolution pixels
     along = [e for (a, b), e in errs.items() if b - a == 1]
     across = [e for (a, b), e in errs.items() if b - a > 2]
-    # measured with loop closure (mosaic.adjust, on for image folders): 4.7 px median along the lines and
-    # 4.7 px across them; without it 4.2 px and 33 px (0.8 % of the frame width)
+    # measured with the keyframe graph's loop edges: 4.7 px median along the lines and 4.9 px across them
+    # (the end-of-run adjustment it replaced: 4.7 and 4.7); without loop edges 4.2 px and 33 px
     assert len(along) >= 15 and len(across) >= 30
     assert np.median(along) < 8 and np.median(across) < 10, (np.median(along), np.median(across))
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["stages"]["mosaic/0"]["counters"]["adjust_pairs"] >= 30
+    counters = summary["stages"]["mosaic/0"]["counters"]
+    assert counters["keyframes"] == 18 and counters["loop_edges"] >= 15, counters
     mosaic = cv2.imread(str(tmp_path / "mosaic.png"))
     assert mosaic is not None and max(mosaic.shape[:2]) > 1500

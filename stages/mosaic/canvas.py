@@ -14,13 +14,13 @@ import numpy as np
 Key = tuple[int, int]
 
 
-def _png(a: np.ndarray) -> bytes:
+def encode_png(a: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     assert ok
     return buf.tobytes()
 
 
-def _unpng(b: bytes) -> np.ndarray:
+def decode_png(b: bytes) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED)
 
 
@@ -55,14 +55,15 @@ class TiledCanvas:
         wpatch = cv2.warpPerspective(weight, T, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         return x0, y0, patch, wpatch
 
-    def add(self, x0: int, y0: int, patch: np.ndarray, wpatch: np.ndarray, overwrite: bool = False) -> None:
-        """Accumulate a warped patch at canvas position (x0, y0)."""
+    def add(self, x0: int, y0: int, patch: np.ndarray, wpatch: np.ndarray, overwrite: bool = False,
+            only: set[Key] | None = None) -> None:
+        """Accumulate a warped patch at canvas position (x0, y0) (into the tiles ``only``, if given)."""
         if patch.ndim == 2:
             patch = patch[..., None]
         ph, pw = wpatch.shape
         for key, ts, rs in self._spans(x0, y0, x0 + pw, y0 + ph, create=True):
             w = wpatch[rs]
-            if not (w > 0).any():
+            if (only is not None and key not in only) or not (w > 0).any():
                 continue
             acc, ws = self._tile(key)
             p = patch[rs].astype(np.float32)
@@ -76,14 +77,16 @@ class TiledCanvas:
         self._grow(x0, y0, x0 + pw, y0 + ph)
         self._pasted()
 
-    def write(self, x0: int, y0: int, img: np.ndarray, wgt: np.ndarray, where: np.ndarray) -> None:
-        """Replace the canvas by ``img`` with weight ``wgt`` where ``where`` (a region at (x0, y0))."""
+    def write(self, x0: int, y0: int, img: np.ndarray, wgt: np.ndarray, where: np.ndarray,
+              only: set[Key] | None = None) -> None:
+        """Replace the canvas by ``img`` with weight ``wgt`` where ``where`` (a region at (x0, y0); in the
+        tiles ``only``, if given)."""
         h, w = where.shape
         if img.ndim == 2:
             img = img[..., None]
         for key, ts, rs in self._spans(x0, y0, x0 + w, y0 + h, create=True):
             m = where[rs]
-            if not m.any():
+            if (only is not None and key not in only) or not m.any():
                 continue
             acc, ws = self._tile(key)
             acc[ts][m] = img[rs][m] * wgt[rs][m][:, None]
@@ -141,6 +144,16 @@ class TiledCanvas:
         out = out[cy: cy + math.ceil((y1 - y0) / r), cx: cx + math.ceil((x1 - x0) / r)]
         return (out[..., 0] if self.channels == 1 else out), 1.0 / r
 
+    def tile_keys(self, box: tuple[int, int, int, int]) -> set[Key]:
+        """The keys of the tiles (existing or not) that overlap ``box``."""
+        return {key for key, _, _ in self._spans(*box, create=True)}
+
+    def clear(self, keys: set[Key]) -> None:
+        """Forget tiles ``keys`` (to paint them again); the painted box stays as it is."""
+        for key in keys:
+            for d in (self.acc, self.wsum, self.frozen, self.touched, self.thumbs):
+                d.pop(key, None)
+
     def tiles(self) -> int:
         return len(self.acc) + len(self.frozen)
 
@@ -186,8 +199,8 @@ class TiledCanvas:
 
     def _unfreeze(self, key: Key) -> tuple[np.ndarray, np.ndarray]:
         pix, w = self.frozen[key]
-        img = _unpng(pix).reshape(self.tile, self.tile, self.channels)
-        return img, _unpng(w).view(np.float16).astype(np.float32)
+        img = decode_png(pix).reshape(self.tile, self.tile, self.channels)
+        return img, decode_png(w).view(np.float16).astype(np.float32)
 
     def _pasted(self) -> None:
         self.pastes += 1
@@ -197,7 +210,7 @@ class TiledCanvas:
             pix = self._pixels(key)  # from the float32 weights: renders as before
             ws = np.minimum(self.wsum.pop(key), 6e4).astype(np.float16)  # float16's range; 6e4 frames deep
             del self.acc[key], self.touched[key]
-            self.frozen[key] = (_png(pix[..., 0] if self.channels == 1 else pix), _png(ws.view(np.uint16)))
+            self.frozen[key] = (encode_png(pix[..., 0] if self.channels == 1 else pix), encode_png(ws.view(np.uint16)))
 
     def _grow(self, x0: int, y0: int, x1: int, y1: int) -> None:
         b = self.box

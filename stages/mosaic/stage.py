@@ -1,16 +1,22 @@
 """mosaic stage adapter: places each fused frame by chaining its registration, refines the placement
-against the canvas (bounded drift), blends it in, publishes where it went (and periodic previews), and
-writes mosaic.png and transforms.jsonl at the end.
+against the last keyframe, keeps the keyframe graph optimised, blends, publishes where each frame went (and
+when the graph moves earlier frames, a revision), and writes mosaic.png and transforms.jsonl.
 
 Drift: chained pairwise transforms accumulate error. Every ``refine_every`` frames (and always after a
-failure) the frame is registered against the canvas as seen through its predicted placement; the canvas
-holds every earlier frame, so errors stop compounding and revisited ground pulls the chain back. The
-correction is reported per frame. A frame whose registration failed is not pasted; the next good frame is
-re-anchored against the canvas from the last placement.
+failure) the frame is registered against the last keyframe (or the canvas) seen through its predicted
+placement. Keyframes are the nodes of a pose graph (``stages.mosaic.graph``): every frame is placed
+relative to its keyframe, consecutive keyframes are tied by their registration and every keyframe by
+keypoint matches to each earlier one its footprint overlaps (``stages.mosaic.loops``: a survey's next line,
+a racetrack's next lap). After each new keyframe the graph is solved over a window of recent keyframes plus
+whatever a new loop spans; frames whose keyframe moved get their new placement in a MosaicRevision, and
+the canvas tiles under keyframes that moved more than ``revise_px`` are painted again from the keyframes'
+stored pixels (the frames between keyframes are not kept: those tiles then show the keyframes only). A
+frame whose registration failed is not pasted; the next good frame is re-anchored against the canvas.
 
 Placements are in frame 0's pixels; the canvas sees them through ``S``. With the gyro (registrations that
 carry a rectifier) and ``frame=level``, ``S`` includes frame 0's rectifier: the mosaic is the ground as a
-level camera with the world's heading sees it, a map rather than frame 0's banked, pitched view."""
+level camera with the world's heading sees it, a map rather than frame 0's banked, pitched view; the graph
+then corrects keyframes by a scale and shift in that level map, the rotation staying the gyro's."""
 from __future__ import annotations
 
 import json
@@ -24,13 +30,17 @@ import numpy as np
 
 from pipeline.stage import Input, Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
-from schemas.messages import Message
+from schemas.messages import Message, MosaicRevision
 from stages.imagemsg import ImageError, from_array, grey, to_array
-from stages.mosaic import adjust, blend, compare
+from stages.mosaic import blend, compare, loops
 from stages.mosaic.compare import corner_shift
-from stages.mosaic.canvas import TiledCanvas
-from stages.register import features
+from stages.mosaic.canvas import TiledCanvas, encode_png, decode_png
+from stages.mosaic.graph import Edge, PoseGraph
 from stages.register.core import RegisterConfig, overlap_fraction, placement_problem, register_pair, warm_up
+
+
+SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
+SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -46,8 +56,13 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     refine_every: int = 1
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
     max_correction: float = 25.0    # px; a larger correction is not trusted
-    adjust: bool = False            # at the end, close loops: align every overlapping pair, render again
-    adjust_max_frames: int = 64     # frames kept for it (a survey, not a long video)
+    adjust: bool = False            # a survey: every frame a keyframe, the whole graph solved again at the end
+    loop_overlap: float = 0.15      # keyframes whose footprints overlap this much are matched (graph edges)
+    loop_limit: int = 6             # at most this many earlier keyframes matched per new keyframe
+    loop_gap: int = 3               # only keyframes this many back or more (the chain ties nearer ones)
+    window: int = 8                 # keyframes re-solved after each new one (plus what a new loop spans)
+    loop_span: int = 64             # a loop re-solves at most this many keyframes back (bounds a solve)
+    revise_px: float = 1.0          # canvas px; a keyframe moved further has its tiles painted again
     compare_with: str = ""          # an earlier run's folder: compare.png, A/B with its mosaic
     bands: int = 5                  # multiband levels
 
@@ -56,13 +71,17 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("mosaic.scale must be in [0, 4] (0 = automatic)")
         if self.refine_every < 1 or self.tile < 32:
             raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
+        if min(self.window, self.loop_span, self.loop_gap) < 1 or self.loop_limit < 0 or self.revise_px < 0 \
+                or not 0 < self.loop_overlap < 1:
+            raise ValueError("mosaic.window, mosaic.loop_span and mosaic.loop_gap must be >= 1, mosaic.loop_limit "
+                             "and mosaic.revise_px >= 0, mosaic.loop_overlap in (0, 1)")
 
 
 class MosaicStage(Stage):
     name = "mosaic"
     Params = MosaicParams
     inputs = (Input("frame", "fuse", "frame", FusedFrame),)
-    outputs = {"update": MosaicUpdate, "preview": MosaicPreview}
+    outputs = {"update": MosaicUpdate, "revision": MosaicRevision, "preview": MosaicPreview}
     stream_output = "update"
 
     def __init__(self, params: MosaicParams, ctx) -> None:
@@ -80,7 +99,16 @@ class MosaicStage(Stage):
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
-        self.kept: list[tuple[int, np.ndarray, np.ndarray]] | None = []  # (seq, canvas-ready image, Hc)
+        self.graph: PoseGraph | None = None           # keyframe graph (refine=keyframe)
+        self.key_node = -1                            # the current keyframe's node
+        self.key_seq: list[int] = []                  # node -> its frame's seq
+        self.key_points: list[loops.Keypoints] = []   # node -> keypoints (frame pixels)
+        self.key_grey: list[np.ndarray] = []          # node -> grey pixels at most 480 wide (for blocks)
+        self.key_pixels: list[tuple[bytes, np.ndarray]] = []  # node -> canvas-ready PNG, its pixels -> frame's
+        self.members: dict[int, list[int]] = {}       # node -> seqs placed relative to it
+        self.relative: dict[int, tuple[int, np.ndarray]] = {}  # seq -> (node, frame pixels -> node pixels)
+        self.record_at: dict[int, int] = {}           # seq -> index in records
+        self.last_seq, self.last_stamp = -1, 0
         warm_up(self.refine_cfg)
 
     @classmethod
@@ -95,6 +123,7 @@ class MosaicStage(Stage):
 
     def _failed(self, seq: int, stamp: int, source: str, reason: str) -> MosaicUpdate:
         self.count("failed")
+        self.record_at[seq] = len(self.records)
         self.records.append({"seq": seq, "source": source, "H": None, "status": "failed", "reason": reason})
         return MosaicUpdate(seq=seq, stamp_ns=stamp, source=source, status="failed", reason=reason)
 
@@ -157,20 +186,31 @@ class MosaicStage(Stage):
             self.count("rejected_placement")
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
             return
-        self._paste(seq, img, H)
+        ready, pre = self._paste(img, H)
         self.placed[seq] = H
-        self.last = H
-        if p.refine == "keyframe" and (self.key is None or anchored or overlap_fraction(
-                np.linalg.inv(self.key[1]) @ H, img.shape[:2]) < p.key_overlap):
-            self.key = (grey(img), H, P)
-            self.count("keyframes")
+        self.last, self.last_seq, self.last_stamp = H, seq, f.stamp_ns
         self.count("placed")
+        self.record_at[seq] = len(self.records)
         self.records.append({"seq": seq, "source": f.source, "H": H, "status": "ok",
                              "reason": "re-anchored on the canvas" if anchored else ""})
         assert self.canvas is not None and self.canvas.box is not None
         yield "update", MosaicUpdate(seq=seq, stamp_ns=f.stamp_ns, source=f.source, status="ok",
                                      H=[float(v) for v in H.ravel()], correction_px=round(correction, 4),
                                      canvas=list(self.canvas.box))
+        if p.refine == "keyframe":
+            revision = None
+            if self.key is None or anchored or p.adjust or overlap_fraction(np.linalg.inv(self.key[1]) @ H,
+                                                                            img.shape[:2]) < p.key_overlap:
+                self.key = (grey(img), H, P)
+                self.count("keyframes")
+                revision = self._add_keyframe(seq, img, H, ready, pre)
+            else:
+                node = self.key_node
+                assert self.graph is not None
+                self.members[node].append(seq)
+                self.relative[seq] = (node, np.linalg.inv(self.graph.H[node]) @ H)
+            if revision is not None:
+                yield "revision", revision
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
 
@@ -235,31 +275,29 @@ class MosaicStage(Stage):
             return None
         return refined
 
-    def _paste(self, seq: int, img: np.ndarray, H: np.ndarray) -> None:
+    def _paste(self, img: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Blend frame ``img`` in at placement ``H``: (the canvas-ready image, its pixels -> frame pixels)."""
         p: MosaicParams = self.params
         assert self.S is not None
         if self.canvas is None:
             self.canvas = TiledCanvas(channels=1 if img.ndim == 2 else 3, tile=p.tile, freeze_after=p.freeze_after)
-        Hc = self.S @ H
+        pre = np.eye(3)
         s = self.scale
         if s < 1.0:  # shrink first (area filter) so the warp does not alias
             small = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                                interpolation=cv2.INTER_AREA)
-            Hc = Hc @ np.diag([img.shape[1] / small.shape[1], img.shape[0] / small.shape[0], 1.0])
+            pre = np.diag([img.shape[1] / small.shape[1], img.shape[0] / small.shape[0], 1.0])
             img = small
         if img.ndim == 3 and self.canvas.channels == 1:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         elif img.ndim == 2 and self.canvas.channels == 3:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        if p.adjust and self.kept is not None:
-            if len(self.kept) < p.adjust_max_frames:
-                self.kept.append((seq, img, Hc))
-            else:
-                self.kept = None  # too long a flight to keep every frame: no adjustment, said in finish()
-        self._blend(img, Hc)
+        self._blend(img, self.S @ H @ pre)
+        return img, pre
 
-    def _blend(self, img: np.ndarray, Hc: np.ndarray) -> None:
-        """Blend canvas-ready ``img`` (canvas scale and channels) in through ``Hc`` (its pixels -> canvas)."""
+    def _blend(self, img: np.ndarray, Hc: np.ndarray, only: set[tuple[int, int]] | None = None) -> None:
+        """Blend canvas-ready ``img`` (canvas scale and channels) in through ``Hc`` (its pixels -> canvas),
+        into the tiles ``only`` if given."""
         p: MosaicParams = self.params
         assert self.canvas is not None
         key = img.shape[:2]
@@ -267,7 +305,7 @@ class MosaicStage(Stage):
             self.weights[key] = blend.weight_map(key, p.blend)
         x0, y0, patch, wpatch = self.canvas.warp(img, self.weights[key], Hc)
         if p.blend in ("overwrite", "average", "hat", "feather"):
-            self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite")
+            self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite", only=only)
             return
         box = (x0, y0, x0 + wpatch.shape[1], y0 + wpatch.shape[0])
         base, wbase = self.canvas.read(box)
@@ -275,14 +313,14 @@ class MosaicStage(Stage):
         inside = wpatch > 0
         if p.blend == "contrast":
             top *= blend.gain(top, base, inside & (wbase > 0))
-            self.canvas.add(x0, y0, top, wpatch)
+            self.canvas.add(x0, y0, top, wpatch, only=only)
             return
         painted = wbase > 0
         mask = np.where(inside, np.where(painted, wpatch / np.maximum(wpatch + wbase, 1e-6), 1.0), 0.0)
         base = np.where(painted[..., None], base, top)    # no black from unpainted canvas in the bands
         top = np.where(inside[..., None], top, base)
         out = blend.multiband(base, top, mask.astype(np.float32), p.bands)
-        self.canvas.write(x0, y0, np.clip(out, 0, 255), np.maximum(wbase, wpatch), inside)
+        self.canvas.write(x0, y0, np.clip(out, 0, 255), np.maximum(wbase, wpatch), inside, only=only)
 
     def _preview(self, seq: int, stamp: int) -> MosaicPreview:
         assert self.canvas is not None and self.S is not None
@@ -303,46 +341,134 @@ class MosaicStage(Stage):
         self.counters["canvas_kib"] = self.canvas.memory_bytes() // 1024
 
     def finish(self) -> Iterable[Output]:
-        if self.params.adjust:
-            self._adjust()
+        out: list[Output] = []
+        if self.params.adjust and self.graph is not None and len(self.graph.H) > 1:
+            revision = self._solve(list(range(len(self.graph.H))), self.last_seq, self.last_stamp)
+            if revision is not None:
+                out.append(("revision", revision))
         if self.canvas is not None:
             self._gauges()
         if self.params.output_dir:
             self.write_outputs(Path(self.params.output_dir))
-        return ()
+        return out
 
-    def _adjust(self) -> None:
-        """Loop closure (``stages.mosaic.adjust``): match every overlapping pair of kept frames, solve one
-        small homography per frame, correct the placements and render the canvas again."""
-        if self.kept is None:
-            self.count("adjust_skipped")
-            self.ctx.log(f"mosaic.adjust: more than {self.params.adjust_max_frames} frames "
-                         "(mosaic.adjust_max_frames); the mosaic is not adjusted")
-            return
-        if len(self.kept) < 2 or self.S is None:
-            return
-        seqs, imgs, A = [k[0] for k in self.kept], [k[1] for k in self.kept], [k[2] for k in self.kept]
-        kps = [features.detect(grey(img)) for img in imgs]
-        found = []
-        for i, j in adjust.overlapping_pairs(A, imgs[0].shape[:2], 0.1):
-            pts = adjust.pair_points(kps[i], kps[j], A[i], A[j], imgs[0].shape[1])
+    # ---- the keyframe graph -----------------------------------------------------------------------
+    def _add_keyframe(self, seq: int, img: np.ndarray, H: np.ndarray, ready: np.ndarray,
+                      pre: np.ndarray) -> MosaicRevision | None:
+        """Frame ``seq`` (placed at ``H``) becomes a node: tied to the previous keyframe by its registration
+        and to every earlier keyframe it overlaps by keypoint matches; then the affected part is solved."""
+        p: MosaicParams = self.params
+        assert self.S is not None and self.shape is not None
+        shape = img.shape[:2]
+        if self.graph is None:
+            level = self.P0 is not None and p.frame == "level"
+            self.graph = PoseGraph(self.S, shape, "level" if level else "homography")
+        g = self.graph
+        prev = self.key_node
+        node = g.add_node(H)
+        self.key_node = node
+        self.key_seq.append(seq)
+        self.key_points.append(loops.describe(grey(img)))
+        self.key_grey.append(loops.small_grey(grey(img)))
+        self.key_pixels.append((encode_png(ready), pre))
+        self.members[node] = [seq]
+        self.relative[seq] = (node, np.eye(3))
+        if prev >= 0:
+            pts = loops.relation_points(np.linalg.inv(g.H[prev]) @ H, shape)
             if pts is not None:
-                found.append((i, j, *pts))
-        self.count("adjust_pairs", len(found))
-        C = adjust.solve_corrections(len(A), found)
-        assert self.canvas is not None  # frames were kept, so they were pasted
-        self.canvas = TiledCanvas(channels=self.canvas.channels, tile=self.params.tile,
-                                  freeze_after=self.params.freeze_after)
-        moved = 0.0
-        for seq, img, a, c in zip(seqs, imgs, A, C):
-            self._blend(img, c @ a)
-            moved = max(moved, corner_shift(a, c @ a, img.shape[:2]))
-            H = np.linalg.inv(self.S) @ c @ self.S @ self.placed[seq]
-            self.placed[seq] = H / H[2, 2]
-        for r in self.records:
-            if r["H"] is not None:
-                r["H"] = self.placed[r["seq"]]
-        self.counters["adjust_moved_px"] = round(moved)
+                g.add_edge(Edge(prev, node, *pts, "next", SIGMA_BLOCKS * max(1.0, shape[1] / 480)))
+        span = set(range(max(0, node - p.window), node + 1))
+        canvas_H = [g.canvas(k) for k in range(node + 1)]
+        for m in loops.candidates(canvas_H[:max(0, node - p.loop_gap + 1)] + [canvas_H[node]], -1, shape,
+                                  p.loop_overlap, p.loop_limit):
+            found = loops.shared_points(self.key_points[m], self.key_points[node], np.linalg.inv(g.H[m]) @ H,
+                                        shape[1])
+            if found is None:
+                self.count("loop_unmatched")
+                continue
+            pts = self._loop_blocks(m, node, found[2], seq)  # blocks are more precise than keypoints
+            if pts is None:
+                self.count("loop_keypoint_edges")
+            g.add_edge(Edge(m, node, *(found[:2] if pts is None else pts), "loop",
+                            SIGMA_KEYPOINTS * max(1.0, shape[1] / 1024) if pts is None
+                            else SIGMA_BLOCKS * max(1.0, shape[1] / 480)))
+            self.count("loop_edges")
+            span |= set(range(max(m, node - p.loop_span), node + 1))  # older keyframes hold the map
+        return self._solve(sorted(span), seq, self.last_stamp)
+
+    def _loop_blocks(self, m: int, n: int, M: np.ndarray, seq: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Keyframes ``m`` and ``n`` registered by blocks, starting from their keypoint homography ``M`` (n
+        pixels -> m pixels), as point pairs; None if the blocks do not confirm it."""
+        assert self.shape is not None
+        ref, cur = self.key_grey[m], self.key_grey[n]
+        D = np.diag([self.shape[1] / cur.shape[1], self.shape[0] / cur.shape[0], 1.0])  # stored -> frame px
+        Ms = np.linalg.inv(D) @ M @ D
+        size = cur.shape[::-1]
+        view = cv2.warpPerspective(ref, Ms, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        valid = cv2.warpPerspective(np.ones_like(ref), Ms, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        if valid.mean() < self.params.loop_overlap:
+            return None
+        res = register_pair(view, cur, self.refine_cfg, seed=seq, ref_valid=valid)
+        if res.status != "ok":
+            return None
+        pts = loops.relation_points(M @ D @ res.H @ np.linalg.inv(D), self.shape)
+        if pts is None or np.linalg.norm(cv2.perspectiveTransform(pts[1][None], M)[0] - pts[0], axis=1).max() > 2.0:
+            return None  # the blocks disagree with the keypoints where the two overlap
+        return pts
+
+    def _solve(self, active: list[int], seq: int, stamp: int) -> MosaicRevision | None:
+        """Solve the graph over ``active``; move the frames of every keyframe that moved, paint the tiles of
+        those that moved more than ``revise_px`` again, and say so in a revision (None if nothing moved)."""
+        g, S, shape = self.graph, self.S, self.shape
+        assert g is not None and S is not None and shape is not None and self.canvas is not None
+        report = g.solve(active)
+        self.count("graph_solves")
+        self.count("loop_rejected", report.rejected)
+        moved: list[tuple[int, np.ndarray, float]] = []
+        boxes = []
+        for k, d in sorted(report.moved.items()):
+            if d < 1e-3:
+                continue
+            for s in self.members[k]:
+                old = self.placed[s]
+                new = g.H[k] @ self.relative[s][1]
+                new = new / new[2, 2]
+                self.placed[s] = new
+                self.records[self.record_at[s]]["H"] = new
+                moved.append((s, new, corner_shift(S @ old, S @ new, shape)))
+                if d > self.params.revise_px:
+                    boxes += [self.canvas.footprint(S @ old, shape), self.canvas.footprint(S @ new, shape)]
+        if not moved:
+            return None
+        self.last = self.placed[self.last_seq]
+        if self.key is not None:
+            self.key = (self.key[0], g.H[self.key_node], self.key[2])
+        tiles: set[tuple[int, int]] = set()
+        for box in boxes:
+            tiles |= self.canvas.tile_keys(box)
+        if tiles:
+            self._repaint(tiles)
+        moved.sort(key=lambda m: m[0])
+        self.count("revised_frames", len(moved))
+        self.count("revised_tiles", len(tiles))
+        self.counters["graph_moved_px"] = max(self.counters.get("graph_moved_px", 0),
+                                              round(max(m[2] for m in moved)))
+        assert self.canvas.box is not None
+        return MosaicRevision(seq=seq, stamp_ns=stamp, frames=[m[0] for m in moved],
+                              H=[[float(v) for v in m[1].ravel()] for m in moved],
+                              shift_px=[round(m[2], 4) for m in moved], tiles=len(tiles),
+                              loop_edges=self.counters.get("loop_edges", 0), canvas=list(self.canvas.box))
+
+    def _repaint(self, tiles: set[tuple[int, int]]) -> None:
+        """Paint ``tiles`` again from the keyframes at their current placements (in node order)."""
+        assert self.canvas is not None and self.graph is not None and self.S is not None
+        self.canvas.clear(tiles)
+        for k, (png, pre) in enumerate(self.key_pixels):
+            Hc = self.S @ self.graph.H[k] @ pre
+            assert self.shape is not None
+            size = (round(self.shape[0] / pre[1, 1]), round(self.shape[1] / pre[0, 0]))
+            if self.canvas.tile_keys(self.canvas.footprint(Hc, size)) & tiles:
+                self._blend(decode_png(png), Hc, tiles)
 
     @classmethod
     def preflight(cls, params: MosaicParams) -> None:

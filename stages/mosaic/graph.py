@@ -1,0 +1,205 @@
+"""A keyframe pose graph for the mosaic, optimised incrementally: sparse non-linear least squares over a
+window of recent keyframes plus whatever a new loop edge spans, the rest held fixed.
+
+Nodes are keyframe placements (keyframe pixels -> frame-0 pixels). Edges are point correspondences between
+two keyframes (from their registration, or keypoint matches that a homography confirmed), each with the
+error expected of its points (block registration is several times more precise than keypoints, and the
+chain's perspective terms are so weakly held that an edge weighted beyond its precision bends the whole
+map); an edge asks that both placements put its points at the same canvas position. The unknown per
+keyframe is a correction of its placement: a homography (8 parameters, in the keyframe's own normalised
+pixels), or with the gyro (``level``) a scale and translation in the level canvas, so the rotation stays
+the gyro's; without it a weak prior (``warp_sigma``) keeps each correction close to a similarity, since
+the chain cannot tell a slow projective bend of the whole map from a small residual. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) with a
+trust-region method and a sparse Jacobian (scipy's ``least_squares``, ``trf`` + ``lsmr``: no threads, no
+randomness). Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
+rightly many of its own sigmas off, and a Huber or Cauchy loss would discount exactly the edges that
+matter. After a solve, the loop edge whose median residual is worst, if beyond ``reject`` sigmas, is
+dropped and the solve repeated, so one wrong edge cannot keep the map bent.
+
+After the graph formulation of Lu & Milios 1997 ("Globally consistent range scan alignment for environment
+mapping"), solved incrementally over the affected part only as in Kaess et al. 2012 ("iSAM2: incremental
+smoothing and mapping using the Bayes tree"). Pure: numpy/scipy in and out.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+
+
+@dataclass
+class Edge:
+    i: int
+    j: int
+    p_i: np.ndarray     # Nx2, keyframe i pixels
+    p_j: np.ndarray     # Nx2, keyframe j pixels: the same ground points
+    kind: str           # "next" (consecutive registration) or "loop" (keypoints confirmed by a homography)
+    sigma: float        # expected error of a point (keyframe pixels): its residual's unit
+
+
+@dataclass
+class SolveReport:
+    moved: dict[int, float]     # node -> largest corner shift in canvas pixels
+    rejected: int               # edges dropped for a large residual
+    evaluations: int
+
+
+def corners(shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    return np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+
+
+def _apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Points ``p`` (N x 2) through homographies ``H`` (N x 3 x 3 or 3 x 3)."""
+    q = np.concatenate([p, np.ones((len(p), 1))], axis=1)
+    r = np.einsum("...ij,...j->...i", H, q)
+    return r[:, :2] / r[:, 2:]
+
+
+class PoseGraph:
+    """Keyframe placements and the edges between them; ``S`` maps frame-0 pixels to canvas pixels (the
+    residuals are measured there), ``shape`` is the frames' size, ``model`` ``homography`` or ``level``."""
+
+    def __init__(self, S: np.ndarray, shape: tuple[int, int], model: str, reject: float = 8.0,
+                 warp_sigma: float = 1e-2) -> None:
+        self.S = S
+        self.Sinv = np.linalg.inv(S)
+        self.shape = shape
+        self.model = model
+        self.reject = reject    # a loop edge whose median residual stays beyond this many sigmas is dropped
+        self.warp_sigma = warp_sigma  # homography model: the prior's sigma on a correction's non-similar part
+        self.H: list[np.ndarray] = []
+        self.edges: list[Edge] = []
+        self.by_node: dict[int, list[int]] = {}
+        h, w = shape
+        u = w / 2.0
+        self.N = np.array([[1 / u, 0, -w / 2 / u], [0, 1 / u, -h / 2 / u], [0, 0, 1.0]])
+        self.Ninv = np.linalg.inv(self.N)
+        self.unit = u * float(np.sqrt(abs(np.linalg.det(S[:2, :2]))))  # a frame's half width, canvas pixels
+
+    @property
+    def dof(self) -> int:
+        return 3 if self.model == "level" else 8
+
+    def add_node(self, H: np.ndarray) -> int:
+        self.H.append(H / H[2, 2])
+        self.by_node[len(self.H) - 1] = []
+        return len(self.H) - 1
+
+    def add_edge(self, edge: Edge) -> None:
+        self.edges.append(edge)
+        self.by_node[edge.i].append(len(self.edges) - 1)
+        self.by_node[edge.j].append(len(self.edges) - 1)
+
+    def canvas(self, k: int) -> np.ndarray:
+        return self.S @ self.H[k]
+
+    def _posed(self, active: np.ndarray, x: np.ndarray, H0: np.ndarray, centres: np.ndarray) -> np.ndarray:
+        """Placements of the ``active`` nodes (frame-0 pixels) for corrections ``x``."""
+        v = x.reshape(len(active), self.dof)
+        n = len(active)
+        C = np.zeros((n, 3, 3))
+        if self.model == "level":  # scale about the keyframe's canvas centre, then shift (canvas pixels)
+            s = 1.0 + v[:, 0]
+            t = v[:, 1:] * self.unit
+            C[:, 0, 0] = C[:, 1, 1] = s
+            C[:, :2, 2] = centres * (1 - s)[:, None] + t
+            C[:, 2, 2] = 1.0
+            return self.Sinv @ C @ self.S @ H0
+        C[:, 0, :] = v[:, 0:3]
+        C[:, 1, :] = v[:, 3:6]
+        C[:, 2, :2] = v[:, 6:8]
+        C += np.eye(3)
+        return H0 @ self.Ninv @ C @ self.N
+
+    def solve(self, active: list[int], max_nfev: int = 30) -> SolveReport:
+        """Re-solve the placements of the ``active`` nodes (node 0 never moves) against every edge touching
+        them, the other nodes held where they are; updates ``H`` and reports who moved how far."""
+        act = np.array(sorted(k for k in set(active) if k != 0), int)
+        if not len(act):
+            return SolveReport({}, 0, 0)
+        rejected, evaluations = 0, 0
+        while True:
+            ids = sorted({e for k in act for e in self.by_node[k]})
+            if not ids:
+                return SolveReport({}, rejected, evaluations)
+            x, nfev, per_edge = self._solve_once(act, ids, max_nfev)
+            evaluations += nfev
+            bad = [e for e, r in zip(ids, per_edge) if r > self.reject and self.edges[e].kind == "loop"]
+            if not bad:
+                break
+            worst = max(bad, key=lambda e: (per_edge[ids.index(e)], e))  # one at a time: the worst first
+            self._drop(worst)
+            rejected += 1
+        H0 = np.stack([self.H[k] for k in act])
+        new = self._posed(act, x, H0, self._centres(act))
+        moved = {}
+        c = corners(self.shape)
+        for k, H in zip(act.tolist(), new):
+            H = H / H[2, 2]
+            moved[k] = float(np.linalg.norm(_apply(self.S @ H, c) - _apply(self.S @ self.H[k], c), axis=1).max())
+            self.H[k] = H
+        return SolveReport(moved, rejected, evaluations)
+
+    def _centres(self, act: np.ndarray) -> np.ndarray:
+        h, w = self.shape
+        return np.array([_apply(self.S @ self.H[k], np.array([[w / 2, h / 2]]))[0] for k in act])
+
+    def _drop(self, e: int) -> None:
+        edge = self.edges[e]
+        self.by_node[edge.i].remove(e)
+        self.by_node[edge.j].remove(e)
+
+    def _solve_once(self, act: np.ndarray, ids: list[int], max_nfev: int) -> tuple[np.ndarray, int, list[float]]:
+        index = {int(k): n for n, k in enumerate(act)}
+        pi = np.vstack([self.edges[e].p_i for e in ids])
+        pj = np.vstack([self.edges[e].p_j for e in ids])
+        ei = np.concatenate([np.full(len(self.edges[e].p_i), self.edges[e].i) for e in ids])
+        ej = np.concatenate([np.full(len(self.edges[e].p_j), self.edges[e].j) for e in ids])
+        owner = np.concatenate([np.full(len(self.edges[e].p_i), n) for n, e in enumerate(ids)])
+        scale = self.unit / (self.shape[1] / 2.0)  # canvas pixels per keyframe pixel
+        weight = np.concatenate([np.full(len(self.edges[e].p_i), 1.0 / (self.edges[e].sigma * scale))
+                                 for e in ids])[:, None]
+        nodes = np.array(sorted(set(ei.tolist()) | set(ej.tolist())), int)
+        slot = {int(k): n for n, k in enumerate(nodes)}
+        si, sj = np.array([slot[k] for k in ei]), np.array([slot[k] for k in ej])
+        base = np.stack([self.S @ self.H[k] for k in nodes])
+        moving = np.array([slot[int(k)] for k in act])
+        H0, centres = np.stack([self.H[k] for k in act]), self._centres(act)
+        d = self.dof
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            Hc = base.copy()
+            Hc[moving] = self.S @ self._posed(act, x, H0, centres)
+            r = ((_apply(Hc[si], pi) - _apply(Hc[sj], pj)) * weight).ravel()
+            if self.model == "level":
+                return r
+            v = x.reshape(len(act), d)  # what no similarity does: shear, aspect and perspective, held small
+            prior = np.column_stack([v[:, 0] - v[:, 4], v[:, 1] + v[:, 3], v[:, 6:8] * 10.0]) / self.warp_sigma
+            return np.concatenate([r, prior.ravel()])
+
+        rows, cols = [], []
+        for which in (ei, ej):
+            m = np.array([k in index for k in which.tolist()])
+            r = np.nonzero(m)[0]
+            c = np.array([index[k] for k in which[m].tolist()], int)
+            for comp in range(2):
+                for p in range(d):
+                    rows.append(2 * r + comp)
+                    cols.append(c * d + p)
+        rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
+        n_rows = 2 * len(pi)
+        if self.model != "level":  # the prior rows: 4 per active node, each on that node's parameters
+            prow = n_rows + np.repeat(np.arange(4 * len(act)), d)
+            pcol = np.repeat(np.arange(len(act)) * d, 4 * d) + np.tile(np.arange(d), 4 * len(act))
+            rows_a, cols_a = np.concatenate([rows_a, prow]), np.concatenate([cols_a, pcol])
+            n_rows += 4 * len(act)
+        sparsity = coo_matrix((np.ones(len(rows_a)), (rows_a, cols_a)), shape=(n_rows, d * len(act)))
+        res = least_squares(residuals, np.zeros(d * len(act)), jac_sparsity=sparsity.tocsr(), method="trf",
+                            tr_solver="lsmr", max_nfev=max_nfev,
+                            x_scale=1.0, xtol=1e-10, ftol=1e-10)
+        r = np.linalg.norm(res.fun[:2 * len(pi)].reshape(-1, 2), axis=1)
+        per_edge = [float(np.median(r[owner == n])) for n in range(len(ids))]
+        return res.x, int(res.nfev), per_edge

@@ -1,0 +1,132 @@
+"""The keyframe pose graph on known geometry: a loop edge pulls a drifted chain back, a wrong loop edge is
+dropped instead of bending the map, the gyro's model keeps rotations, and edges come from real pixels."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stages.capture.simulate import Flight, FlightConfig
+from stages.mosaic import loops
+from stages.mosaic.graph import Edge, PoseGraph, corners
+
+
+def shifted(dx: float, dy: float, deg: float = 0.0) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, dx], [s, c, dy], [0, 0, 1.0]])
+
+
+def apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    q = np.column_stack([p, np.ones(len(p))]) @ H.T
+    return q[:, :2] / q[:, 2:]
+
+
+SHAPE = (240, 320)
+
+
+def ring(n: int = 16, radius: float = 300.0) -> list[np.ndarray]:
+    """Keyframes on a circle (each turned with the path): the last one overlaps the first, a closed loop."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        out.append(shifted(radius * np.sin(a), radius * (1 - np.cos(a)), np.degrees(a)))
+    return [np.linalg.inv(out[0]) @ H for H in out]
+
+
+def edge(truth: list[np.ndarray], i: int, j: int, kind: str, sigma: float, rng, error: np.ndarray | None = None):
+    """Points of frame j and where they are in frame i (``error``: a wrong relation, i <- j pixels)."""
+    M = np.linalg.inv(truth[i]) @ truth[j]
+    if error is not None:
+        M = error @ M
+    pts = loops.relation_points(M, SHAPE)
+    assert pts is not None
+    return Edge(i, j, pts[0] + rng.normal(0, sigma, pts[0].shape), pts[1], kind, sigma)
+
+
+def worst_corner_error(g: PoseGraph, truth: list[np.ndarray]) -> float:
+    c = corners(SHAPE)
+    return max(float(np.linalg.norm(apply(H, c) - apply(T, c), axis=1).max()) for H, T in zip(g.H, truth))
+
+
+def crossing_error(g: PoseGraph, truth: list[np.ndarray]) -> float:
+    """How far the last keyframe is from where the first one says it is (corners, pixels)."""
+    c = corners(SHAPE)
+    a, b = np.linalg.inv(g.H[0]) @ g.H[-1], np.linalg.inv(truth[0]) @ truth[-1]
+    return float(np.linalg.norm(apply(a, c) - apply(b, c), axis=1).max())
+
+
+@pytest.mark.parametrize("model", ["homography", "level"])
+def test_a_loop_edge_pulls_a_drifted_chain_back_onto_the_truth(model):
+    rng = np.random.default_rng(1)
+    truth = ring()
+    n = len(truth)
+    drift = shifted(0.8, -0.5, 0.05 if model == "homography" else 0.0)  # each registration a little off
+    placed = [np.linalg.matrix_power(drift, k) @ H for k, H in enumerate(truth)]  # the chain drifts away
+    g = PoseGraph(np.eye(3), SHAPE, model)
+    for H in placed:
+        g.add_node(H)
+    for k in range(1, n):
+        g.add_edge(edge(placed, k - 1, k, "next", 0.1, rng))  # what the chain measured: consistent with it
+    before, gap_before = worst_corner_error(g, truth), crossing_error(g, truth)
+    g.add_edge(edge(truth, 0, n - 1, "loop", 0.1, rng))      # the revisit sees the truth
+    report = g.solve(list(range(n)))
+    after, gap_after = worst_corner_error(g, truth), crossing_error(g, truth)
+    assert gap_before > 8 and gap_after < 1.5, (gap_before, gap_after)  # the two ends of the loop agree
+    assert after < 0.6 * before, (before, after)                        # and the map as a whole is nearer
+    assert np.allclose(g.H[0], truth[0])                        # the first keyframe holds the map
+    assert report.rejected == 0 and max(report.moved.values()) > 5
+
+
+def test_one_wrong_loop_edge_is_dropped_not_allowed_to_bend_the_map():
+    rng = np.random.default_rng(2)
+    truth = ring()
+    n = len(truth)
+    g = PoseGraph(np.eye(3), SHAPE, "homography")
+    for H in truth:
+        g.add_node(H)
+    for k in range(1, n):
+        g.add_edge(edge(truth, k - 1, k, "next", 0.1, rng))
+    g.add_edge(edge(truth, 0, n - 1, "loop", 0.1, rng))
+    g.add_edge(edge(truth, 0, n - 1, "loop", 0.1, rng, error=shifted(14.0, -9.0, 1.0)))  # a confident mismatch
+    report = g.solve(list(range(n)))
+    assert report.rejected == 1
+    assert worst_corner_error(g, truth) < 1.0
+
+
+def test_the_level_model_moves_keyframes_by_scale_and_shift_only():
+    g = PoseGraph(np.eye(3), SHAPE, "level")
+    truth = [shifted(0, 0), shifted(80, 10), shifted(160, 0)]
+    start = [truth[0], shifted(4, 3) @ truth[1], truth[2]]
+    for H in start:
+        g.add_node(H)
+    rng = np.random.default_rng(3)
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        g.add_edge(edge(truth, i, j, "next" if j == i + 1 else "loop", 0.05, rng))
+    g.solve([1, 2])
+    for H in g.H:
+        a = H[:2, :2] / H[2, 2]
+        assert abs(a[0, 1]) < 1e-9 and abs(a[1, 0]) < 1e-9 and abs(a[0, 0] - a[1, 1]) < 1e-9  # no rotation
+    assert worst_corner_error(g, truth) < 0.3
+
+
+def test_keyframes_of_two_passes_over_the_same_ground_share_points_of_the_same_ground():
+    """Two simulated frames a lap apart (the racetrack's 200 frames: the same place, the same wing-beat
+    phase): their keypoints, kept without the pixels, give points that the true relation confirms."""
+    flight = Flight(FlightConfig(frames=205, seed=1, legs="300/180/300/180", turn_rate_deg=90.0))
+    frames = {f.seq: f for f in flight.frames() if f.seq in (3, 203)}
+    grey = {s: cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for s, f in frames.items()}
+    kp = {s: loops.describe(g) for s, g in grey.items()}
+    assert all(len(k[0]) > 200 and k[1].dtype == np.uint8 for k in kp.values())
+    truth = np.linalg.inv(frames[3].H) @ frames[203].H  # 203 pixels -> 3 pixels
+    found = loops.shared_points(kp[3], kp[203], shifted(12, -8) @ truth, 320)  # a prediction 14 px off
+    assert found is not None
+    p_i, p_j, M = found
+    err = np.linalg.norm(apply(truth, p_j) - p_i, axis=1)
+    assert len(p_i) >= 15 and np.median(err) < 0.5, np.median(err)
+    assert loops.shared_points(kp[3], kp[203], shifted(60, 0) @ truth, 320) is None  # not where the map says
+
+
+def test_candidates_are_the_overlapping_keyframes_most_overlapping_first():
+    A = [shifted(0, 0), shifted(200, 0), shifted(400, 0), shifted(0, 200), shifted(40, 10)]
+    assert loops.candidates(A, 4, SHAPE, 0.1, 6) == [0, 1, 3]
+    assert loops.candidates(A, 4, SHAPE, 0.1, 1) == [0]
