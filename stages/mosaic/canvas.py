@@ -202,15 +202,23 @@ class TiledCanvas:
         img = decode_png(pix).reshape(self.tile, self.tile, self.channels)
         return img, decode_png(w).view(np.float16).astype(np.float32)
 
+    def freeze(self) -> None:
+        """Freeze every active tile now (a canvas that will not be painted again)."""
+        for key in list(self.acc):
+            self._freeze(key)
+
     def _pasted(self) -> None:
         self.pastes += 1
         if not self.freeze_after:
             return
         for key in [k for k, at in self.touched.items() if self.pastes - at > self.freeze_after]:
-            pix = self._pixels(key)  # from the float32 weights: renders as before
-            ws = np.minimum(self.wsum.pop(key), 6e4).astype(np.float16)  # float16's range; 6e4 frames deep
-            del self.acc[key], self.touched[key]
-            self.frozen[key] = (encode_png(pix[..., 0] if self.channels == 1 else pix), encode_png(ws.view(np.uint16)))
+            self._freeze(key)
+
+    def _freeze(self, key: Key) -> None:
+        pix = self._pixels(key)  # from the float32 weights: renders as before
+        ws = np.minimum(self.wsum.pop(key), 6e4).astype(np.float16)  # float16's range; 6e4 frames deep
+        del self.acc[key], self.touched[key]
+        self.frozen[key] = (encode_png(pix[..., 0] if self.channels == 1 else pix), encode_png(ws.view(np.uint16)))
 
     def _grow(self, x0: int, y0: int, x1: int, y1: int) -> None:
         b = self.box

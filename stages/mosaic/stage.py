@@ -9,9 +9,12 @@ relative to its keyframe, consecutive keyframes are tied by their registration a
 keypoint matches to each earlier one its footprint overlaps (``stages.mosaic.loops``: a survey's next line,
 a racetrack's next lap). After each new keyframe the graph is solved over a window of recent keyframes plus
 whatever a new loop spans; frames whose keyframe moved get their new placement in a MosaicRevision, and
-the canvas tiles under keyframes that moved more than ``revise_px`` are painted again from the keyframes'
-stored pixels (the frames between keyframes are not kept: those tiles then show the keyframes only). A
-frame whose registration failed is not pasted; the next good frame is re-anchored against the canvas.
+the canvas tiles under keyframes now more than ``revise_px`` from where they are painted are painted again.
+For that each keyframe keeps a submap: its frames blended in its own pixels (weighted sums and weights, in
+frozen PNG tiles once the next keyframe starts), so a repaint composites the same frames, with the same
+weights, as the live pastes did, at the placements the revisions publish; at the end every keyframe that
+moved at all is painted again, so mosaic.png and transforms.jsonl describe the same map. A frame whose
+registration failed is not pasted; the next good frame is re-anchored against the canvas.
 
 Placements are in frame 0's pixels; the canvas sees them through ``S``. With the gyro (registrations that
 carry a rectifier) and ``frame=level``, ``S`` includes frame 0's rectifier: the mosaic is the ground as a
@@ -34,7 +37,7 @@ from schemas.messages import Message, MosaicRevision
 from stages.imagemsg import ImageError, from_array, grey, to_array
 from stages.mosaic import blend, compare, loops
 from stages.mosaic.compare import corner_shift
-from stages.mosaic.canvas import TiledCanvas, encode_png, decode_png
+from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph
 from stages.register.core import RegisterConfig, overlap_fraction, placement_problem, register_pair, warm_up
 
@@ -104,7 +107,9 @@ class MosaicStage(Stage):
         self.key_seq: list[int] = []                  # node -> its frame's seq
         self.key_points: list[loops.Keypoints] = []   # node -> keypoints (frame pixels)
         self.key_grey: list[np.ndarray] = []          # node -> grey pixels at most 480 wide (for blocks)
-        self.key_pixels: list[tuple[bytes, np.ndarray]] = []  # node -> canvas-ready PNG, its pixels -> frame's
+        self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its canvas-ready pixels
+        self.key_pre: list[np.ndarray] = []           # node -> canvas-ready pixels -> frame pixels
+        self.painted: list[np.ndarray] = []           # node -> the placement its submap is painted at
         self.members: dict[int, list[int]] = {}       # node -> seqs placed relative to it
         self.relative: dict[int, tuple[int, np.ndarray]] = {}  # seq -> (node, frame pixels -> node pixels)
         self.record_at: dict[int, int] = {}           # seq -> index in records
@@ -209,6 +214,7 @@ class MosaicStage(Stage):
                 assert self.graph is not None
                 self.members[node].append(seq)
                 self.relative[seq] = (node, np.linalg.inv(self.graph.H[node]) @ H)
+                self._paste_local(node, ready, np.linalg.inv(self.key_pre[node]) @ self.relative[seq][1] @ pre)
             if revision is not None:
                 yield "revision", revision
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
@@ -295,15 +301,30 @@ class MosaicStage(Stage):
         self._blend(img, self.S @ H @ pre)
         return img, pre
 
-    def _blend(self, img: np.ndarray, Hc: np.ndarray, only: set[tuple[int, int]] | None = None) -> None:
+    def _weight(self, shape: tuple[int, int]) -> np.ndarray:
+        if shape not in self.weights:
+            self.weights[shape] = blend.weight_map(shape, self.params.blend)
+        return self.weights[shape]
+
+    def _paste_local(self, node: int, ready: np.ndarray, M: np.ndarray) -> None:
+        """Accumulate canvas-ready ``ready`` into keyframe ``node``'s submap through ``M`` (its pixels -> the
+        keyframe's canvas-ready pixels), weighted as on the canvas."""
+        sub = self.submaps[node]
+        x0, y0, patch, wpatch = sub.warp(ready, self._weight(ready.shape[:2]), M)
+        sub.add(x0, y0, patch, wpatch, overwrite=self.params.blend == "overwrite")
+
+    def _blend(self, img: np.ndarray, Hc: np.ndarray, only: set[tuple[int, int]] | None = None,
+               weight: np.ndarray | None = None) -> None:
         """Blend canvas-ready ``img`` (canvas scale and channels) in through ``Hc`` (its pixels -> canvas),
-        into the tiles ``only`` if given."""
+        into the tiles ``only`` if given; ``weight`` (a submap's, per pixel) instead of the blend's map.
+        With ``weight`` the pixels are resampled weighted (what is unpainted does not darken the edge)."""
         p: MosaicParams = self.params
         assert self.canvas is not None
-        key = img.shape[:2]
-        if key not in self.weights:
-            self.weights[key] = blend.weight_map(key, p.blend)
-        x0, y0, patch, wpatch = self.canvas.warp(img, self.weights[key], Hc)
+        if weight is None:
+            x0, y0, patch, wpatch = self.canvas.warp(img, self._weight(img.shape[:2]), Hc)
+        else:
+            x0, y0, patch, wpatch = self.canvas.warp(img * weight.reshape(*weight.shape, -1), weight, Hc)
+            patch = patch.reshape(*wpatch.shape, -1) / np.maximum(wpatch, 1e-12)[..., None]
         if p.blend in ("overwrite", "average", "hat", "feather"):
             self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite", only=only)
             return
@@ -346,6 +367,8 @@ class MosaicStage(Stage):
             revision = self._solve(list(range(len(self.graph.H))), self.last_seq, self.last_stamp)
             if revision is not None:
                 out.append(("revision", revision))
+        if self.graph is not None:
+            self._refresh(0.0)  # the files describe one map: every keyframe painted where it is placed
         if self.canvas is not None:
             self._gauges()
         if self.params.output_dir:
@@ -370,7 +393,13 @@ class MosaicStage(Stage):
         self.key_seq.append(seq)
         self.key_points.append(loops.describe(grey(img)))
         self.key_grey.append(loops.small_grey(grey(img)))
-        self.key_pixels.append((encode_png(ready), pre))
+        if self.submaps:  # the previous keyframe's submap is complete
+            self.submaps[-1].freeze()
+        sub = TiledCanvas(channels=self.canvas.channels if self.canvas else 3, tile=p.tile)
+        self.submaps.append(sub)
+        self.key_pre.append(pre)
+        self.painted.append(H / H[2, 2])
+        self._paste_local(node, ready, np.eye(3))
         self.members[node] = [seq]
         self.relative[seq] = (node, np.eye(3))
         if prev >= 0:
@@ -425,7 +454,6 @@ class MosaicStage(Stage):
         self.count("graph_solves")
         self.count("loop_rejected", report.rejected)
         moved: list[tuple[int, np.ndarray, float]] = []
-        boxes = []
         for k, d in sorted(report.moved.items()):
             if d < 1e-3:
                 continue
@@ -436,18 +464,12 @@ class MosaicStage(Stage):
                 self.placed[s] = new
                 self.records[self.record_at[s]]["H"] = new
                 moved.append((s, new, corner_shift(S @ old, S @ new, shape)))
-                if d > self.params.revise_px:
-                    boxes += [self.canvas.footprint(S @ old, shape), self.canvas.footprint(S @ new, shape)]
         if not moved:
             return None
         self.last = self.placed[self.last_seq]
         if self.key is not None:
             self.key = (self.key[0], g.H[self.key_node], self.key[2])
-        tiles: set[tuple[int, int]] = set()
-        for box in boxes:
-            tiles |= self.canvas.tile_keys(box)
-        if tiles:
-            self._repaint(tiles)
+        tiles = self._refresh(self.params.revise_px)
         moved.sort(key=lambda m: m[0])
         self.count("revised_frames", len(moved))
         self.count("revised_tiles", len(tiles))
@@ -459,16 +481,47 @@ class MosaicStage(Stage):
                               shift_px=[round(m[2], 4) for m in moved], tiles=len(tiles),
                               loop_edges=self.counters.get("loop_edges", 0), canvas=list(self.canvas.box))
 
+    def _submap_on_canvas(self, k: int, H: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+        """Keyframe ``k``'s submap placed at ``H``: (its pixels -> canvas pixels, its size)."""
+        assert self.S is not None
+        box = self.submaps[k].box
+        assert box is not None
+        T = np.array([[1, 0, box[0]], [0, 1, box[1]], [0, 0, 1]], np.float64)
+        return self.S @ H @ self.key_pre[k] @ T, (box[3] - box[1], box[2] - box[0])
+
+    def _refresh(self, tolerance: float) -> set[tuple[int, int]]:
+        """Paint again the tiles under every keyframe whose submap is painted more than ``tolerance`` canvas
+        px from its placement (where it was and where it goes): the tiles painted."""
+        assert self.canvas is not None and self.graph is not None
+        stale, boxes = [], []
+        for k, H in enumerate(self.graph.H):
+            (A, size), (B, _) = self._submap_on_canvas(k, self.painted[k]), self._submap_on_canvas(k, H)
+            if corner_shift(A, B, size) > tolerance:
+                stale.append(k)
+                boxes += [self.canvas.footprint(A, size), self.canvas.footprint(B, size)]
+        tiles: set[tuple[int, int]] = set()
+        for box in boxes:
+            tiles |= self.canvas.tile_keys(box)
+        if tiles:
+            self._repaint(tiles)
+        return tiles
+
     def _repaint(self, tiles: set[tuple[int, int]]) -> None:
-        """Paint ``tiles`` again from the keyframes at their current placements (in node order)."""
-        assert self.canvas is not None and self.graph is not None and self.S is not None
+        """Paint ``tiles`` again from the keyframes' submaps at their current placements (in node order); a
+        keyframe painted whole is then painted where it is placed."""
+        assert self.canvas is not None and self.graph is not None
         self.canvas.clear(tiles)
-        for k, (png, pre) in enumerate(self.key_pixels):
-            Hc = self.S @ self.graph.H[k] @ pre
-            assert self.shape is not None
-            size = (round(self.shape[0] / pre[1, 1]), round(self.shape[1] / pre[0, 0]))
-            if self.canvas.tile_keys(self.canvas.footprint(Hc, size)) & tiles:
-                self._blend(decode_png(png), Hc, tiles)
+        for k, sub in enumerate(self.submaps):
+            Hc, size = self._submap_on_canvas(k, self.graph.H[k])
+            old, _ = self._submap_on_canvas(k, self.painted[k])
+            under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
+            if not under & tiles:
+                continue
+            assert sub.box is not None
+            img, wgt = sub.read(sub.box)
+            self._blend(img, Hc, tiles, weight=wgt)
+            if under | self.canvas.tile_keys(self.canvas.footprint(old, size)) <= tiles:
+                self.painted[k] = self.graph.H[k]
 
     @classmethod
     def preflight(cls, params: MosaicParams) -> None:
