@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -85,6 +86,27 @@ def test_the_second_lap_agrees_with_the_first_at_the_crossing_live(racetrack):
         rel_file = np.linalg.inv(H0) @ np.reshape(rec["H"], (3, 3))
         rel_live = np.linalg.inv(final[0]) @ final[rec["seq"]]
         assert np.allclose(rel_file / rel_file[2, 2], rel_live / rel_live[2, 2], atol=1e-6)
+
+
+def test_mosaic_png_shows_every_frame_where_transforms_jsonl_puts_it(racetrack):
+    """After the revisions (the loop closure moves most of the first lap), the final pixels and the final
+    transforms are one map: each frame warped by its H looks like mosaic.png there."""
+    mosaic = cv2.imread(str(racetrack / "mosaic.png"))
+    recs = {r["seq"]: r for r in map(json.loads, (racetrack / "transforms.jsonl").read_text().splitlines())}
+    diffs = []
+    for f in Flight(FlightConfig(frames=FRAMES, seed=1, **RACETRACK)).frames():
+        if f.seq % 10 or recs[f.seq]["H"] is None:
+            continue
+        H = np.reshape(recs[f.seq]["H"], (3, 3))
+        warped = cv2.warpPerspective(f.image, H, mosaic.shape[1::-1], flags=cv2.INTER_LINEAR)
+        inside = cv2.warpPerspective(np.full(f.image.shape[:2], 255, np.uint8), H, mosaic.shape[1::-1],
+                                     flags=cv2.INTER_NEAREST)
+        inside = cv2.erode(inside, np.ones((9, 9), np.uint8)) > 0
+        diffs.append(float(np.abs(warped.astype(float) - mosaic.astype(float))[inside].mean()))
+    assert len(diffs) == FRAMES // 10
+    # measured: median 5.3, worst 13.6 (the turns); every frame shifted 1 px: 5.8, 3 px: 8.6; where the
+    # canvas under a frame is unpainted, the difference is the frame's brightness (over 100 here)
+    assert np.median(diffs) < 7 and max(diffs) < 20, diffs
 
 
 def test_replay_of_the_racetrack_reproduces_every_revision(racetrack, tmp_path):
