@@ -115,8 +115,8 @@ def graph_run(frames: int) -> dict[str, float]:
             print(f"  graph: {seq}/{frames} frames, {stage.counters.get('keyframes', 0)} keyframes, "
                   f"{stage.counters.get('loop_edges', 0)} loop edges, RSS +{rss_mib() - base_mib} MiB", file=sys.stderr)
     PoseGraph.solve = solve  # type: ignore[method-assign]
-    kept = sum(d.nbytes + pts.nbytes + g.nbytes + len(png)
-               for (pts, d), g, (png, _) in zip(stage.key_points, stage.key_grey, stage.key_pixels))
+    kept = sum(d.nbytes + pts.nbytes + g.nbytes + sub.memory_bytes()
+               for (pts, d), g, sub in zip(stage.key_points, stage.key_grey, stage.submaps))
     keys = max(1, len(stage.key_seq))
     slowest = max(solves)
     n = stage.counters

@@ -77,6 +77,27 @@ def test_a_loop_edge_pulls_a_drifted_chain_back_onto_the_truth(model):
     assert report.rejected == 0 and max(report.moved.values()) > 5
 
 
+@pytest.mark.parametrize("model", ["homography", "level"])
+def test_the_analytic_jacobian_is_the_residuals_derivative(model):
+    rng = np.random.default_rng(3)
+    truth = ring(8)
+    S = np.array([[0.9, 0.05, 30.0], [-0.04, 1.1, -12.0], [1e-4, -2e-4, 1.0]])  # a level view's rectifier
+    g = PoseGraph(S, SHAPE, model)
+    for H in truth:
+        g.add_node(H)
+    for k in range(1, len(truth)):
+        g.add_edge(edge(truth, k - 1, k, "next", 0.1, rng))
+    g.add_edge(edge(truth, 0, len(truth) - 1, "loop", 0.1, rng))
+    act = np.arange(1, len(truth))
+    residuals, jacobian, _ = g.problem(act, list(range(len(g.edges))))
+    x = rng.normal(0, 1e-3, g.dof * len(act))
+    J = jacobian(x).toarray()
+    step = 1e-7
+    numeric = np.column_stack([(residuals(x + step * e) - residuals(x - step * e)) / (2 * step)
+                               for e in np.eye(len(x))])
+    assert np.abs(J - numeric).max() < 1e-4 * max(1.0, np.abs(numeric).max())
+
+
 def test_one_wrong_loop_edge_is_dropped_not_allowed_to_bend_the_map():
     rng = np.random.default_rng(2)
     truth = ring()

@@ -10,8 +10,9 @@ keyframe is a correction of its placement: a homography (8 parameters, in the ke
 pixels), or with the gyro (``level``) a scale and translation in the level canvas, so the rotation stays
 the gyro's; without it a weak prior (``warp_sigma``) keeps each correction close to a similarity, since
 the chain cannot tell a slow projective bend of the whole map from a small residual. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) with a
-trust-region method and a sparse Jacobian (scipy's ``least_squares``, ``trf`` + ``lsmr``: no threads, no
-randomness). Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
+trust-region method and an analytic sparse Jacobian (scipy's ``least_squares``, ``trf`` + ``lsmr``: no
+threads, no randomness; each evaluation is one pass over the points, where finite differences took one per
+parameter group). Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
 rightly many of its own sigmas off, and a Huber or Cauchy loss would discount exactly the edges that
 matter. After a solve, the loop edge whose median residual is worst, if beyond ``reject`` sigmas, is
 dropped and the solve repeated, so one wrong edge cannot keep the map bent.
@@ -23,10 +24,11 @@ smoothing and mapping using the Bayes tree"). Pure: numpy/scipy in and out.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 
 
 @dataclass
@@ -153,6 +155,17 @@ class PoseGraph:
         self.by_node[edge.j].remove(e)
 
     def _solve_once(self, act: np.ndarray, ids: list[int], max_nfev: int) -> tuple[np.ndarray, int, list[float]]:
+        residuals, jacobian, owner = self.problem(act, ids)
+        res = least_squares(residuals, np.zeros(self.dof * len(act)), jac=jacobian, method="trf", tr_solver="lsmr",
+                            max_nfev=max_nfev, x_scale=1.0, xtol=1e-10, ftol=1e-10)
+        r = np.linalg.norm(res.fun[:2 * len(owner)].reshape(-1, 2), axis=1)
+        per_edge = [float(np.median(r[owner == n])) for n in range(len(ids))]
+        return res.x, int(res.nfev), per_edge
+
+    def problem(self, act: np.ndarray, ids: list[int]) -> tuple[Callable[[np.ndarray], np.ndarray],
+                                                                  Callable[[np.ndarray], csr_matrix], np.ndarray]:
+        """The least-squares problem of moving nodes ``act`` against edges ``ids``: residuals(x), their
+        Jacobian(x) (sparse, analytic) and each point's edge (an index into ``ids``)."""
         index = {int(k): n for n, k in enumerate(act)}
         pi = np.vstack([self.edges[e].p_i for e in ids])
         pj = np.vstack([self.edges[e].p_j for e in ids])
@@ -180,26 +193,54 @@ class PoseGraph:
             prior = np.column_stack([v[:, 0] - v[:, 4], v[:, 1] + v[:, 3], v[:, 6:8] * 10.0]) / self.warp_sigma
             return np.concatenate([r, prior.ravel()])
 
-        rows, cols = [], []
-        for which in (ei, ej):
-            m = np.array([k in index for k in which.tolist()])
-            r = np.nonzero(m)[0]
-            c = np.array([index[k] for k in which[m].tolist()], int)
-            for comp in range(2):
-                for p in range(d):
-                    rows.append(2 * r + comp)
-                    cols.append(c * d + p)
-        rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
-        n_rows = 2 * len(pi)
-        if self.model != "level":  # the prior rows: 4 per active node, each on that node's parameters
-            prow = n_rows + np.repeat(np.arange(4 * len(act)), d)
-            pcol = np.repeat(np.arange(len(act)) * d, 4 * d) + np.tile(np.arange(d), 4 * len(act))
-            rows_a, cols_a = np.concatenate([rows_a, prow]), np.concatenate([cols_a, pcol])
-            n_rows += 4 * len(act)
-        sparsity = coo_matrix((np.ones(len(rows_a)), (rows_a, cols_a)), shape=(n_rows, d * len(act)))
-        res = least_squares(residuals, np.zeros(d * len(act)), jac_sparsity=sparsity.tocsr(), method="trf",
-                            tr_solver="lsmr", max_nfev=max_nfev,
-                            x_scale=1.0, xtol=1e-10, ftol=1e-10)
-        r = np.linalg.norm(res.fun[:2 * len(pi)].reshape(-1, 2), axis=1)
-        per_edge = [float(np.median(r[owner == n])) for n in range(len(ids))]
-        return res.x, int(res.nfev), per_edge
+        # per side of the edges (i: +, j: -), the points whose node moves, and that node's parameter columns
+        sides = []
+        for which, pts, sign in ((ei, pi, 1.0), (ej, pj, -1.0)):
+            r = np.nonzero(np.array([k in index for k in which.tolist()], bool))[0]
+            n = np.array([index[k] for k in which[r].tolist()], int)
+            q = np.concatenate([pts[r], np.ones((len(r), 1))], axis=1)
+            if self.model == "level":  # the point in the level canvas before the correction
+                q = np.einsum("nij,nj->ni", self.S @ H0[n], q)
+                q = q[:, :2] / q[:, 2:]
+            else:  # the point in its keyframe's normalised pixels, and what maps the corrected one to the canvas
+                q = q @ self.N.T
+            A = self.S @ H0[n] @ self.Ninv
+            sides.append((r, n, q, A, sign * weight[r, 0]))
+        n_rows = 2 * len(pi) + (0 if self.model == "level" else 4 * len(act))
+        prior_J = None
+        if self.model != "level":  # the prior rows: 4 per active node, constant derivatives
+            rows_p = 2 * len(pi) + np.arange(4 * len(act))
+            cols_p = np.arange(len(act))[:, None, None] * d + np.array([[0, 4], [1, 3], [6, 6], [7, 7]])[None]
+            vals_p = np.tile(np.array([[1.0, -1.0], [1.0, 1.0], [10.0, 0.0], [10.0, 0.0]]), (len(act), 1)) \
+                / self.warp_sigma
+            prior_J = (np.repeat(rows_p, 2), cols_p.reshape(-1, 2).ravel(), vals_p.ravel())
+
+        def jacobian(x: np.ndarray) -> csr_matrix:
+            v = x.reshape(len(act), d)
+            rows, cols, vals = [], [], []
+            for r, n, q, A, w in sides:
+                J = np.zeros((len(r), 2, d))
+                if self.model == "level":  # canvas = s (q - centre) + centre + t: linear in the parameters
+                    J[:, :, 0] = q - centres[n]
+                    J[:, 0, 1] = J[:, 1, 2] = self.unit
+                else:  # canvas = proj(A (I + V) q): the projection's derivative, through A, times dV q
+                    C = np.zeros((len(r), 3, 3))
+                    C[:, 0, :], C[:, 1, :], C[:, 2, :2] = v[n, 0:3], v[n, 3:6], v[n, 6:8]
+                    C += np.eye(3)
+                    y = np.einsum("nij,njk,nk->ni", A, C, q)
+                    P = np.zeros((len(r), 2, 3))
+                    P[:, 0, 0] = P[:, 1, 1] = 1.0 / y[:, 2]
+                    P[:, :, 2] = -y[:, :2] / y[:, 2:] ** 2
+                    PA = np.einsum("nij,njk->nik", P, A)
+                    J[:, :, 0:3] = PA[:, :, 0:1] * q[:, None, :]
+                    J[:, :, 3:6] = PA[:, :, 1:2] * q[:, None, :]
+                    J[:, :, 6:8] = PA[:, :, 2:3] * q[:, None, :2]
+                rows.append(np.broadcast_to((2 * r)[:, None, None] + np.arange(2)[None, :, None], J.shape).ravel())
+                cols.append(np.broadcast_to((n * d)[:, None, None] + np.arange(d)[None, None, :], J.shape).ravel())
+                vals.append((J * w[:, None, None]).ravel())
+            if prior_J is not None:
+                rows.append(prior_J[0]), cols.append(prior_J[1]), vals.append(prior_J[2])
+            return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(n_rows, d * len(act))).tocsr()
+
+        return residuals, jacobian, owner
