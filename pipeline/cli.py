@@ -26,6 +26,11 @@ def _sets(p: argparse.ArgumentParser) -> None:
                    help="a stage parameter (repeatable), e.g. --set register.search=diamond")
 
 
+def _graph_opt(p: argparse.ArgumentParser, default: str = "pipeline/default.toml") -> None:
+    p.add_argument("--graph", metavar="FILE.toml", help=f"the dataflow graph: stages and their wiring (default: "
+                                                         f"{default})")
+
+
 def _view_opt(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view", metavar="HOST:PORT", help="start `flapstitch view` alongside, listening there")
 
@@ -40,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
                                   "or an MCAP recording")
     p.add_argument("-o", "--out", required=True, help="output folder")
     p.add_argument("--run", default="stitch", help="run name in the key space (default: stitch)")
+    _graph_opt(p)
     _sets(p)
 
     p.add_argument("--fps", type=float, help="frame rate that stamps an image folder (capture.fps)")
@@ -59,8 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="re-run stages on a recording's messages (optionally verify bit for bit)")
     p.add_argument("file", help="recording.mcap")
     p.add_argument("-o", "--out", required=True, help="output folder")
-    p.add_argument("--from", dest="from_stage", default="denoise",
-                   help="first stage to run again (default denoise: capture's frames are re-published)")
+    p.add_argument("--from", dest="from_stage",
+                   help="first stage to run again (default: the first after the sources, whose recorded frames "
+                        "are re-published)")
+    _graph_opt(p, "the recording's own graph")
     p.add_argument("--rate", default="max", help="pace by capture stamps at this factor (1 = real time) or max")
     p.add_argument("--verify", action="store_true", help="compare every regenerated message with the recording")
     p.add_argument("--variant", help="which variant of the recording to replay, if it holds several")
@@ -107,7 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     _force(p, "replace an earlier flight in the folder")
 
     p = sub.add_parser("stage", help="run one stage process connected to a router")
-    p.add_argument("name", help="capture, denoise, register, fuse, mosaic, or module:Class")
+    p.add_argument("name", help="the stage's name in the graph (capture, denoise, register, fuse, mosaic, ...) "
+                                "or module:Class")
+    p.add_argument("--impl", help="its implementation, module:Class (default: the built-in stage of that name)")
+    p.add_argument("--input", action="append", default=[], metavar="PORT=STAGE/OUTPUT",
+                   help="what an input port takes (repeatable; default: the default graph's wiring)")
     p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"router endpoint (default {DEFAULT_CONNECT})")
     p.add_argument("--zenoh-config", help="JSON5 Zenoh config file (credentials, TLS, ...)")
     p.add_argument("--run", default="demo")
@@ -193,7 +205,7 @@ def cmd_stitch(a: argparse.Namespace) -> int:
     sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps is not None else []) + \
         ([f"capture.attitude={a.attitude}"] if a.attitude else [])
     summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances),
-                     force=a.force, rate=_rate(a.rate), live=a.live, view=a.view)
+                     force=a.force, rate=_rate(a.rate), live=a.live, view=a.view, graph_file=a.graph)
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
@@ -207,32 +219,33 @@ def cmd_stage(a: argparse.Namespace) -> int:
 
     import zenoh
 
+    from pipeline.graph import node_of
     from pipeline.keys import Namespace
     from pipeline.params import parse_sets, resolve
     from pipeline.session import open_when_up
     from pipeline.stage import StageContext, StageRunner
-    from stages.registry import load
 
     cv2.setNumThreads(1)  # determinism: results must not depend on OpenCV's thread pool
     zenoh.init_log_from_env_or("warn")  # lost links and leases belong in the stage's log
-    cls, impl = load(a.name)
-    values = parse_sets(a.set, [cls.name])
-    params = resolve(cls.name, cls.Params, values.get(cls.name, {}))
+    node = node_of(a.name, a.impl, a.input)
+    cls, impl, name = node.cls, node.impl, node.name
+    values = parse_sets(a.set, [name])
+    params = resolve(name, cls.Params, values.get(name, {}))
     if not 0 <= a.index < a.instances:
         raise UserError(f"--index {a.index} must be in 0..{a.instances - 1}")
     if a.instances > 1 and not cls.shardable:
-        raise UserError(f"stage {cls.name} is sequential and cannot run as {a.instances} instances")
+        raise UserError(f"stage {name} is sequential and cannot run as {a.instances} instances")
     ns = Namespace(a.run, a.variant)
     instance = a.instance or str(a.index)
     ctx = StageContext(ns=ns, input_ns=ns.with_variant(a.input_variant or a.variant), instance=instance,
-                       index=a.index, count=a.instances, log_prefix=f"{cls.name}[{instance}]: ")
+                       index=a.index, count=a.instances, log_prefix=f"{name}[{instance}]: ")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     session = open_when_up("client", [a.connect], ctx.log, stop, config_file=a.zenoh_config)
     if session is None:
         return 0
-    runner = StageRunner(cls, params, session, ctx, impl=impl, wait_for=[s for s in a.wait_for.split(",") if s],
+    runner = StageRunner(cls, params, session, ctx, impl=impl, name=name, inputs=node.inputs, wait_for=[s for s in a.wait_for.split(",") if s],
                          resume=a.resume, state_dir=a.state_dir, restarts=a.restarts, rate=a.rate, live=a.live,
                          linger=a.linger)
     runner.stop = stop
@@ -243,16 +256,14 @@ def cmd_stage(a: argparse.Namespace) -> int:
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
-    from pipeline.params import parse_sets
     from pipeline.replay import replay
-    from stages.registry import ORDER
-    summary, code = replay(a.file, a.out, from_stage=a.from_stage, rate=a.rate, sets=parse_sets(a.set, ORDER),
+    summary, code = replay(a.file, a.out, from_stage=a.from_stage, rate=a.rate, sets=a.set,
                            verify=a.verify, variant=a.variant, record=a.record, force=a.force,
-                           instances=_instances(a.instances), allow_partial=a.allow_partial)
+                           instances=_instances(a.instances), allow_partial=a.allow_partial, graph_file=a.graph)
     print(f"replayed {summary['frames_in']} frames from {a.file}: placed {summary['frames_placed']} "
           f"({summary['frames_failed']} failed) in {summary['wall_s']:.1f} s")
     print(f"mosaic: {Path(a.out) / 'mosaic.png'}")
-    mosaic = summary["stages"].get("mosaic/0", {}).get("counters", {})
+    mosaic = next((v["counters"] for v in summary["stages"].values() if "compare_moved" in v["counters"]), {})
     if (Path(a.out) / "compare.png").is_file() and "compare_moved" in mosaic:
         print(f"compare: {Path(a.out) / 'compare.png'} ({mosaic['compare_moved']} frames placed more than 1 px "
               f"from the recorded run, at most {mosaic['compare_max_px']} px)")

@@ -7,6 +7,7 @@ slows it. ``flapstitch status`` and ``flapstitch view`` show the same ``snapshot
 """
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections import deque
@@ -15,9 +16,9 @@ from typing import Any, Callable
 
 import zenoh
 
+from pipeline.graph import load as load_graph
 from pipeline.keys import ROOT
 from schemas import DecodeError, ErrorReport, StageStatus, decode
-from stages.registry import ORDER
 
 LOSS_COUNTERS = ("missing", "skipped", "dropped", "lost")  # frames a stage instance could not have
 FPS_WINDOW_S = 5.0
@@ -85,8 +86,14 @@ def _parse(key: str) -> tuple[str, str, list[str]] | None:
 
 
 def stage_rank(stage: str) -> tuple[int, str]:
-    """Pipeline order: the known stages first, in dataflow order, then any other by name."""
-    return (ORDER.index(stage) if stage in ORDER else len(ORDER), stage)
+    """Pipeline order: the default graph's stages first, in dataflow order, then any other by name."""
+    order = _default_order()
+    return (order.index(stage) if stage in order else len(order), stage)
+
+
+@functools.cache
+def _default_order() -> list[str]:
+    return load_graph().names
 
 
 class Health:

@@ -17,10 +17,14 @@ A launch file::
     [router]                       # optional: run a router here too
     config = "deploy/ground-router.json5"         # and/or listen = ["tcp/0.0.0.0:7447"]
 
-    [stages.register]
+    [stages.register]              # the stages this launcher starts, of the graph
     instances = 2                  # shardable stages only
     impl = "stages.register.stage:RegisterStage"  # optional: another implementation (A/B)
     set = { search = "diamond", block = 16 }      # "{out}" in a value is the run's output folder
+
+    [graph]                        # optional: the dataflow graph, as in a graph file (pipeline/graph.py);
+    base = "default"               # or pipeline.graph = "FILE.toml" (beside the launch file); default:
+    sharpen = { impl = "sharpen:Sharpen", splice = "denoise/frame" }   # pipeline/default.toml
 """
 from __future__ import annotations
 
@@ -44,14 +48,13 @@ from pipeline.recorder import Recorder
 from pipeline.session import open_when_up
 from pipeline.tap import Tap
 from pipeline.view import start_view, stop_view
-from stages.registry import ORDER, load
+from pipeline.graph import Graph, Node, lean_skip, load as load_graph, parse as parse_graph
 
-SECTIONS = {"pipeline", "router", "stages"}
+SECTIONS = {"pipeline", "router", "stages", "graph"}
 PIPELINE_KEYS = {"run", "variant", "input_variant", "connect", "zenoh_config", "max_restarts", "log_dir", "out",
-                 "record", "stall_s"}
+                 "record", "stall_s", "graph"}
 ROUTER_KEYS = {"config", "listen"}
 STAGE_KEYS = {"instances", "impl", "set", "wait_for", "connect"}
-LEAN_SKIP = ("/denoise/frame", "/fuse/frame")
 
 
 @dataclass
@@ -59,7 +62,7 @@ class StageSpec:
     """One stage of a launch file: what to start for a run, ``instances`` times."""
 
     name: str
-    impl: str
+    node: Node
     values: dict[str, Any]
     instances: int
     wait_for: list[str] | None
@@ -81,6 +84,7 @@ class Plan:
     record: str = "full"
     stall_s: float = 20.0
     zenoh_config: str | None = None  # the launcher's own session (recorder, progress) logs in as its stages do
+    graph: Graph = field(default_factory=load_graph)
 
     @property
     def serves(self) -> bool:
@@ -99,7 +103,8 @@ class Plan:
             values = {k: v.replace("{out}", str(out or ".")) if isinstance(v, str) else v
                       for k, v in spec.values.items()}
             for i in range(spec.instances):
-                cmd = stage_command(spec.impl, connect=spec.connect, ns=ns, input_variant=self.input_variant,
+                cmd = stage_command(spec.name, node=spec.node, connect=spec.connect, ns=ns,
+                                    input_variant=self.input_variant,
                                     instance=str(i), index=i, count=spec.instances, values=values,
                                     wait_for=spec.wait_for, config=spec.config,
                                     state_dir=(out or logs or Path(".")) / ".state")
@@ -157,14 +162,25 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
         listen = r.get("listen") or ([] if "config" in r else [connect.replace("127.0.0.1", "0.0.0.0")])
         for ep in listen:
             plan.router += ["--listen", str(ep)]
-    stages = _check_keys("stages", doc.get("stages", {}), set(ORDER))
+    if "graph" in doc and "graph" in pipe:
+        raise UserError(f"launch file {file}: give the graph once, as [graph] or as pipeline.graph")
+    if "graph" in pipe:
+        plan.graph = load_graph(_beside(path, pipe["graph"]))
+    elif "graph" in doc:
+        plan.graph = parse_graph(_check_keys("graph", doc["graph"], set(doc["graph"])), f"{file} [graph]", path.resolve().parent)
+    stages = _check_keys("stages", doc.get("stages", {}), set(plan.graph.names))
     overrides = parse_sets(sets, list(stages))
-    names = [s for s in ORDER if s in stages]
-    counts = {s: _instances(s, _check_keys(f"stages.{s}", stages[s], STAGE_KEYS)) for s in names}
+    for name in stages:
+        impl = _check_keys(f"stages.{name}", stages[name], STAGE_KEYS).get("impl")
+        if impl is not None:
+            plan.graph = plan.graph.with_impl(name, str(impl), path.resolve().parent)
+    names = [s for s in plan.graph.names if s in stages]
+    counts = {s: _instances(s, stages[s]) for s in names}
     config = plan.zenoh_config = _beside(path, pipe["zenoh_config"]) if "zenoh_config" in pipe else None
     for name in names:
         spec = stages[name]
-        cls, impl = load(str(spec.get("impl", name)))
+        node = plan.graph[name]
+        cls = node.cls
         values = dict(spec.get("set", {}))
         values.update(overrides.get(name, {}))
         resolve(name, cls.Params, {k: v.replace("{out}", ".") if isinstance(v, str) else v for k, v in values.items()})
@@ -173,7 +189,7 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
             raise UserError(f"stages.{name}.instances = {n}: stage {name} is sequential, run one instance")
         wait_for = spec.get("wait_for", [f"{s}/{i}" for s in names if s != name for i in range(counts[s])]
                             if not cls.inputs else None)  # every instance, so none misses the first frames
-        plan.specs.append(StageSpec(name, str(spec.get("impl", name)), values, n, wait_for,
+        plan.specs.append(StageSpec(name, node, values, n, wait_for,
                                     str(spec.get("connect", connect)), config))
     if not plan.specs and not plan.router:
         raise UserError(f"launch file {file} starts nothing: add a [router] or [stages.<name>] table")
@@ -224,9 +240,11 @@ class Flight:
         self.stall_s = plan.stall_s
         self.t0 = time.monotonic()
         self.sup = Supervisor(plan.max_restarts, lambda text: say(f"{self._label}{text}"))
-        self.watch = Watch(self.ns)
-        self.recorder = Recorder(self.out / "recording.mcap", skip=LEAN_SKIP if plan.record == "lean" else ()) \
-            if self.out and plan.record != "off" else None
+        self.watch = Watch(self.ns, plan.graph)
+        self.recorder = Recorder(self.out / "recording.mcap", skip=lean_skip(plan.graph)
+                                 if plan.record == "lean" else ()) if self.out and plan.record != "off" else None
+        if self.recorder:
+            self.recorder.add_metadata("graph", {"toml": plan.graph.dump()})
         self.tap = Tap(session, run_wildcard(run), self._on_message) if session is not None else None
         self.failed = False
         self._shown = -1

@@ -38,7 +38,7 @@ def check_sizes(params: dict[str, msgspec.Struct], size: tuple[int, int] | None)
         return
     w, h = size
     reg: Any = params.get("register")
-    if reg is not None:
+    if reg is not None and hasattr(reg, "work_width"):
         ww, wh = _work_size(size, reg.work_width)
         blocks = (ww // reg.block) * (wh // reg.block)
         if blocks < reg.min_blocks:
@@ -52,16 +52,17 @@ def check_sizes(params: dict[str, msgspec.Struct], size: tuple[int, int] | None)
             raise UserError(f"register.range={reg.range} with register.block={reg.block} searches beyond the "
                             f"{ww}x{wh} frame; give a range of at most {max(1, (min(ww, wh) - reg.block) // 2)}")
     mos: Any = params.get("mosaic")
-    if mos is not None and mos.scale > 0 and min(w, h) * mos.scale < 8:
+    if mos is not None and getattr(mos, "scale", 0) > 0 and min(w, h) * mos.scale < 8:
         raise UserError(f"mosaic.scale={mos.scale:g} draws the {w}x{h} frames {w * mos.scale:.1f}x{h * mos.scale:.1f} "
                         f"px; give at least {8 / min(w, h):.3g}, or 0 (automatic)")
 
 
-def check_instances(instances: dict[str, int], stages: list[str]) -> None:
-    """``--instances STAGE=N`` names a stage of the run that can share its seqs."""
-    from stages.registry import load
+def check_instances(instances: dict[str, int], graph: Any, names: list[str] | None = None) -> None:
+    """``--instances STAGE=N`` names a stage of the run (of ``graph``, among ``names`` if given) that can
+    share its seqs."""
+    stages = names if names is not None else graph.names
     for name, n in instances.items():
         if name not in stages:
             raise UserError(f"--instances {name}={n}: {name} is not a stage of this run ({', '.join(stages)})")
-        if n > 1 and not load(name)[0].shardable:
+        if n > 1 and not graph[name].cls.shardable:
             raise UserError(f"--instances {name}={n}: {name} is sequential and runs as one instance")

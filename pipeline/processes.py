@@ -34,12 +34,14 @@ def set_items(stage: str, values: dict[str, Any]) -> list[str]:
     return out
 
 
-def stage_command(name: str, *, connect: str, ns: Namespace, input_variant: str | None = None,
+def stage_command(name: str, *, connect: str, ns: Namespace, node: Any = None, input_variant: str | None = None,
                   instance: str = "0", index: int = 0, count: int = 1, values: dict[str, Any] | None = None,
                   wait_for: list[str] | None = None, config: str | None = None, state_dir: Path | None = None,
                   rate: float | None = None, live: bool = False, linger: bool = True) -> list[str]:
     cmd = [sys.executable, "-m", "pipeline.cli", "stage", name, "--connect", connect, "--run", ns.run,
            "--variant", ns.variant, "--instance", instance, "--index", str(index), "--instances", str(count)]
+    if node is not None:  # a graph's node (pipeline.graph.Node): its implementation and wiring
+        cmd += ["--impl", node.impl] + [x for item in node.wiring() for x in ("--input", item)]
     if input_variant:
         cmd += ["--input-variant", input_variant]
     if wait_for:

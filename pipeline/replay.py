@@ -1,10 +1,12 @@
 """``flapstitch replay FILE -o OUT``: re-publish a recording's upstream messages into fresh downstream
 stages, write the outputs of a run, and (``--verify``) compare every regenerated message with the recorded one.
 
-``--from STAGE`` names the first stage that runs again (default ``denoise``): the recorded outputs of the
-stages before it (for the default, capture's frames and attitude) are re-published, in recorded order, paced
+``--from STAGE`` names the first stage that runs again (default: the first after the sources): the recorded
+outputs of the stages before it in the graph's order (for the default graph, capture's frames and attitude)
+are re-published, in recorded order, paced
 by their capture stamps (``--rate R``) or as fast as the pipeline takes them (``--rate max``), never more
 than a window of frames ahead of the mosaic, so nothing is lost either way.
+The graph is the recording's own (kept in its metadata), or ``--graph FILE``.
 """
 from __future__ import annotations
 
@@ -21,31 +23,44 @@ from pipeline.errors import UserError
 from pipeline.keys import Namespace
 from pipeline.limits import check_finite, check_instances, check_sizes
 from pipeline.outputs import prepare_dir
-from pipeline.params import resolve
+from pipeline.params import parse_sets, resolve
 from pipeline.recording import Recorded, Recording, read
 from pipeline.stitch import Watch, run_pipeline
 from pipeline.transport import stream_publisher
-from schemas import DecodeError, EndOfStream, Frame, StageStatus, decode, decode_any, encode
-from stages.registry import ORDER, load
+from schemas import DecodeError, EndOfStream, StageStatus, decode, decode_any, encode
+from pipeline.graph import Graph, load as load_graph, parse as parse_graph
 
 WINDOW = 128
 FEED_DEPTH = 512  # the recorded messages kept for recovery: deeper than WINDOW plus a stage's memory
 
 
-def _parse_topic(topic: str) -> tuple[str, str, str, str] | None:
+def _parse_topic(topic: str, graph: Graph) -> tuple[str, str, str, str] | None:
     """(run, variant, stage, output) of a stream key ``fs/run/variant/stage/output``; None otherwise."""
     parts = topic.split("/")
-    if len(parts) != 5 or parts[0] != "fs" or parts[3] not in ORDER:
+    if len(parts) != 5 or parts[0] != "fs" or parts[3] not in graph:
         return None
     return parts[1], parts[2], parts[3], parts[4]
 
 
-def namespace_of(rec: Recording, variant: str | None) -> Namespace:
-    found = {(p[0], p[1]) for m in rec.messages if (p := _parse_topic(m.topic)) and p[2] == "capture"}
+def recorded_graph(rec: Recording, file: str | None) -> Graph:
+    """``--graph FILE``, else the graph the recording was made with, else the default graph."""
+    if file is not None:
+        return load_graph(file)
+    text = rec.metadata.get("graph", {}).get("toml")
+    if text is None:
+        return load_graph()
+    import tomllib
+    return parse_graph(tomllib.loads(text), f"{rec.path} (its recorded graph)")
+
+
+def namespace_of(rec: Recording, variant: str | None, graph: Graph) -> Namespace:
+    sources = {n.name for n in graph.sources}
+    found = {(p[0], p[1]) for m in rec.messages if (p := _parse_topic(m.topic, graph)) and p[2] in sources}
     if variant:
         found = {f for f in found if f[1] == variant}
     if not found:
-        raise UserError(f"{rec.path} holds no capture messages" + (f" of variant {variant}" if variant else "")
+        raise UserError(f"{rec.path} holds no messages of {', '.join(sorted(sources))}"
+                        + (f" of variant {variant}" if variant else "")
                         + (f" (reading stopped early: {rec.stopped})" if rec.stopped else ""))
     if len(found) > 1:
         raise UserError(f"{rec.path} holds several pipelines ({', '.join(sorted('/'.join(f) for f in found))}); "
@@ -53,36 +68,40 @@ def namespace_of(rec: Recording, variant: str | None) -> Namespace:
     return Namespace(*found.pop())
 
 
-def stage_values(rec: Recording, stages: list[str], sets: dict[str, dict[str, Any]], out: Path
+def stage_values(rec: Recording, graph: Graph, stages: list[str], sets: dict[str, dict[str, Any]], out: Path
                  ) -> dict[str, dict[str, Any]]:
-    """The recorded configuration of each stage to re-run, with ``--set`` on top, validated."""
+    """The recorded configuration of each stage to re-run, with ``--set`` on top, validated;
+    ``output_dir`` is ``out``, and ``compare_with`` the recorded run's folder if its outputs are beside it."""
     configs = rec.configs()
     values: dict[str, dict[str, Any]] = {}
     for stage in stages:
-        recorded = configs.get(f"{stage}/0", {}).get("config")
-        vals = json.loads(recorded) if recorded else {}
+        recorded = configs.get(f"{stage}/0", {})
+        vals = json.loads(recorded["config"]) if recorded.get("config") else {}
+        fields = graph[stage].cls.Params.__struct_fields__
+        vals = {k: v for k, v in vals.items() if k in fields}  # another implementation may take others
         vals.update(sets.get(stage, {}))
-        if stage == "mosaic":
+        if "output_dir" in fields:
             vals["output_dir"] = str(out)
+        if "compare_with" in fields and "compare_with" not in sets.get(stage, {}):
             run = Path(rec.path).parent  # the recorded run's own outputs, if they are beside it: an A/B picture
-            if "compare_with" not in sets.get("mosaic", {}):
-                vals["compare_with"] = str(run) if (run / "transforms.jsonl").is_file() and \
-                    (run / "mosaic.png").is_file() and run.resolve() != out.resolve() else ""
-        resolve(stage, load(stage)[0].Params, vals)
+            vals["compare_with"] = str(run) if (run / "transforms.jsonl").is_file() and \
+                (run / "mosaic.png").is_file() and run.resolve() != out.resolve() else ""
+        resolve(stage, graph[stage].cls.Params, vals)
         values[stage] = vals
     return values
 
 
-def upstream_messages(rec: Recording, ns: Namespace, upstream: list[str]) -> tuple[list[Recorded], int]:
+def upstream_messages(rec: Recording, ns: Namespace, graph: Graph, upstream: list[str]
+                      ) -> tuple[list[Recorded], int]:
     """The recorded stream messages of ``upstream`` stages, cut to the seqs every stream holds (a file cut
     short by a crash replays its complete prefix), and that prefix's length."""
     chosen, streams = [], {}
     for m in rec.messages:
-        p = _parse_topic(m.topic)
+        p = _parse_topic(m.topic, graph)
         if p is None or (p[0], p[1]) != (ns.run, ns.variant) or p[2] not in upstream or p[3] == "eos":
             continue
         chosen.append(m)
-        if p[3] == load(p[2])[0].stream_output:
+        if p[3] == graph[p[2]].cls.stream_output:
             streams.setdefault(m.topic, set()).add(m.sequence)
     if not streams:
         raise UserError(f"{rec.path} holds no recorded output of {', '.join(upstream)} to replay"
@@ -91,21 +110,22 @@ def upstream_messages(rec: Recording, ns: Namespace, upstream: list[str]) -> tup
     return sorted((m for m in chosen if m.sequence < n), key=lambda m: m.log_time), n
 
 
-def missing_inputs(rec: Recording, ns: Namespace, upstream: list[str], downstream: list[str]) -> list[str]:
+def missing_inputs(rec: Recording, ns: Namespace, graph: Graph, upstream: list[str], downstream: list[str]
+                   ) -> list[str]:
     """The recorded outputs (``stage/output``) that the re-run stages take from ``upstream`` but the
     recording lacks (a lean recording leaves the images after capture out)."""
     topics = {m.topic for m in rec.messages}
-    need = {(inp.stage, inp.output) for stage in downstream for inp in load(stage)[0].inputs if inp.stage in upstream}
+    need = {(inp.stage, inp.output) for stage in downstream for inp in graph[stage].inputs if inp.stage in upstream}
     return sorted(f"{s}/{o}" for s, o in need if ns.key(s, o) not in topics)
 
 
-def promised(rec: Recording, ns: Namespace, upstream: list[str]) -> int | None:
+def promised(rec: Recording, ns: Namespace, graph: Graph, upstream: list[str]) -> int | None:
     """How many frames the recording says its ``upstream`` stages sent: the largest of their ends of stream,
     of the file summary's message counts of their stream outputs and of their last heartbeats' ``processed``
     counters (summed over instances); None if it says nothing."""
     counts = []
     for stage in upstream:
-        counts.append(rec.counts.get(ns.key(stage, load(stage)[0].stream_output)))
+        counts.append(rec.counts.get(ns.key(stage, graph[stage].cls.stream_output)))
         processed: dict[str, int] = {}
         for m in rec.messages:
             if m.topic == ns.key(stage, "eos"):
@@ -179,7 +199,8 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
     return f"{path or '.'}: {a!r} vs {b!r}"
 
 
-def compare(old: Recording, new: Recording, stages: list[str], n: int, with_eos: bool = True) -> dict[str, Any]:
+def compare(old: Recording, new: Recording, graph: Graph, stages: list[str], n: int, with_eos: bool = True
+            ) -> dict[str, Any]:
     """Compare the regenerated stream messages of ``stages`` (seq < n) with the recorded ones, on the topics
     the recording holds: how many were compared, which topics differ (and in how many messages), and the
     first difference (topic, seq, field). Ends of stream are compared by the length they announce
@@ -189,7 +210,7 @@ def compare(old: Recording, new: Recording, stages: list[str], n: int, with_eos:
         instance: the instance count of a replay need not be the recorded one's)."""
         out: dict[tuple[str, int], Any] = {}
         for m in rec.messages:
-            p = _parse_topic(m.topic)
+            p = _parse_topic(m.topic, graph)
             if p and p[2] in stages and p[3] == "eos" and with_eos:
                 try:
                     count = decode(m.data, EndOfStream).count
@@ -203,7 +224,7 @@ def compare(old: Recording, new: Recording, stages: list[str], n: int, with_eos:
     topics = {k[0] for k in a}
     differing: dict[str, int] = {}
     first = ""
-    for key in sorted(a, key=lambda k: (k[1] if k[1] >= 0 else n, ORDER.index(k[0].split("/")[3]), k[0])):
+    for key in sorted(a, key=lambda k: (k[1] if k[1] >= 0 else n, graph.names.index(k[0].split("/")[3]), k[0])):
         topic, seq = key
         where = f"{topic} seq {seq}"
         if a[key] == b.get(key):
@@ -231,14 +252,12 @@ def compare(old: Recording, new: Recording, stages: list[str], n: int, with_eos:
     return {"compared": len(a), "differing_topics": differing, "first_difference": first or None}
 
 
-def replay(file: str, out: str, *, from_stage: str = "denoise", rate: str = "max",
-           sets: dict[str, dict[str, Any]] | None = None, verify: bool = False, variant: str | None = None,
+def replay(file: str, out: str, *, from_stage: str | None = None, rate: str = "max",
+           sets: list[str] | None = None, verify: bool = False, variant: str | None = None,
            record: str = "full", force: bool = False, instances: dict[str, int] | None = None,
-           allow_partial: bool = False) -> tuple[dict[str, Any], int]:
+           allow_partial: bool = False, graph_file: str | None = None) -> tuple[dict[str, Any], int]:
     """Replay ``file`` into ``out``; the summary and the exit code (1: verify found a difference, or the
     recording is incomplete and ``allow_partial`` was not given)."""
-    if from_stage not in ORDER[1:]:
-        raise UserError(f"--from {from_stage}: the first stage to run again is one of {', '.join(ORDER[1:])}")
     try:
         speed = None if rate == "max" else float(rate)
     except ValueError:
@@ -248,48 +267,57 @@ def replay(file: str, out: str, *, from_stage: str = "denoise", rate: str = "max
     if verify and record == "off":
         raise UserError("--verify compares the new recording with the old one: give --record full or lean")
     rec = read(file)
-    ns = namespace_of(rec, variant)
-    i = ORDER.index(from_stage)
-    upstream, downstream = ORDER[:i], ORDER[i:]
-    check_instances(instances or {}, downstream)
-    lacking = missing_inputs(rec, ns, upstream, downstream)
+    graph = recorded_graph(rec, graph_file)
+    order = graph.names  # the sources first
+    rerun = order[len(graph.sources):]
+    from_stage = from_stage or rerun[0]
+    if from_stage not in rerun:
+        raise UserError(f"--from {from_stage}: the first stage to run again is one of {', '.join(rerun)}")
+    parsed = parse_sets(sets, order)
+    ns = namespace_of(rec, variant, graph)
+    i = order.index(from_stage)
+    upstream, downstream = order[:i], order[i:]
+    check_instances(instances or {}, graph, downstream)
+    lacking = missing_inputs(rec, ns, graph, upstream, downstream)
     if lacking:
-        usable = next((s for s in reversed(ORDER[1:i]) if not missing_inputs(rec, ns, ORDER[:ORDER.index(s)],
-                                                                            ORDER[ORDER.index(s):])), None)
+        usable = next((s for s in reversed(rerun[:rerun.index(from_stage)])
+                       if not missing_inputs(rec, ns, graph, order[:order.index(s)], order[order.index(s):])), None)
         raise UserError(f"{file} holds no {' or '.join(lacking)} messages, which --from {from_stage} replays "
-                        "(a lean recording leaves the images after capture out)"
+                        "(a lean recording leaves the images after the source out)"
                         + (f"; replay --from {usable}" if usable else ""))
     out_dir = Path(out).resolve()
-    values = stage_values(rec, downstream, sets or {}, out_dir)
-    params = {stage: resolve(stage, load(stage)[0].Params, values[stage]) for stage in downstream}
+    values = stage_values(rec, graph, downstream, parsed, out_dir)
+    params = {stage: resolve(stage, graph[stage].cls.Params, values[stage]) for stage in downstream}
     for stage, p in params.items():
         check_finite(stage, p)
-    check_sizes(params, first_size(rec, ns))
-    msgs, n = upstream_messages(rec, ns, upstream)
-    gap = partial(rec, n, promised(rec, ns, upstream))
+    check_sizes(params, first_size(rec, ns, graph))
+    msgs, n = upstream_messages(rec, ns, graph, upstream)
+    gap = partial(rec, n, promised(rec, ns, graph, upstream))
     prepare_dir(out, force, keep=(Path(file),))
-    summary = run_pipeline(values, out_dir, ns=ns, label="replay", expected=n, record=record, instances=instances,
-                           feed=make_feed(msgs, n, upstream, ns, speed),
+    summary = run_pipeline(values, out_dir, graph=graph, ns=ns, label="replay", expected=n, record=record,
+                           instances=instances, feed=make_feed(msgs, n, upstream, ns, speed),
                            meta={"command": "replay", "source": str(file), "from": from_stage, "rate": rate,
-                                 "sets": json.dumps(sets or {}), "version": __version__})
+                                 "sets": json.dumps(parsed), "graph": graph.origin, "version": __version__})
     summary.update(source=str(file), replayed_from=from_stage, rate=rate, frames_in=n,
                    recording_complete=rec.complete, partial=gap)
     code = 0
     if verify:
-        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), downstream, n, with_eos=gap is None)
+        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), graph, downstream, n,
+                                    with_eos=gap is None)
         code = 1 if summary["verify"]["first_difference"] or (gap and not allow_partial) else 0
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, code
 
 
-def first_size(rec: Recording, ns: Namespace) -> tuple[int, int] | None:
-    """(width, height) of the recording's first capture frame with an image."""
+def first_size(rec: Recording, ns: Namespace, graph: Graph) -> tuple[int, int] | None:
+    """(width, height) of the recording's first source frame with an image."""
+    keys = {ns.key(n.name, n.cls.stream_output): n.cls.outputs[n.cls.stream_output] for n in graph.sources}
     for m in rec.messages:
-        if m.topic == ns.key("capture", "frame"):
+        if m.topic in keys:
             try:
-                frame = decode(m.data, Frame)
+                frame = decode(m.data, keys[m.topic])
             except DecodeError:
                 continue
-            if frame.image is not None:
+            if getattr(frame, "image", None) is not None:
                 return frame.image.width, frame.image.height
     return None

@@ -19,10 +19,11 @@ import queue
 import sys
 import threading
 import time
+import typing
 from pathlib import Path
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Any, ClassVar, Iterable, Iterator
+from typing import Any, ClassVar, Iterable, Iterator, Literal
 
 import msgspec
 import numpy as np
@@ -41,12 +42,21 @@ Output = tuple[str, Message]
 
 @dataclass(frozen=True)
 class Input:
-    """One input of a stage: the ``output`` of upstream ``stage``, decoded as ``type``."""
+    """One wired input port: port ``name`` takes the ``output`` of upstream ``stage``, decoded as ``type``."""
 
     name: str
     stage: str
     output: str
     type: type[Message]
+
+
+class InputError(ValueError):
+    """An input the adapter cannot use (an image that does not decode, a frame that has none): the runner
+    emits the stage's failed output for that seq with this reason."""
+
+
+class NoParams(msgspec.Struct, forbid_unknown_fields=True):
+    """The parameters of a stage that has none."""
 
 
 @dataclass
@@ -75,20 +85,41 @@ class StageContext:
         print(f"{self.log_prefix}{text}", file=sys.stderr, flush=True)
 
 
+Role = Literal["source", "transform", "sink"]
+
+
 class Stage:
     """Base of stage adapters: decode-free, encode-free glue between messages and a pure algorithm core.
 
-    A transform stage implements ``process`` (called once per seq, in seq order, with every input present
-    unless upstream lost it) and optionally ``finish``; a source stage implements ``produce``.
+    A stage declares typed ports (``inputs``, ``outputs``: name -> message type) and a role, never its
+    neighbours: the graph (``pipeline.graph``) wires ports. The runner handles the rest of the stream:
+
+    - ``process(seq, inputs)`` is called in seq order for every seq this instance owns whose inputs all
+      arrived; it yields ``(output, message)`` pairs, one of them on ``stream_output``.
+    - ``observe(seq, inputs)`` (optional) sees the complete seqs other instances own (shards), and the seqs a
+      restart re-observes: for adapters that keep history.
+    - a seq whose input never arrived, or whose ``process`` raises ``InputError`` (``stages.imagemsg``'s
+      ``ImageError`` is one), gets ``failed(seq, inputs, reason)`` instead, built from the stream output type.
+
+    A source implements ``produce`` instead; a live one (a camera, ``live``) also ``dropped``.
     """
 
-    name: ClassVar[str]
-    Params: ClassVar[type[msgspec.Struct]]
-    inputs: ClassVar[tuple[Input, ...]] = ()
+    name: ClassVar[str] = ""        # the node name when a graph does not give one (the class name otherwise)
+    role: ClassVar[Role] = "transform"   # "source" when there are no inputs
+    Params: ClassVar[type[msgspec.Struct]] = NoParams
+    inputs: ClassVar[dict[str, type[Message]]] = {}
     outputs: ClassVar[dict[str, type[Message]]] = {}
-    stream_output: ClassVar[str] = ""
+    stream_output: ClassVar[str] = ""    # the output with one message per seq; default: the only output
     shardable: ClassVar[bool] = False
     live: bool = False  # a source that cannot wait (a camera): the runner drops what has no room, via dropped()
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        cls.name = cls.__dict__.get("name") or cls.__name__.lower()
+        if not cls.inputs:
+            cls.role = "source"
+        if not cls.stream_output and len(cls.outputs) == 1:
+            cls.stream_output = next(iter(cls.outputs))
 
     def __init__(self, params: Any, ctx: StageContext) -> None:
         self.params = params
@@ -99,6 +130,11 @@ class Stage:
     def preflight(cls, params: Any) -> int | None:
         """Check what can be checked before the pipeline starts (raise ValueError saying what is wrong);
         a source returns how many frames it expects, if it knows."""
+        return None
+
+    @classmethod
+    def frame_size(cls, params: Any) -> tuple[int, int] | None:
+        """A source: the (width, height) of its first frame, if it can tell before it starts."""
         return None
 
     @classmethod
@@ -122,8 +158,16 @@ class Stage:
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
 
-    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
+    def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
         raise TypeError(f"{type(self).__name__} is a source; it has no process()")
+
+    def observe(self, seq: int, inputs: dict[str, Message]) -> None:
+        """A complete seq another instance computes (or a restart re-observes): keep history, emit nothing."""
+
+    def failed(self, seq: int, inputs: dict[str, Message], reason: str) -> Message:
+        """The stream output for a seq that cannot be computed (counted as ``failed``)."""
+        self.count("failed")
+        return failed_message(self.outputs[self.stream_output], seq, inputs, reason)
 
     def produce(self, stop: threading.Event) -> Iterator[Output]:
         raise TypeError(f"{type(self).__name__} is not a source; it has no produce()")
@@ -137,6 +181,48 @@ class Stage:
 
     def close(self) -> None:
         """Release resources (files, devices); called once, also after a failure."""
+
+
+def failed_message(cls: type[Message], seq: int, inputs: dict[str, Message], reason: str) -> Message:
+    """A ``cls`` message saying seq failed: its required fields from the same-named fields (or ports) of
+    the inputs that arrived, ``status="failed"`` and ``reason``; a type that needs more is the adapter's to
+    build (override ``Stage.failed``)."""
+    values: dict[str, Any] = {"seq": seq, "status": "failed", "reason": reason}
+    for f in msgspec.structs.fields(cls):
+        if f.name in values or f.required is False:
+            continue
+        if f.name in inputs:
+            values[f.name] = inputs[f.name]
+            continue
+        have = [getattr(m, f.name) for m in inputs.values() if hasattr(m, f.name)]
+        base = typing.get_args(f.type)[0] if typing.get_origin(f.type) is typing.Annotated else f.type
+        values[f.name] = have[0] if have else {int: 0, str: "?"}.get(base)
+    try:
+        return msgspec.convert(values, cls)
+    except msgspec.ValidationError as exc:
+        raise TypeError(f"cannot build a failed {cls.__name__} ({exc}): override failed() in the stage") from None
+
+
+def call(adapter: Stage, ports: list[str], seq: int, inputs: dict[str, Message], owned: bool) -> list[Output]:
+    """The stage contract for one seq: an owned complete seq goes to ``process``, another instance's to
+    ``observe``; an owned seq with a missing input, or whose inputs the adapter cannot use (``InputError``),
+    gets the adapter's failed output instead."""
+    missing = [port for port in ports if port not in inputs]
+    if not owned:
+        if not missing:
+            try:
+                adapter.observe(seq, inputs)
+            except InputError:
+                pass  # its owner reports it
+        return []
+    if missing:
+        reason = f"input {', '.join(missing)} never arrived"
+    else:
+        try:
+            return list(adapter.process(seq, inputs))
+        except InputError as exc:
+            reason = str(exc)
+    return [(adapter.stream_output, adapter.failed(seq, inputs, reason))]
 
 
 def _common_start(seen: dict[str, set[int]]) -> int | None:
@@ -171,11 +257,17 @@ class StageRunner:
     """Runs one instance of a stage adapter on an open Zenoh session until end of stream or stop."""
 
     def __init__(self, adapter_cls: type[Stage], params: Any, session: zenoh.Session, ctx: StageContext, *,
-                 impl: str, wait_for: list[str] | None = None, heartbeat_s: float = 1.0,
+                 impl: str, name: str | None = None, inputs: tuple[Input, ...] | None = None,
+                 wait_for: list[str] | None = None, heartbeat_s: float = 1.0,
                  queue_size: int = 64, max_pending: int = 4096, resume: bool = False, window: int = 128,
                  state_dir: str | None = None, checkpoint_every: int = 64, restarts: int = 0,
                  rate: float | None = None, live: bool = False, linger: bool = False) -> None:
         self.cls = adapter_cls
+        self.name = name or adapter_cls.name  # the node's name in the graph: its key space
+        self.inputs = inputs if inputs is not None else tuple(
+            Input(port, "", "", t) for port, t in adapter_cls.inputs.items())
+        if any(not i.stage for i in self.inputs):
+            raise ValueError(f"stage {self.name}: every input port needs its wiring (pipeline.graph)")
         self.params = params
         self.session = session
         self.ctx = ctx
@@ -190,7 +282,7 @@ class StageRunner:
         # every cache reaches further back than anything a consumer can still lack: the credit window, plus
         # what a restarted consumer re-observes or replays from its last checkpoint, plus a margin
         self.depth = window + max(self.memory or 0, checkpoint_every) + 64
-        self.state_file = Path(state_dir) / f"{ctx.ns.run}.{ctx.ns.variant}.{adapter_cls.name}.{ctx.instance}.state" \
+        self.state_file = Path(state_dir) / f"{ctx.ns.run}.{ctx.ns.variant}.{self.name}.{ctx.instance}.state" \
             if state_dir else None
         self.rate = rate
         self.live = live
@@ -201,7 +293,7 @@ class StageRunner:
         self._missed = 0
         self.stop = threading.Event()
         self.queue: queue.Queue[tuple[str, Input | None, str, bytes]] = queue.Queue(maxsize=queue_size)
-        self.hash = config_hash(adapter_cls.name, impl, params)
+        self.hash = config_hash(self.name, impl, params)
         self.counters = {"received": 0, "processed": 0, "published": 0, "rejected": 0, "duplicates": 0,
                          "missing": 0}
         if restarts:
@@ -228,29 +320,29 @@ class StageRunner:
         return pub
 
     def publish(self, output: str, msg: Message) -> None:
-        self._publisher(self.ctx.ns.key(self.cls.name, output), stream=True).put(encode(msg))
+        self._publisher(self.ctx.ns.key(self.name, output), stream=True).put(encode(msg))
         self.counters["published"] += 1
 
     def report_error(self, key: str, error: str, seq: int | None = None) -> None:
         self.counters["rejected"] += 1
         self.ctx.log(f"rejected message on {key}: {error}")
-        report = ErrorReport(stage=self.cls.name, instance=self.ctx.instance, key=key, error=error, seq=seq,
+        report = ErrorReport(stage=self.name, instance=self.ctx.instance, key=key, error=error, seq=seq,
                              count=self.counters["rejected"])
-        self._publisher(self.ctx.ns.instance_key(self.cls.name, self.ctx.instance, "error")).put(encode(report))
+        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "error")).put(encode(report))
 
     def status(self) -> StageStatus:
         p50, p95 = self.timing.percentiles()
         counters = dict(self.counters, position=self.next_seq)
         if self.adapter is not None:
             counters.update(self.adapter.counters)
-        return StageStatus(stage=self.cls.name, instance=self.ctx.instance, pid=os.getpid(), state=self.state,
+        return StageStatus(stage=self.name, instance=self.ctx.instance, pid=os.getpid(), state=self.state,
                            config_hash=self.hash, counters=counters, ms_p50=p50, ms_p95=p95,
                            version=__version__, config=to_json(self.params), impl=self.impl)
 
     def _publish_status(self) -> None:
         with self._lock:
             msg = self.status()
-        self._publisher(self.ctx.ns.instance_key(self.cls.name, self.ctx.instance, "status")).put(encode(msg))
+        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "status")).put(encode(msg))
 
     def _heartbeat(self) -> None:
         while not self.stop.wait(self.heartbeat_s):
@@ -269,9 +361,9 @@ class StageRunner:
         if self.state_file and not self.resume:
             self.state_file.unlink(missing_ok=True)  # a fresh start: an earlier run's checkpoint is not ours
         self._subs = self._subscribe()
-        token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.cls.name,
+        token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.name,
                                                                                   self.ctx.instance))
-        barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.cls.name}/{self.ctx.instance}"))
+        barrier = declare_barrier(self.session, self.ctx.ns.barrier_key(f"{self.name}/{self.ctx.instance}"))
         siblings = self._watch_siblings() if self.ctx.count > 1 else None
         beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
         finished = False
@@ -279,7 +371,7 @@ class StageRunner:
             self._publish_status()
             beat.start()
             self.state = "running"
-            if self.cls.inputs:
+            if self.inputs:
                 finished = self._run_transform()
             else:  # a source's stream ends where it stops, also when it is told to (a camera flight's end)
                 finished = self._run_source() or self.next_seq > 0
@@ -288,7 +380,7 @@ class StageRunner:
             if finished:
                 for out in self.adapter.finish():
                     self.publish(*out)
-                self.publish("eos", EndOfStream(stage=self.cls.name, instance=self.ctx.instance,
+                self.publish("eos", EndOfStream(stage=self.name, instance=self.ctx.instance,
                                                 count=self.next_seq))
             self.state = "finished" if finished else "stopped"
             if finished and self.linger:  # the caches stay up for a consumer that may still restart
@@ -336,16 +428,16 @@ class StageRunner:
                 self._down.append((int(name), time.monotonic()))  # decided in the main loop, see _take_over
             else:
                 self.ctx.alive = set(self.ctx.alive or ()) | {int(name)}
-        return [self.session.liveliness().declare_subscriber(self.ctx.ns.liveliness_key(self.cls.name, "*"),
+        return [self.session.liveliness().declare_subscriber(self.ctx.ns.liveliness_key(self.name, "*"),
                                                              on_token),
-                self.session.declare_subscriber(self.ctx.ns.key(self.cls.name, "eos"), on_eos)]
+                self.session.declare_subscriber(self.ctx.ns.key(self.name, "eos"), on_eos)]
 
     def _subscribe(self) -> list[Any]:
         """One subscriber per upstream stage, on all its outputs and its end of stream: one publisher
         session's messages stay in order, and one subscriber's callbacks run in that order, so an end of
         stream never overtakes the data before it (with one subscriber per key it could)."""
         by_stage: dict[str, dict[str, Input]] = {}
-        for inp in self.cls.inputs:
+        for inp in self.inputs:
             by_stage.setdefault(inp.stage, {})[inp.output] = inp
         return [StreamSubscriber(self.session, self.ctx.input_ns.key(stage, "*"), self._enqueue(wanted),
                                  self._on_miss) for stage, wanted in by_stage.items()]
@@ -454,7 +546,7 @@ class StageRunner:
         for sub in subs:
             sub.undeclare()
         offset = max(seen) + 1
-        self.report_error(self.ctx.ns.key(self.cls.name, self.cls.stream_output),
+        self.report_error(self.ctx.ns.key(self.name, self.cls.stream_output),
                           f"restarted during a live capture: the frames of the outage are lost; seqs go on at {offset}",
                           offset)
         return 0, offset
@@ -509,8 +601,8 @@ class StageRunner:
     # ---- transforms --------------------------------------------------------------------------------
     def _run_transform(self) -> bool:
         assert self.adapter is not None
-        names = {inp.name for inp in self.cls.inputs}
-        by_stage = {inp.stage for inp in self.cls.inputs}
+        names = {inp.name for inp in self.inputs}
+        by_stage = {inp.stage for inp in self.inputs}
         totals: dict[str, int] = {}
         pending: dict[int, dict[str, Message]] = {}
         observe_until = 0  # seqs below it only rebuild the adapter's memory (a restart), nothing is published
@@ -586,9 +678,9 @@ class StageRunner:
         if self._missed and ahead:
             return "lost"
         got = pending.get(next_seq, {})
-        missing = {inp.stage for inp in self.cls.inputs if inp.name not in got}
+        missing = {inp.stage for inp in self.inputs if inp.name not in got}
         alive = {a.split("/")[0] for a in self._alive()}
-        return "alive" if self.cls.name not in alive or alive & missing else "gone"
+        return "alive" if self.name not in alive or alive & missing else "gone"
 
     def _refetch(self, seq: int) -> None:
         """Subscribe again, so the publishers' caches come again as history (consumers drop duplicates)."""
@@ -617,7 +709,7 @@ class StageRunner:
                 st = decode(sample.payload.to_bytes(), StageStatus)
             except DecodeError:
                 return
-            if st.stage != self.cls.name and "position" in st.counters:
+            if st.stage != self.name and "position" in st.counters:
                 positions[f"{st.stage}/{st.instance}"] = st.counters["position"]
         statuses = self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status)
         t_start = refetched = time.monotonic()
@@ -656,7 +748,7 @@ class StageRunner:
         self.next_seq = base
         # below every other stage's position, every consumer has its input already: only observe those (if
         # every live instance has told its position; a consumer that has not could still lack any of them)
-        others = {a for a in self._alive() if not a.startswith(f"{self.cls.name}/")}
+        others = {a for a in self._alive() if not a.startswith(f"{self.name}/")}
         done = min(positions.values()) if positions and others <= set(positions) else 0
         start = max(base + (self.memory if base else 0), done)
         self.ctx.log(f"resuming at seq {base}" + (f", publishing from seq {start}" if start > base else ""))
@@ -690,7 +782,7 @@ class StageRunner:
         """A sibling went down: if this is the lowest live instance, recompute the sibling's seqs among the
         recent inputs (what it had not sent yet is among them) with a fresh adapter that first re-observes
         the ``memory`` seqs before; its later seqs this instance owns until it is back (``ctx.owns``)."""
-        if index in self._finished or f"{self.cls.name}/{index}" in self._alive(self.cls.name):
+        if index in self._finished or f"{self.name}/{index}" in self._alive(self.name):
             return  # it ended its stream, or it is back already
         alive = (self.ctx.alive or set()) - {index}
         self.ctx.alive = alive
@@ -702,7 +794,7 @@ class StageRunner:
         shadow = self.cls(self.params, replace(self.ctx, index=index, alive=None))
         start = recent[0][0] + self.memory if recent and recent[0][0] > 0 else 0
         for seq, inputs in recent:
-            outs = list(shadow.process(seq, inputs, seq % self.ctx.count == index and seq >= start))
+            outs = self._call(shadow, seq, inputs, seq % self.ctx.count == index and seq >= start)
             with self._lock:
                 for out in outs:
                     self.publish(*out)
@@ -723,17 +815,20 @@ class StageRunner:
         return next_seq
 
     def _deliver_incomplete(self, seq: int, got: dict[str, Message], names: set[str], why: str) -> None:
-        """Report what seq lost, then let the adapter emit its failed output for it (nothing vanishes)."""
+        """Report what seq lost, then emit the stage's failed output for it (nothing vanishes)."""
         lost = ", ".join(sorted(names - set(got)))
         self.counters["missing"] += 1
         self.report_error(self.ctx.input_ns.key("*", "*"), f"seq {seq} never got its {lost} input; {why}", seq)
         self._deliver(seq, got)
 
+    def _call(self, adapter: Stage, seq: int, inputs: dict[str, Message], owned: bool) -> list[Output]:
+        return call(adapter, [inp.name for inp in self.inputs], seq, inputs, owned)
+
     def _deliver(self, seq: int, inputs: dict[str, Message], observe: bool = False) -> None:
         assert self.adapter is not None
         owned = self.ctx.owns(seq) and not observe
         t0 = time.perf_counter()
-        outs = list(self.adapter.process(seq, inputs, owned))
+        outs = self._call(self.adapter, seq, inputs, owned)
         with self._lock:
             if not observe:
                 for out in outs:

@@ -21,25 +21,28 @@ from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
 from pipeline.tap import Tap
 from pipeline.view import start_view, stop_view
-from schemas import DecodeError, EndOfStream, MosaicUpdate, StageStatus, decode
-from stages.registry import ORDER, load
-
-# `--record lean`: the images after capture are left out (replay regenerates them); everything else stays
-LEAN_SKIP = ("/denoise/frame", "/fuse/frame")
-
+from pipeline.graph import Graph, lean_skip, load as load_graph
+from schemas import DecodeError, EndOfStream, StageStatus, decode, peek
 
 @dataclass
 class Watch:
-    """What the orchestrator learns from the bus: statuses, mosaic progress, the end of the stream."""
+    """What the orchestrator learns from the bus: statuses, the sinks' progress, the end of the stream."""
 
     ns: Namespace
+    graph: Graph = field(default_factory=load_graph)
     statuses: dict[str, StageStatus] = field(default_factory=dict)
-    updates: int = 0            # distinct frames the mosaic has reported (a restarted mosaic repeats some)
+    updates: int = 0            # distinct frames every sink has reported (a restarted sink repeats some)
     first_frame: float = 0.0    # monotonic time of the source's first frame
-    last_update: float = 0.0    # and of the latest mosaic update
+    last_update: float = 0.0    # and of the latest sink update
     done: threading.Event = field(default_factory=threading.Event)
     errors: int = 0
-    _seen: set[int] = field(default_factory=set)
+    _seen: dict[str, set[int]] = field(default_factory=dict)
+    _ended: set[str] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        self._firsts = {(n.name, n.cls.stream_output) for n in self.graph.sources}
+        self._sinks = {(n.name, n.cls.stream_output) for n in self.graph.sinks}
+        self._seen = {n.name: set() for n in self.graph.sinks}
 
     def on_message(self, key: str, payload: bytes) -> None:
         """One message of the pipeline's namespace (the rest of the run is ignored)."""
@@ -53,68 +56,70 @@ class Watch:
                 self.statuses[f"{st.stage}/{st.instance}"] = st
             elif len(parts) == 3 and parts[2] == "error":
                 self.errors += 1
-            elif parts == ["capture", "frame"]:
+            elif len(parts) != 2:
+                return
+            elif tuple(parts) in self._firsts:
                 self.first_frame = self.first_frame or time.monotonic()
-            elif parts == ["mosaic", "update"]:
-                seq = decode(payload, MosaicUpdate).seq
-                if seq not in self._seen:
-                    self._seen.add(seq)
+            elif tuple(parts) in self._sinks:
+                seq = peek(payload).seq
+                seen = self._seen[parts[0]]
+                if seq not in seen:
+                    seen.add(seq)
                     self.last_update = time.monotonic()
-                    self.updates += 1
-            elif parts == ["mosaic", "eos"]:
+                    self.updates = min(len(v) for v in self._seen.values())
+            elif parts[1] == "eos" and parts[0] in self._seen:
                 decode(payload, EndOfStream)
-                self.done.set()
+                self._ended.add(parts[0])
+                if self._ended == set(self._seen):
+                    self.done.set()
         except DecodeError:
             return
 
 
-def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]], graph: Graph) -> dict[str, dict[str, Any]]:
     """Per-stage parameter values from ``--set`` plus the job's own, validated against each stage."""
-    values = parse_sets(sets, ORDER)
-    for stage in ORDER:
+    values = parse_sets(sets, graph.names)
+    for stage in graph.names:
         values.setdefault(stage, {})
     for stage, vals in overrides.items():
         values.setdefault(stage, {}).update(vals)
-    for stage in ORDER:
-        resolve(stage, load(stage)[0].Params, values.get(stage, {}))
+    for node in graph.nodes:
+        resolve(node.name, node.cls.Params, values.get(node.name, {}))
     return values
 
 
-def preflight(values: dict[str, dict[str, Any]]) -> int | None:
+def preflight(values: dict[str, dict[str, Any]], graph: Graph) -> int | None:
     """Every stage's own checks before anything starts, and the limits between them (``pipeline.limits``);
     the number of frames the source expects."""
     from pipeline.limits import check_finite, check_sizes
-    from stages.capture.sources import SourceError, first_size
-    expected, params = None, {}
-    for stage in ORDER:
-        cls = load(stage)[0]
-        params[stage] = resolve(stage, cls.Params, values.get(stage, {}))
-        check_finite(stage, params[stage])
+    expected, size, params = None, None, {}
+    for node in graph.nodes:
+        params[node.name] = resolve(node.name, node.cls.Params, values.get(node.name, {}))
+        check_finite(node.name, params[node.name])
         try:
-            n = cls.preflight(params[stage])
+            n = node.cls.preflight(params[node.name])
+            if not node.inputs:
+                expected, size = n, node.cls.frame_size(params[node.name])
         except ValueError as exc:
             raise UserError(str(exc)) from None
-        expected = n if stage == ORDER[0] else expected
-    try:
-        check_sizes(params, first_size(params[ORDER[0]].source))
-    except SourceError as exc:
-        raise UserError(str(exc)) from None
+    check_sizes(params, size)
     return expected
 
 
-def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace, label: str,
+def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace, label: str, graph: Graph | None = None,
                  expected: int | None, record: str = "full", instances: dict[str, int] | None = None,
                  feed=None, timeout_s: float = 600.0, meta: dict[str, Any] | None = None,
                  extra: dict[str, Any] | None = None, max_restarts: int = 5, rate: float | None = None,
                  live: bool = False, view: str | None = None) -> dict[str, Any]:
-    """Run the stages listed in ``values`` (in pipeline order) on an embedded router until the mosaic's end
-    of stream; ``feed`` (if given) replaces capture: it is called (on its own thread) with the router session
-    and the Watch once the stages are up, and must publish the source messages. ``view`` (HOST:PORT) starts
-    ``flapstitch view`` alongside.
+    """Run the stages of ``graph`` listed in ``values`` (in topological order) on an embedded router until
+    every sink's end of stream; ``feed`` (if given) replaces the sources: it is called (on its own thread)
+    with the router session and the Watch once the stages are up, and must publish the upstream messages.
+    ``view`` (HOST:PORT) starts ``flapstitch view`` alongside.
 
     A stage that crashes is restarted and resumes losslessly (``pipeline.stage``). ``summary.json`` is
     written every few seconds and at every ending, saying how the run ended (``ended``: ``eos``,
     ``interrupted`` or ``failed: ...``); the mosaic stage writes its outputs progressively and when stopped."""
+    graph = graph or load_graph()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -125,11 +130,13 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     t0 = time.monotonic()
     router = open_session("router", listen=[endpoint])
     viewer = start_view(endpoint, ns.run, view, logs / "view.log") if view else None
-    recorder = Recorder(out / "recording.mcap", skip=LEAN_SKIP if record == "lean" else ()) \
+    recorder = Recorder(out / "recording.mcap", skip=lean_skip(graph) if record == "lean" else ()) \
         if record != "off" else None
     if recorder and meta:
         recorder.add_metadata("run", meta)
-    watch = Watch(ns)
+    if recorder:
+        recorder.add_metadata("graph", {"toml": graph.dump()})
+    watch = Watch(ns, graph)
 
     def on_message(key: str, payload: bytes) -> None:
         if recorder:
@@ -142,8 +149,8 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     barrier = declare_barrier(router, ns.barrier_key("stitch"))  # stages flush to the tap before exiting
     progress = Progress(label, expected)
     sup = Supervisor(max_restarts, lambda text: progress.say(f"{label}: {text}"))
-    stages = [s for s in ORDER if s in values and (feed is None or s != "capture")]
-    downstream = [s for s in stages if s != "capture"]
+    downstream = [n for n in graph.nodes if n.name in values and n.inputs]
+    sources = [n for n in graph.sources if n.name in values] if feed is None else []
     ended = "running"
 
     def write_summary() -> dict[str, Any]:
@@ -159,19 +166,20 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         return summary
 
     try:
-        for name in downstream:
-            n = (instances or {}).get(name, 1)
+        for node in downstream:
+            n = (instances or {}).get(node.name, 1)
             for i in range(n):
-                cmd = stage_command(name, connect=endpoint, ns=ns, instance=str(i), index=i, count=n,
-                                    values=values.get(name, {}), state_dir=state)
-                sup.start(Child(f"{name}/{i}", cmd, logs / f"{name}-{i}.log"))
+                cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, instance=str(i), index=i,
+                                    count=n, values=values.get(node.name, {}), state_dir=state)
+                sup.start(Child(f"{node.name}/{i}", cmd, logs / f"{node.name}-{i}.log"))
         _wait_alive(router, ns, [c.name for c in sup.children], sup, time.monotonic() + 120)
         feeder_error: list[BaseException] = []
-        if feed is None:
-            cmd = stage_command("capture", connect=endpoint, ns=ns, values=values.get("capture", {}),
-                                wait_for=[c.name for c in sup.children], state_dir=state, rate=rate, live=live)
-            sup.start(Child("capture/0", cmd, logs / "capture-0.log"))
-        else:
+        waiting = [c.name for c in sup.children]  # in topological order: the last is a sink, for the credit
+        for node in sources:
+            cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, values=values.get(node.name, {}),
+                                wait_for=waiting, state_dir=state, rate=rate, live=live)
+            sup.start(Child(f"{node.name}/0", cmd, logs / f"{node.name}-0.log"))
+        if feed is not None:
             def run_feed() -> None:
                 try:
                     feed(router, watch)
@@ -249,12 +257,14 @@ def _wait_alive(router, ns: Namespace, instances: list[str], sup: Supervisor, de
 
 
 def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | None) -> dict[str, Any]:
+    """The run in numbers: frames in (the sources), placed and failed (the sinks' counters), losses, rejections,
+    restarts and every instance's status."""
     st = watch.statuses
-    cap = next((v for k, v in st.items() if k.startswith("capture/")), None)
-    mos = next((v for k, v in st.items() if k.startswith("mosaic/")), None)
-    frames_in = cap.counters.get("position", 0) if cap else (mos.counters.get("position", 0) if mos else 0)
-    placed = mos.counters.get("placed", 0) if mos else 0
-    failed = mos.counters.get("failed", 0) if mos else 0
+
+    def total(nodes, counter: str) -> int:
+        names = {n.name for n in nodes}
+        return sum(v.counters.get(counter, 0) for k, v in st.items() if k.split("/")[0] in names)
+    frames_in = total(watch.graph.sources, "position") or total(watch.graph.sinks, "position")
     rejected: dict[str, int] = {}
     for v in st.values():
         for name, n in v.counters.items():
@@ -262,10 +272,10 @@ def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | N
                 rejected[name[len("rejected_"):]] = rejected.get(name[len("rejected_"):], 0) + n
     return {
         "frames_in": frames_in,
-        "frames_placed": placed,
-        "frames_failed": failed,
-        "frames_dropped": cap.counters.get("dropped", 0) if cap else 0,
-        "frames_unreadable": cap.counters.get("unreadable", 0) if cap else 0,
+        "frames_placed": total(watch.graph.sinks, "placed"),
+        "frames_failed": total(watch.graph.sinks, "failed"),
+        "frames_dropped": total(watch.graph.sources, "dropped"),
+        "frames_unreadable": total(watch.graph.sources, "unreadable"),
         "rejected_implausible": rejected,
         "lost": {k: v.counters["missing"] for k, v in st.items() if v.counters.get("missing")},
         "restarts": sup.restarts(),
@@ -279,20 +289,38 @@ def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | N
     }
 
 
+def job_values(graph: Graph, source: str, out_dir: Path) -> dict[str, dict[str, Any]]:
+    """What a job sets by itself: the sources' ``source`` parameter and every ``output_dir``."""
+    values: dict[str, dict[str, Any]] = {}
+    for node in graph.nodes:
+        fields = node.cls.Params.__struct_fields__
+        v = values.setdefault(node.name, {})
+        if not node.inputs and "source" in fields:
+            v["source"] = source
+        if "output_dir" in fields:
+            v["output_dir"] = str(out_dir)
+    return values
+
+
 def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch", record: str = "full",
            instances: dict[str, int] | None = None, force: bool = False, rate: float | None = None,
-           live: bool = False, view: str | None = None) -> dict[str, Any]:
-    """The main job: stitch ``source`` into ``out``; returns the summary (also written to summary.json)."""
+           live: bool = False, view: str | None = None, graph_file: str | None = None) -> dict[str, Any]:
+    """The main job: stitch ``source`` into ``out`` through the default graph (or ``graph_file``); returns the
+    summary (also written to summary.json)."""
     from pipeline.limits import check_instances
     from pipeline.outputs import prepare_dir
+    graph = load_graph(graph_file)
     out_dir = Path(out).resolve()
-    values = plan(sets, {"capture": {"source": source}, "mosaic": {"output_dir": str(out_dir)}})
+    values = plan(sets, job_values(graph, source, out_dir), graph)
     if Path(source).is_dir():  # a survey's photos: close the loops between its flight lines unless told not to
-        values["mosaic"].setdefault("adjust", True)
-    check_instances(instances or {}, ORDER)
-    expected = preflight(values)
+        for node in graph.nodes:
+            if "adjust" in node.cls.Params.__struct_fields__:
+                values[node.name].setdefault("adjust", True)
+    check_instances(instances or {}, graph)
+    expected = preflight(values, graph)
     prepare_dir(out, force, keep=(Path(source),))
     ns = Namespace(run, "main")
-    return run_pipeline(values, out_dir, ns=ns, label="stitch", expected=expected, record=record,
+    return run_pipeline(values, out_dir, graph=graph, ns=ns, label="stitch", expected=expected, record=record,
                         instances=instances, rate=rate, live=live, view=view, extra={"source": source},
-                        meta={"command": "stitch", "source": source, "sets": sets or [], "version": __version__})
+                        meta={"command": "stitch", "source": str(source), "sets": sets or [],
+                              "graph": graph.origin, "version": __version__})

@@ -5,13 +5,14 @@ import cv2
 import numpy as np
 import simplejpeg
 
+from pipeline.stage import InputError
 from schemas import MAX_HEIGHT, MAX_PIXELS, MAX_WIDTH, Image
 
 MIN_SIDE = 32  # px: the smallest frame side any stage accepts (a few blocks to match, a canvas to blend)
 
 
-class ImageError(ValueError):
-    """An image payload that cannot be turned into pixels."""
+class ImageError(InputError):
+    """An image payload that cannot be turned into pixels (raised in a stage, the runner fails the seq)."""
 
 
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
@@ -125,6 +126,19 @@ def to_array(img: Image) -> np.ndarray:
         return arr
     shape = (img.height, img.width) if img.encoding == "mono8" else (img.height, img.width, 3)
     return np.frombuffer(img.data, np.uint8).reshape(shape)
+
+
+def require_image(msg) -> Image:
+    """The image of a frame-like message (``image``, ``status``, ``reason``); ImageError with its reason when
+    it has none (it failed upstream): the runner then fails the seq."""
+    if msg.image is None:
+        raise ImageError(msg.reason or f"frame {msg.status}")
+    return msg.image
+
+
+def image_of(msg) -> np.ndarray:
+    """The pixels of a frame-like message; ImageError when it has none or they do not decode."""
+    return to_array(require_image(msg))
 
 
 def from_array(arr: np.ndarray, encoding: str = "raw", jpeg_quality: int = 90) -> Image:

@@ -22,7 +22,7 @@ from pipeline.stitch import Watch, run_pipeline
 from schemas import (DecodeError, EndOfStream, Frame, FusedFrame, MosaicUpdate, Registration, StageStatus, decode,
                      encode)
 from stages.imagemsg import from_array
-from stages.registry import ORDER, load
+from pipeline.graph import load as load_graph
 
 FRAMES = 16
 HALF = FRAMES // 2
@@ -39,11 +39,16 @@ def sample_frames() -> list[Frame]:
     return out
 
 
+GRAPH = load_graph()
+DOWNSTREAM = [n.name for n in GRAPH.nodes if n.inputs]
+
+
 def takers() -> dict[str, list[str]]:
     """Each subscribed key (``stage/output``, ends of stream included) -> the stages that take it."""
     out: dict[str, list[str]] = {}
-    for stage in ORDER[1:]:
-        for inp in load(stage)[0].inputs:
+    for node in GRAPH.nodes:
+        stage = node.name
+        for inp in node.inputs:
             for key in (f"{inp.stage}/{inp.output}", f"{inp.stage}/eos"):
                 if stage not in out.setdefault(key, []):
                     out[key].append(stage)
@@ -161,7 +166,7 @@ def run(out: Path, ns: Namespace, payloads: list[tuple[str, bytes]]) -> dict:
             put(ns.key("capture", "frame"), encode(f))
         put(ns.key("capture", "eos"), encode(EndOfStream(stage="capture", instance="0", count=FRAMES)))
 
-    values = {s: {} for s in ORDER[1:]}
+    values = {s: {} for s in DOWNSTREAM}
     values["mosaic"] = {"output_dir": str(out)}
     return run_pipeline(values, out, ns=ns, label="fuzz", expected=FRAMES, record="off", feed=feed, timeout_s=120)
 
@@ -185,7 +190,7 @@ def test_bad_payloads_on_every_input_are_reported_once_and_change_nothing(clean,
     i = next(RUNS)
     out = tmp_path / f"fuzzed{i}"
     summary = run(out, Namespace(f"fuzz-{i}", "main"), payloads)
-    per_stage = {s: sum(s in TAKERS[k] for k, _ in payloads) for s in ORDER[1:]}
+    per_stage = {s: sum(s in TAKERS[k] for k, _ in payloads) for s in DOWNSTREAM}
     rejected = {k.split("/")[0]: v["counters"]["rejected"] for k, v in summary["stages"].items()}
     assert rejected == per_stage, payloads
     assert summary["errors_reported"] == sum(per_stage.values())

@@ -57,6 +57,13 @@ class CaptureStage(Stage):
             n = sum(1 for m in read(params.source).messages if m.topic.endswith("/capture/frame"))
         return min(n, params.max_frames) if (n is not None and params.max_frames) else n
 
+    @classmethod
+    def frame_size(cls, params: CaptureParams) -> tuple[int, int] | None:
+        try:
+            return sources.first_size(params.source)
+        except sources.SourceError as exc:
+            raise ValueError(str(exc)) from None
+
     def dropped(self, frame: Frame) -> Frame:
         """What a live source publishes instead of a frame the pipeline had no room for."""
         self.count("dropped")

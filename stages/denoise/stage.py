@@ -5,11 +5,11 @@ from typing import Iterable, Literal
 
 import msgspec
 
-from pipeline.stage import Input, Output, Stage
+from pipeline.stage import Output, Stage
 from schemas import Frame
 from schemas.messages import Message
 from stages.denoise import core
-from stages.imagemsg import ImageError, from_array, to_array
+from stages.imagemsg import from_array, to_array
 
 
 class DenoiseParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -35,29 +35,17 @@ class DenoiseParams(msgspec.Struct, forbid_unknown_fields=True):
 class DenoiseStage(Stage):
     name = "denoise"
     Params = DenoiseParams
-    inputs = (Input("frame", "capture", "frame", Frame),)
+    inputs = {"frame": Frame}
     outputs = {"frame": Frame}
     stream_output = "frame"
     shardable = True
 
-    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
-        if not owned:
-            return
-        frame = inputs.get("frame")
-        if not isinstance(frame, Frame):
-            self.count("failed")
-            yield "frame", Frame(stream="?", seq=seq, stamp_ns=0, source="", status="failed",
-                                 reason="input frame never arrived")
-            return
-        if frame.image is None:
+    def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
+        frame = inputs["frame"]
+        if frame.image is None:  # unreadable or dropped in capture: it stays what it is
             yield "frame", frame
             return
-        try:
-            img = to_array(frame.image)
-        except ImageError as exc:
-            self.count("failed")
-            yield "frame", msgspec.structs.replace(frame, status="failed", reason=str(exc), image=None)
-            return
+        img = to_array(frame.image)
         p: DenoiseParams = self.params
         out = core.denoise(img, p.method, sigma=p.sigma, ksize=p.ksize, d=p.d, sigma_color=p.sigma_color,
                            sigma_space=p.sigma_space, h=p.h, template=p.template, search=p.search)

@@ -12,11 +12,11 @@ import cv2
 import msgspec
 import numpy as np
 
-from pipeline.stage import Input, Output, Stage
+from pipeline.stage import Output, Stage
 from schemas import Frame, FusedFrame, Registration
 from schemas.messages import Message
 from stages.fuse import core
-from stages.imagemsg import ImageError, from_array, to_array
+from stages.imagemsg import from_array, image_of, require_image
 
 
 class FuseParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -61,8 +61,7 @@ def neighbours_into(seq: int, regs: dict[int, Registration], window: int) -> lis
 class FuseStage(Stage):
     name = "fuse"
     Params = FuseParams
-    inputs = (Input("frame", "denoise", "frame", Frame), Input("registration", "register", "registration",
-                                                              Registration))
+    inputs = {"frame": Frame, "registration": Registration}
     outputs = {"frame": FusedFrame}
     stream_output = "frame"
     shardable = True
@@ -86,27 +85,32 @@ class FuseStage(Stage):
             while len(d) > 4 * keep:
                 d.popitem(last=False)
 
-    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
+    def failed(self, seq: int, inputs: dict[str, Message], reason: str) -> FusedFrame:
+        self.count("failed")
         frame = inputs.get("frame")
-        reg = inputs.get("registration")
         stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
-        if not isinstance(reg, Registration):
-            reg = _missing_registration(seq, stamp)
+        reg = inputs.get("registration")
+        return FusedFrame(seq=seq, stamp_ns=stamp, source=getattr(frame, "source", ""), status="failed",
+                          reason=reason, registration=reg if isinstance(reg, Registration) else
+                          _missing_registration(seq, stamp))
+
+    def observe(self, seq: int, inputs: dict[str, Message]) -> None:
+        self._take(seq, inputs["frame"], inputs["registration"])
+
+    def _take(self, seq: int, frame: Frame, reg: Registration) -> np.ndarray | None:
+        """Remember the frame (its pixels if it is fused) and its registration; its pixels."""
         img = None
-        if isinstance(frame, Frame) and frame.image is not None and self.params.method != "none":
-            try:
-                img = to_array(frame.image)
-            except ImageError:
-                img = None
-        self._remember(seq, img, (frame.sharpness or 0.0) if isinstance(frame, Frame) else 0.0, reg)
-        if not owned:
-            return
-        if not isinstance(frame, Frame) or frame.image is None:
-            reason = frame.reason if isinstance(frame, Frame) else "input frame never arrived"
-            self.count("failed")
-            yield "frame", FusedFrame(seq=seq, stamp_ns=stamp, source=getattr(frame, "source", ""),
-                                      status="failed", reason=reason, registration=reg)
-            return
+        if self.params.method == "none":
+            require_image(frame)  # not fused: it only has to have one
+        else:
+            img = image_of(frame)
+        self._remember(seq, img, frame.sharpness or 0.0, reg)
+        return img
+
+    def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
+        frame, reg = inputs["frame"], inputs["registration"]
+        stamp = frame.stamp_ns
+        img = self._take(seq, frame, reg)
         if self.params.method == "none" or img is None:
             yield "frame", FusedFrame(seq=seq, stamp_ns=stamp, source=frame.source, status="ok", registration=reg,
                                       image=frame.image, sharpness=frame.sharpness, fused_with=[seq])

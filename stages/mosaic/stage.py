@@ -22,10 +22,10 @@ import cv2
 import msgspec
 import numpy as np
 
-from pipeline.stage import Input, Output, Stage
+from pipeline.stage import Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message
-from stages.imagemsg import ImageError, from_array, grey, to_array
+from stages.imagemsg import from_array, grey, image_of
 from stages.mosaic import adjust, blend, compare
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
@@ -61,7 +61,8 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
 class MosaicStage(Stage):
     name = "mosaic"
     Params = MosaicParams
-    inputs = (Input("frame", "fuse", "frame", FusedFrame),)
+    role = "sink"
+    inputs = {"frame": FusedFrame}
     outputs = {"update": MosaicUpdate, "preview": MosaicPreview}
     stream_output = "update"
 
@@ -98,20 +99,14 @@ class MosaicStage(Stage):
         self.records.append({"seq": seq, "source": source, "H": None, "status": "failed", "reason": reason})
         return MosaicUpdate(seq=seq, stamp_ns=stamp, source=source, status="failed", reason=reason)
 
-    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
+    def failed(self, seq: int, inputs: dict[str, Message], reason: str) -> MosaicUpdate:
         f = inputs.get("frame")
-        if not isinstance(f, FusedFrame):
-            yield "update", self._failed(seq, 0, "", "fused frame never arrived")
-            return
+        return self._failed(seq, getattr(f, "stamp_ns", 0), getattr(f, "source", ""), reason)
+
+    def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
+        f = inputs["frame"]
         reg = f.registration
-        if f.image is None:
-            yield "update", self._failed(seq, f.stamp_ns, f.source, f.reason or f"frame {f.status}")
-            return
-        try:
-            img = to_array(f.image)
-        except ImageError as exc:
-            yield "update", self._failed(seq, f.stamp_ns, f.source, str(exc))
-            return
+        img = image_of(f)
         P = None if reg.rectifier is None else np.asarray(reg.rectifier, np.float64).reshape(3, 3)
         if self.S is None:
             self.shape = img.shape[:2]

@@ -12,10 +12,10 @@ from typing import Iterable, Literal
 import msgspec
 import numpy as np
 
-from pipeline.stage import Input, Output, Stage
+from pipeline.stage import Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
-from stages.imagemsg import ImageError, grey, to_array
+from stages.imagemsg import grey, image_of
 from stages.register.core import (RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
                                   register_pair, rotation_quaternion, warm_up)
 
@@ -81,7 +81,7 @@ def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None
 class RegisterStage(Stage):
     name = "register"
     Params = RegisterParams
-    inputs = (Input("frame", "denoise", "frame", Frame),)
+    inputs = {"frame": Frame}
     outputs = {"registration": Registration}
     stream_output = "registration"
     shardable = True
@@ -98,33 +98,32 @@ class RegisterStage(Stage):
         """The pair and its fallbacks reach back over the last readable frames: a generous bound."""
         return 8 * (1 + params.fallback)
 
-    def process(self, seq: int, inputs: dict[str, Message], owned: bool) -> Iterable[Output]:
-        frame = inputs.get("frame")
-        stamp = frame.stamp_ns if isinstance(frame, Frame) else 0
-        ref_seq = self.history[-1][0] if self.history else -1
-        q = frame.attitude if isinstance(frame, Frame) else None
+    def failed(self, seq: int, inputs: dict[str, Message], reason: str) -> Registration:
+        self.count("failed")
+        stamp = inputs["frame"].stamp_ns if "frame" in inputs else 0
+        return _registration(seq, stamp, self.history[-1][0] if self.history else -1, None, "failed", reason,
+                             "identity")
+
+    def observe(self, seq: int, inputs: dict[str, Message]) -> None:
+        self._take(seq, inputs["frame"])
+
+    def _take(self, seq: int, frame: Frame) -> tuple[np.ndarray, list[float] | None, list]:
+        """The frame's grey pixels and camera attitude, and the earlier frames to pair it with (newest
+        first); the frame joins the history."""
+        cur = grey(image_of(frame))
+        q = frame.attitude
         if q is not None and self.mount is not None:  # the IMU's attitude -> the camera's
             R = quaternion_matrix(np.asarray(q))
             R = self.mount @ R if self.params.attitude_frame == "world_to_camera" else R @ self.mount.T
             q = [float(v) for v in rotation_quaternion(R)]
-        cur = None
-        reason = "input frame never arrived"
-        if isinstance(frame, Frame) and frame.image is not None:
-            try:
-                cur = grey(to_array(frame.image))
-            except ImageError as exc:
-                reason = str(exc)
-        elif isinstance(frame, Frame):
-            reason = f"frame {frame.status}: {frame.reason}"
-        if cur is None:
-            if owned:
-                self.count("failed")
-                yield "registration", _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
-            return
         refs = list(reversed(self.history))
         self.history.append((seq, cur, q))
-        if not owned:
-            return
+        return cur, q, refs
+
+    def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
+        frame = inputs["frame"]
+        stamp = frame.stamp_ns
+        cur, q, refs = self._take(seq, frame)
         if not refs:
             p = self.params
             rect = rectifier(np.asarray(q), p.focal_px, cur.shape, p.attitude_frame == "world_to_camera") \
