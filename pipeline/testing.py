@@ -1,0 +1,73 @@
+"""An in-process harness for stage adapters: no router, no processes (like dora's ``MockNode``).
+
+``run_stage(MyStage, {"amount": 0.5}, [("frame", frame0), ("frame", frame1)])`` feeds the messages to the
+adapter through the same contract the runner applies (``pipeline.stage.call``: seq order, ownership,
+missing inputs, undecodable images, the failed output, ``finish``) and returns what it published. Every
+message goes through encode/decode on the way in and out, as on the bus.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Any, Iterable
+
+import msgspec
+
+from pipeline.keys import Namespace
+from pipeline.params import resolve
+from pipeline.stage import Output, Stage, StageContext, call
+from schemas import decode, encode
+from schemas.messages import Message
+
+
+class Outputs(list):
+    """What a stage published, in order, as (output, message) pairs; ``counters`` are the adapter's."""
+
+    counters: dict[str, int]
+
+    def of(self, output: str) -> list[Message]:
+        return [m for o, m in self if o == output]
+
+
+def _params(cls: type[Stage], params: Any) -> msgspec.Struct:
+    if isinstance(params, msgspec.Struct):
+        return params
+    return resolve(cls.name, cls.Params, dict(params or {}))
+
+
+def _published(cls: type[Stage], out: Output) -> Output:
+    name, msg = out
+    if name not in cls.outputs:
+        raise TypeError(f"{cls.__name__} published on {name!r}, which is not one of its outputs "
+                        f"({', '.join(cls.outputs)})")
+    return name, decode(encode(msg), cls.outputs[name])
+
+
+def run_stage(cls: type[Stage], params: Any = None, messages: Iterable[tuple[str, Message]] = (), *,
+              seqs: int | None = None, index: int = 0, count: int = 1) -> Outputs:
+    """Run adapter ``cls`` (``params``: a dict of its parameters or its Params) on ``messages`` ((port,
+    message) pairs, any order) as instance ``index`` of ``count``, for seqs 0..``seqs``-1 (default: up to
+    the highest seq given; a seq a port lacks gets the failed output). A source runs ``produce`` to its end."""
+    p = _params(cls, params)
+    ctx = StageContext(ns=Namespace("test", "main"), input_ns=Namespace("test", "main"), index=index,
+                       count=count, log_prefix=f"{cls.name}: ")
+    adapter = cls(p, ctx)
+    outputs = Outputs()
+    try:
+        if not cls.inputs:
+            outputs.extend(_published(cls, o) for o in adapter.produce(threading.Event()))
+        else:
+            by_seq: dict[int, dict[str, Message]] = {}
+            for port, msg in messages:
+                if port not in cls.inputs:
+                    raise TypeError(f"{cls.__name__} has no input port {port!r} ({', '.join(cls.inputs)})")
+                msg = decode(encode(msg), cls.inputs[port])
+                by_seq.setdefault(msg.seq, {})[port] = msg  # type: ignore[attr-defined]
+            n = seqs if seqs is not None else max(by_seq, default=-1) + 1
+            for seq in range(n):
+                outs = call(adapter, list(cls.inputs), seq, by_seq.get(seq, {}), ctx.owns(seq))
+                outputs.extend(_published(cls, o) for o in outs)
+        outputs.extend(_published(cls, o) for o in adapter.finish())
+    finally:
+        adapter.close()
+    outputs.counters = dict(adapter.counters)
+    return outputs
