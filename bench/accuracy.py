@@ -112,13 +112,18 @@ def video(path: Path, n: int) -> list[np.ndarray]:
     return out
 
 
+SMOKE = False  # --smoke
+
+
 def real_rows(full: bool) -> list[str]:
     clips = [(DATA / "video" / name, 0 if full or name == "test3.mp4" else 200)
              for name in ("airplane01.mjpeg", "rotate.mjpeg", "shake.mjpeg", "zoom.mjpeg", "test3.mp4")]
     rows = ["| clip | method | placed | NCC 1 apart (pairs) | NCC 30 apart (pairs) | not on a flat map | "
             "ms/frame |", "|---|---|---|---|---|---|---|"]
     survey = DATA / "uav_brighton_beach" / "images"
-    for path, n in clips + [(survey, 0)]:
+    if SMOKE:  # that it runs: a few frames of one clip
+        clips, survey = [(clips[0][0], 12)], None
+    for path, n in clips + ([(survey, 0)] if survey else []):
         if not path.exists():
             rows.append(f"| {path.name} | (not present) | | | | | |")
             continue
@@ -189,6 +194,8 @@ def sim_rows(full: bool, tmp: Path) -> list[str]:
                  enumerate(list(maps))]
     frames, seeds = (200, (1, 2, 3)) if full else (120, (1,))
     variants = [("calm", True, []), ("flapping", False, [])]
+    if SMOKE:  # that it runs: one short calm flight over the procedural map
+        maps, frames, variants = maps[:1], 12, variants[:1]
     if full:
         variants.append(("flapping, gyro rotation", False, ["register.model=attitude"]))
     rows = ["| map | flight | seed | flapstitch median / end px | chained ORB | chained ECC | wall s |",
@@ -227,8 +234,11 @@ def sim_rows(full: bool, tmp: Path) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="the whole corpus: more maps, variants, seeds, frames")
+    ap.add_argument("--smoke", action="store_true", help="a few frames of each section (that the bench runs)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "accuracy.md"))
     args = ap.parse_args()
+    global SMOKE
+    SMOKE = args.smoke
     cv2.setNumThreads(1)
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,7 +1,8 @@
 """Canvas memory on a 10,000-frame flight: frames of the flight simulator's map pasted at their true
 placements (one warp per frame, no blur: what is measured is the canvas, not the registration), with tile
-freezing on and off. Prints, and writes bench/results/canvas_memory.md: tiles, KiB held by the canvas,
-peak RSS of the process, ms per paste, ms for a preview and for the final render.
+freezing on and off, through the mosaic stage's public contract (``pipeline.testing.run_stage``). Prints, and
+writes bench/results/canvas_memory.md: tiles, KiB held by the canvas, RSS growth, ms per frame, ms of a
+frame that also renders a preview, and the final render.
 
 Usage: .venv/bin/python bench/canvas_memory.py [--frames N] [--out FILE]
 """
@@ -10,8 +11,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
+import tempfile
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -20,9 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from register import StderrContext, machine, report  # noqa: E402
+from pipeline.testing import run_stage  # noqa: E402
+from register import machine, report  # noqa: E402
+from schemas import FusedFrame, Registration  # noqa: E402
 from stages.capture.simulate import Flight, FlightConfig  # noqa: E402
-from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
+from stages.imagemsg import from_array  # noqa: E402
+from stages.mosaic.stage import MosaicStage  # noqa: E402
 
 
 def rss_mib() -> int:
@@ -31,40 +36,40 @@ def rss_mib() -> int:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") // (1 << 20)
 
 
-def run(frames: int, legs: str, freeze_after: int) -> dict[str, float]:
-    flight = Flight(FlightConfig(frames=frames, legs=legs, map_size=4096, seed=1))
-    base_mib = rss_mib()
+def placed(flight: Flight, frames: int) -> Iterator[tuple[str, FusedFrame]]:
+    """The flight's frames (the map seen through the true placement, no blur), each registered exactly
+    against the one before: what the mosaic stage takes, one at a time."""
     c = flight.cfg
-    stage = MosaicStage(MosaicParams(blend="feather", scale=1.0, refine="none", freeze_after=freeze_after), StderrContext())
-    stage.S = np.eye(3)
-    G0 = np.linalg.inv(flight.frame_to_map(0))
-    paste, peak_kib = [], 0
+    prev = None
     for seq in range(frames):
         H = flight.frame_to_map(seq)  # frame -> map; the map tiles itself so a long flight never runs off it
         img = cv2.warpPerspective(flight.map, np.linalg.inv(H), (c.width, c.height), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_WRAP)
-        t = time.perf_counter()
-        stage._paste(img, G0 @ H)
-        paste.append(time.perf_counter() - t)
+        R = np.eye(3) if prev is None else np.linalg.inv(prev) @ H
+        prev = H
+        reg = Registration(seq=seq, stamp_ns=seq, reference_seq=seq - 1, model="homography", status="ok",
+                           H=[float(v) for v in (R / R[2, 2]).ravel()])
         if seq % 500 == 0:
-            peak_kib = max(peak_kib, stage.canvas.memory_bytes() // 1024)
-            print(f"  {legs} freeze_after={freeze_after}: {seq}/{frames} frames, {stage.canvas.tiles()} tiles, "
-                  f"{stage.canvas.memory_bytes() >> 20} MiB", file=sys.stderr)
-    t = time.perf_counter()
-    stage._preview(frames - 1, 0)
-    cold = time.perf_counter() - t
-    stage._paste(img, G0 @ H)  # one more frame: the next preview re-renders only the tiles it touched
-    t = time.perf_counter()
-    stage._preview(frames, 0)
-    warm = time.perf_counter() - t
-    t = time.perf_counter()
-    mosaic = stage.canvas.render()
-    render = time.perf_counter() - t
-    canvas = stage.canvas
-    return dict(tiles=canvas.tiles(), frozen=len(canvas.frozen), kib=canvas.memory_bytes() // 1024,
-                peak_kib=max(peak_kib, canvas.memory_bytes() // 1024),
-                rss_mib=rss_mib() - base_mib, paste_ms=1000 * float(np.median(paste)), cold_ms=1000 * cold,
-                warm_ms=1000 * warm, render_s=render,
+            print(f"  {seq}/{frames} frames, RSS {rss_mib()} MiB", file=sys.stderr)
+        yield "frame", FusedFrame(seq=seq, stamp_ns=seq, source=f"sim#{seq}", status="ok", registration=reg,
+                                  image=from_array(img))
+
+
+def run(frames: int, legs: str, freeze_after: int) -> dict[str, float]:
+    flight = Flight(FlightConfig(frames=frames, legs=legs, map_size=4096, seed=1))
+    base_mib = rss_mib()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = run_stage(MosaicStage, {"blend": "feather", "scale": 1.0, "refine": "none", "frame": "first",
+                                      "freeze_after": freeze_after, "preview_every": 500, "output_dir": tmp},
+                        placed(flight, frames))
+        mosaic = cv2.imread(str(Path(tmp) / "mosaic.png"), cv2.IMREAD_UNCHANGED)
+    k = out.counters
+    assert k.get("placed") == frames, k
+    previews = {m.seq for m in out.of("preview")}
+    with_preview = [ms for seq, ms in enumerate(out.ms) if seq in previews]
+    return dict(tiles=k["canvas_tiles"], frozen=k["canvas_frozen_tiles"], kib=k["canvas_kib"],
+                rss_mib=rss_mib() - base_mib, frame_ms=float(np.median(out.ms)),
+                preview_ms=float(np.median(with_preview)) if with_preview else 0.0, finish_s=out.finish_ms / 1000,
                 mpx=mosaic.shape[0] * mosaic.shape[1] / 1e6)
 
 
@@ -75,16 +80,17 @@ def main() -> None:
     a = ap.parse_args()
     cv2.setNumThreads(1)
     lines = ["# Canvas memory on a long flight", "", f"Machine: {machine()}", "",
-             f"{a.frames} frames of 320x240 at their true placements, feather blend, scale 1. Flight paths: "
+             f"{a.frames} frames of 320x240 at their true placements through the mosaic stage "
+             "(`pipeline.testing.run_stage`), feather blend, scale 1, no refinement. Flight paths: "
              "`racetrack` (the simulator's default legs, flown round and round) and `straight` (one leg: "
              "new ground in every frame, the worst case).", "",
-             "| path | freeze_after | tiles | frozen | canvas MiB at the end | RSS growth MiB | ms/paste (median) "
-             "| preview ms (cold / next) | final render s | mosaic Mpx |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| path | freeze_after | tiles | frozen | canvas MiB at the end | RSS growth MiB | ms/frame (median) "
+             "| ms/frame with a preview | final render + write s | mosaic Mpx |", "|---|---|---|---|---|---|---|---|---|---|"]
     for legs, name in (("900/90/300/90/900/90/300/90", "racetrack"), ("1000000000", "straight")):
         for freeze in (100, 0):
             r = run(a.frames, legs, freeze)
             lines.append(f"| {name} | {freeze} | {r['tiles']} | {r['frozen']} | {r['kib'] / 1024:.0f} | "
-                         f"{r['rss_mib']} | {r['paste_ms']:.2f} | {r['cold_ms']:.0f} / {r['warm_ms']:.0f} | {r['render_s']:.2f} | "
+                         f"{r['rss_mib']} | {r['frame_ms']:.2f} | {r['preview_ms']:.0f} | {r['finish_s']:.2f} | "
                          f"{r['mpx']:.1f} |")
     lines += ["", "RSS growth: resident memory after the flight minus before it (with the map already built)."]
     report(lines, a.out)

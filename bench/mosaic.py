@@ -25,12 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from register import DATA, StderrContext, ecc, machine, orb, report  # noqa: E402
+from pipeline.testing import run_stage  # noqa: E402
+from register import DATA, ecc, machine, orb, report  # noqa: E402
+from schemas import FusedFrame, Registration  # noqa: E402
 from stages.capture.simulate import Flight, FlightConfig, quaternion  # noqa: E402
 from stages.denoise.core import sharpness  # noqa: E402
 from stages.fuse import core as fusion  # noqa: E402
 from stages.mosaic.blend import METHODS as BLENDS  # noqa: E402
-from stages.mosaic.stage import MosaicParams, MosaicStage  # noqa: E402
+from stages.imagemsg import from_array  # noqa: E402
+from stages.mosaic.stage import MosaicStage  # noqa: E402
 from stages.register.core import RegisterConfig, rectifier, register_pair  # noqa: E402
 
 
@@ -39,21 +42,29 @@ def sim(n: int, size: tuple[int, int], seed: int = 3) -> list:
     return list(Flight(FlightConfig(frames=n, width=w, height=h, altitude=300.0 * w / 320, seed=seed)).frames())
 
 
+def placed_frames(frames: list) -> list[tuple[str, FusedFrame]]:
+    """The mosaic stage's input for simulated frames at their true placements: each registered exactly
+    against the one before (the mosaic then places frame k at frame 0's inverse times its truth)."""
+    out = []
+    for k, f in enumerate(frames):
+        H = np.eye(3) if k == 0 else np.linalg.inv(frames[k - 1].H) @ f.H
+        reg = Registration(seq=k, stamp_ns=k, reference_seq=k - 1, model="homography", status="ok",
+                           H=[float(v) for v in (H / H[2, 2]).ravel()])
+        out.append(("frame", FusedFrame(seq=k, stamp_ns=k, source=f"sim#{k}", status="ok", registration=reg,
+                                        image=from_array(f.image))))
+    return out
+
+
 def blend_rows(n: int) -> list[str]:
     rows = ["| method | 320x240 ms/frame | 640x480 ms/frame |", "|---|---|---|"]
     flights = {s: sim(n, s) for s in ((320, 240), (640, 480))}
     for method in BLENDS:
         cells = []
         for frames in flights.values():
-            stage = MosaicStage(MosaicParams(blend=method, scale=1.0, refine="none"), StderrContext())
-            stage.S = np.eye(3)
-            G0 = np.linalg.inv(frames[0].H)
-            ts = []
-            for f in frames:
-                t = time.perf_counter()
-                stage._paste(f.image, G0 @ f.H)
-                ts.append(time.perf_counter() - t)
-            cells.append(f"{1000 * np.median(ts[1:]):.2f}")
+            out = run_stage(MosaicStage, {"blend": method, "scale": 1.0, "refine": "none", "preview_every": 0},
+                            placed_frames(frames))
+            assert out.counters.get("placed") == len(frames), out.counters
+            cells.append(f"{np.median(out.ms[1:]):.2f}")
         rows.append(f"| blend {method} | " + " | ".join(cells) + " |")
     for method in ("average", "wavelet"):
         cells = []
@@ -162,7 +173,7 @@ def stitch_errors(spec: str, sets: list[str], G: list[np.ndarray]) -> tuple[np.n
     return corner_errors(H, G), wall
 
 
-def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
+def drift_rows(n: int, seeds: tuple[int, ...], smoke: bool = False) -> list[str]:
     gyro = ["--set", "register.model=attitude", "--set", "register.focal_px={focal}"]
     variants = [
         ("gyro rotation + keyframe refinement (register.model=attitude; the default refinement)", gyro, []),
@@ -172,6 +183,7 @@ def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
         ("homography + canvas refinement (no gyro)", [], ["--set", "mosaic.refine=canvas"]),
         ("homography, chained (no gyro)", [], ["--set", "mosaic.refine=none"]),
     ]
+    variants = variants[:1] if smoke else variants
     head = "| method | " + " | ".join(f"seed {s}: median / end px" for s in seeds) + " | wall s (seed 1) |"
     rows = [head, "|---" * (len(seeds) + 2) + "|"]
     flights = {s: Flight(FlightConfig(frames=n, seed=s)) for s in seeds}
@@ -198,7 +210,7 @@ def drift_rows(n: int, seeds: tuple[int, ...]) -> list[str]:
     return rows
 
 
-def gyro_noise_rows(n: int, seed: int = 1) -> list[str]:
+def gyro_noise_rows(n: int, seed: int = 1, noises: tuple[float, ...] = (0.0, 0.05, 0.1, 0.3)) -> list[str]:
     """How the gyro's attitude errors carry into the mosaic: register.model=attitude against the homography,
     both with keyframe refinement, as the reported attitude gets white noise (the images stay the same).
     Errors in frame 0's pixels, in the level map plane (the placements seen through frame 0's rectifier:
@@ -206,7 +218,7 @@ def gyro_noise_rows(n: int, seed: int = 1) -> list[str]:
     rows = ["| attitude noise (deg, per axis) | gyro: frame 0 px | gyro: level plane px | gyro: up to one "
             "homography | homography: frame 0 px | homography: up to one homography |", "|---|---|---|---|---|---|"]
     homography = None  # the images are the same whatever the noise: the homography runs once
-    for noise in (0.0, 0.05, 0.1, 0.3):
+    for noise in noises:
         flight = Flight(FlightConfig(frames=n, seed=seed, gyro_noise_deg=noise))
         truth = [np.linalg.inv(flight.frame_to_map(0)) @ flight.frame_to_map(i) for i in range(n)]
         f = flight.K[0, 0]
@@ -231,16 +243,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300, help="frames of the synthetic flight (default 300)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "mosaic.md"))
+    ap.add_argument("--smoke", action="store_true", help="a few frames of each section (that the bench runs)")
     a = ap.parse_args()
+    frames = 12 if a.smoke else a.frames
     cv2.setNumThreads(1)
     lines = ["# Mosaic and fusion benchmark", "", f"Machine: {machine()}", "", "## Time per frame (one core)", ""]
-    lines += blend_rows(40)
+    lines += blend_rows(4 if a.smoke else 40)
     lines += ["", "## Fusion quality on registered real pairs (airplane01, 60 pairs)", ""]
-    lines += fusion_rows(60)
+    lines += fusion_rows(2 if a.smoke else 60)
     lines += ["", f"## Global corner error against ground truth, {a.frames}-frame synthetic flapping flights", "",
               "Largest corner error of every frame's placement relative to frame 0, in frame pixels (320x240): "
               "median over the flight and at its last frame. Targets: 1 px median, 3 px at the end.", ""]
-    lines += drift_rows(a.frames, (1, 2, 3, 4))
+    lines += drift_rows(frames, (1,) if a.smoke else (1, 2, 3, 4), a.smoke)
     lines += ["", "### Sensitivity to attitude errors (seed 1)", "",
               "The gyro model trusts the reported rotation; white noise on it (what a real AHRS adds, and "
               "what a few milliseconds of frame/attitude timing error cause during a wing beat) goes into "
@@ -248,7 +262,7 @@ def main() -> None:
               "projectively; the level plane (frame 0 seen through its gyro rectifier, what mosaic.png shows by "
               "default with the gyro: mosaic.frame=level) has no such lever. \"Up to one homography\" takes out "
               "the best single projective distortion: what remains is the mosaic's inconsistency.", ""]
-    lines += gyro_noise_rows(a.frames)
+    lines += gyro_noise_rows(frames, noises=(0.0,) if a.smoke else (0.0, 0.05, 0.1, 0.3))
     report(lines, a.out)
 
 

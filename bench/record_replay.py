@@ -116,7 +116,7 @@ def replay_rate(path: Path) -> None:
 
 def main() -> None:
     print(f"# record/replay throughput ({os.cpu_count()} cores)")
-    payloads = frames(500)
+    payloads = frames(20 if "--smoke" in sys.argv else 500)  # --smoke: that it runs
     with tempfile.TemporaryDirectory() as tmp:
         direct(Path(tmp), payloads)
         path = live(Path(tmp), payloads)

@@ -15,6 +15,7 @@ from pipeline.errors import RunFailed, UserError
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # our own messages say what is wrong, in one line
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+VARIANTS = "abcdefgh"  # flapstitch ab --a ... --h
 
 
 def _force(p: argparse.ArgumentParser, what: str = "replace the outputs of an earlier run in the folder") -> None:
@@ -78,6 +79,20 @@ def build_parser() -> argparse.ArgumentParser:
     _instances_arg(p)
     _force(p)
     _sets(p)
+
+    p = sub.add_parser("ab", help="replay a recording into several variants at once and compare them")
+    p.add_argument("file", help="recording.mcap")
+    p.add_argument("-o", "--out", required=True, help="output folder: report.md, report.json, PNGs, a folder "
+                                                      "per variant")
+    for v in VARIANTS:
+        p.add_argument(f"--{v}", nargs="*", metavar="K=V",
+                       help=f"variant {v}: stage.param=value, stage.impl=module:Class, graph=FILE (none: as "
+                            "recorded)" if v == "a" else argparse.SUPPRESS)
+    p.add_argument("--sweep", action="append", default=[], metavar="STAGE.PARAM=V1,V2,...",
+                   help="one variant per value, e.g. register.search=full,diamond,arps")
+    p.add_argument("--timeout", type=float, default=300.0, help="seconds without progress before a variant "
+                                                                "is reported stalled (default 300)")
+    _force(p)
 
     p = sub.add_parser("inspect", help="topics, counts, rates, gaps and configs of a recording")
     p.add_argument("file")
@@ -280,6 +295,16 @@ def cmd_replay(a: argparse.Namespace) -> int:
     return code
 
 
+def cmd_ab(a: argparse.Namespace) -> int:
+    from pipeline.ab import ab
+    report = ab(a.file, a.out, {v: getattr(a, v) for v in VARIANTS}, a.sweep, force=a.force, timeout_s=a.timeout)
+    for name, v in report["variants"].items():
+        print(f"{name}: {v['label']}: {v['outcome']}, placed {v['frames_placed']}/{report['frames']}, "
+              f"NCC neighbours {v['ncc_neighbours']}")
+    print(f"report: {Path(a.out) / 'report.md'}")
+    return 0 if all(v["outcome"] == "complete" for v in report["variants"].values()) else 1
+
+
 def cmd_inspect(a: argparse.Namespace) -> int:
     from pipeline.inspect import inspect
     return inspect(a.file, a.json)
@@ -349,7 +374,7 @@ def cmd_view(a: argparse.Namespace) -> int:
     return serve(a.connect, a.listen, a.run, a.foxglove, a.zenoh_config)
 
 
-COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "inspect": cmd_inspect, "record": cmd_record,
+COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "ab": cmd_ab, "inspect": cmd_inspect, "record": cmd_record,
             "motion": cmd_motion, "register": cmd_register, "simulate": cmd_simulate, "fuse": cmd_fuse,
             "stage": cmd_stage, "router": cmd_router, "launch": cmd_launch, "status": cmd_status, "view": cmd_view,
             "certs": cmd_certs}

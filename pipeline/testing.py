@@ -8,6 +8,7 @@ message goes through encode/decode on the way in and out, as on the bus.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any, Iterable
 
 import msgspec
@@ -20,9 +21,13 @@ from schemas.messages import Message
 
 
 class Outputs(list):
-    """What a stage published, in order, as (output, message) pairs; ``counters`` are the adapter's."""
+    """What a stage published, in order, as (output, message) pairs; ``counters`` are the adapter's, ``ms``
+    the time of each owned seq's call (process or failed output; decoding and encoding not included),
+    ``finish_ms`` that of ``finish``."""
 
     counters: dict[str, int]
+    ms: list[float]
+    finish_ms: float
 
     def of(self, output: str) -> list[Message]:
         return [m for o, m in self if o == output]
@@ -52,21 +57,34 @@ def run_stage(cls: type[Stage], params: Any = None, messages: Iterable[tuple[str
                        count=count, log_prefix=f"{cls.name}: ")
     adapter = cls(p, ctx)
     outputs = Outputs()
+    outputs.ms, outputs.finish_ms = [], 0.0
+
+    def deliver(seq: int, inputs: dict[str, Message]) -> None:
+        t0 = time.perf_counter()
+        outs = call(adapter, list(cls.inputs), seq, inputs, ctx.owns(seq))
+        if ctx.owns(seq):
+            outputs.ms.append((time.perf_counter() - t0) * 1000.0)
+        outputs.extend(_published(cls, o) for o in outs)
     try:
         if not cls.inputs:
             outputs.extend(_published(cls, o) for o in adapter.produce(threading.Event()))
-        else:
-            by_seq: dict[int, dict[str, Message]] = {}
+        else:  # reordered by seq as the runner does; messages given in seq order stream through
+            pending: dict[int, dict[str, Message]] = {}
+            next_seq = 0
             for port, msg in messages:
                 if port not in cls.inputs:
                     raise TypeError(f"{cls.__name__} has no input port {port!r} ({', '.join(cls.inputs)})")
                 msg = decode(encode(msg), cls.inputs[port])
-                by_seq.setdefault(msg.seq, {})[port] = msg  # type: ignore[attr-defined]
-            n = seqs if seqs is not None else max(by_seq, default=-1) + 1
-            for seq in range(n):
-                outs = call(adapter, list(cls.inputs), seq, by_seq.get(seq, {}), ctx.owns(seq))
-                outputs.extend(_published(cls, o) for o in outs)
+                pending.setdefault(msg.seq, {})[port] = msg  # type: ignore[attr-defined]
+                while len(pending.get(next_seq, ())) == len(cls.inputs):
+                    deliver(next_seq, pending.pop(next_seq))
+                    next_seq += 1
+            n = seqs if seqs is not None else max(max(pending, default=-1) + 1, next_seq)
+            for seq in range(next_seq, n):
+                deliver(seq, pending.pop(seq, {}))
+        t0 = time.perf_counter()
         outputs.extend(_published(cls, o) for o in adapter.finish())
+        outputs.finish_ms = (time.perf_counter() - t0) * 1000.0
     finally:
         adapter.close()
     outputs.counters = dict(adapter.counters)
