@@ -195,3 +195,32 @@ def test_the_readme_sharpen_example_runs_through_stitch_and_replay_verify(tmp_pa
     a = cv2.imread(str(out / "mosaic.png"))
     b = cv2.imread(str(tmp_path / "replay0" / "mosaic.png"))
     assert a is not None and np.array_equal(a, b)
+
+
+def test_a_launch_file_takes_the_same_graph_format(tmp_path):
+    from pipeline.launch import load_plan
+    (tmp_path / "sharpen.py").write_text(readme_block("sharpen.py"))
+    launch = tmp_path / "ground.toml"
+    launch.write_text('[pipeline]\nrun = "t"\n\n[stages.sharpen]\nset = { amount = 1 }\n\n[stages.register]\n\n'
+                      '[graph]\n' + readme_block("sharpen.toml"))
+    plan = load_plan(str(launch), [])
+    cmds = {c.name: c.cmd for c in plan.stages}
+    assert list(cmds) == ["sharpen/0", "register/0"]
+    sharpen = cmds["sharpen/0"]
+    assert sharpen[sharpen.index("--impl") + 1] == f"{tmp_path / 'sharpen.py'}:Sharpen"
+    assert sharpen[sharpen.index("--input") + 1] == "frame=denoise/frame"
+    assert cmds["register/0"][cmds["register/0"].index("--input") + 1] == "frame=sharpen/frame"
+    launch.write_text('[pipeline]\nrun = "t"\n\n[stages.sharpen]\n')
+    with pytest.raises(UserError, match="unknown key stages.sharpen"):
+        load_plan(str(launch), [])
+
+
+@pytest.mark.parametrize("args, words", [
+    (["stage", "register", "--input", "fram=denoise/frame"], "register has no input port 'fram'"),
+    (["stage", "fuse", "--input", "frame=denoise/frame"], "input port registration is not wired"),
+    (["stage", "sharpen"], "unknown stage 'sharpen'"),
+    (["stage", "x", "--impl", "stages.denoise.stage:DenoiseStage"], "wire its input ports with --input"),
+])
+def test_a_stage_process_says_what_is_wrong_with_its_wiring(args, words):
+    r = run_cli(*args, "--connect", "tcp/127.0.0.1:1")
+    assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
