@@ -333,11 +333,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-pipeline", action="store_true", help="skip the timing inside the pipeline")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "mosaic.md"))
+    ap.add_argument("--smoke", action="store_true", help="that it runs: 2 pairs, no sweep, no pipeline")
     a = ap.parse_args()
+    a.no_pipeline = a.no_pipeline or a.smoke
     if not (DATA / "video" / "test3.mp4").exists():
         sys.exit(f"bench/fusion.py needs the real images of {DATA}")
     cv2.setNumThreads(1)
-    data = pairs()
+    data = pairs()[:2] if a.smoke else pairs()
     truth = {"q": np.array([core.qabf(a, b, t) for _, t, a, b in data]),
              "sf": np.array([core.spatial_frequency(t) for _, t, _, _ in data])}
     results = {}
@@ -354,9 +356,9 @@ def main() -> None:
     lines += ["", "### Q^AB/F per pair", ""]
     lines += per_pair_rows([d[0] for d in data], results, truth)
     lines += ["", "### Wavelet, level and window", ""]
-    lines += sweep_rows(data)
+    lines += [] if a.smoke else sweep_rows(data)
     lines += ["", "### The fuse stage's work per 640x480 frame (test3.mp4, 60 frames, real registrations)", ""]
-    lines += stage_rows()
+    lines += stage_rows(4 if a.smoke else 60)
     if not a.no_pipeline:
         lines += ["", "### Inside the pipeline (test3.mp4, its first 200 frames of 640x480, recording on)", "",
                   "`fuse.method=region` fuses a frame with its predecessor only when that one is sharper "

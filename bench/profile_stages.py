@@ -2,7 +2,7 @@
 orchestrator sampled together), CPU milliseconds per frame by stage and by the innermost project function
 (pipeline/, stages/, schemas/) on each sampled stack; library time below it is counted in it.
 
-Needs py-spy (``pip install -e '.[bench]'``). Writes bench/results/profile.md.
+Needs py-spy (installed with the test extra). Writes bench/results/profile.md.
 
 Usage: .venv/bin/python bench/profile_stages.py [--clip FILE] [--rate HZ] [--top N] [--set stage.name=value ...]
 """

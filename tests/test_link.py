@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -16,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, flapstitch
+from conftest import ROOT
 from pipeline.processes import child_env
 from pipeline.session import free_tcp_port
 from test_recovery import assert_same_outputs
