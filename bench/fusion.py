@@ -286,7 +286,7 @@ def stage_rows(frames: int = 60) -> list[str]:
         stage, cpu, fused = FuseStage(params, Quiet()), [], 0
         for seq, m in enumerate(msgs):
             t = time.thread_time()
-            out = list(stage.process(seq, m, True))
+            out = list(stage.process(seq, m))
             cpu.append(1000 * (time.thread_time() - t))
             fused += len(out[0][1].fused_with) > 1
         p50, p95 = np.percentile(cpu[1:], [50, 95])
