@@ -290,6 +290,7 @@ class StageRunner:
         # how long a missing seq's dead producers get to come back: a restart on a loaded machine (imports,
         # kernels, the re-observed history) has been seen to take over 8 s
         self.restart_grace_s = 30.0
+        self.ended_grace_s = 8.0  # and producers that are gone after their end of stream: they finished
         self.max_refetches = 10  # cache fetches (3 s apart, doubling to 24 s: ~165 s) for a seq that does not come
         self._sink_seq = -1
         self._sink_ended = False  # the last stage has ended its stream (a source then knows it may go)
@@ -663,7 +664,7 @@ class StageRunner:
                     continue
                 if stalled_at != next_seq:
                     stalled_at, stalled_since, tries = next_seq, now, 0
-                why = self._verdict(hole, now - stalled_since, tries)
+                why = self._verdict(hole, now - stalled_since, tries, ended=len(totals) == len(by_stage))
                 if why:
                     self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, why)
                     next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
@@ -725,11 +726,12 @@ class StageRunner:
         connected = bool(self.session.info.routers_zid() or self.session.info.peers_zid())
         return "alive" if not connected or self.name not in alive or alive & missing else "gone"
 
-    def _verdict(self, hole: str, stalled_s: float, tries: int) -> str | None:
+    def _verdict(self, hole: str, stalled_s: float, tries: int, *, ended: bool) -> str | None:
         """Why the seq the stream stands at is to be given up, or None to keep waiting (bounded). A reported
         miss is only a hint: after a router restart the recovery query can time out while the caches still
-        hold the samples, so a seq is lost only once fetching the caches again has not brought it."""
-        if hole == "gone" and stalled_s > self.restart_grace_s:
+        hold the samples, so a seq is lost only once fetching the caches again has not brought it. Producers
+        gone after their end of stream (``ended``) finished: they get the short grace, not a restart's."""
+        if hole == "gone" and stalled_s > (self.ended_grace_s if ended else self.restart_grace_s):
             return "its producers are gone"
         if hole == "lost" and tries >= 2:
             return "the transport lost it and no cache holds it any more"
