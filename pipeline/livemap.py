@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from schemas import MosaicPreview, MosaicUpdate
+from schemas.messages import MosaicRevision
 
 CORRECTED_PX = 2.0  # a drift correction this large is marked on the path
 
@@ -58,6 +59,14 @@ class RunMap:
                 del self.boxes[min(self.boxes)]
         else:
             self.failed.append((u.seq, u.reason, len(self.placed) - 1))
+
+    def on_revision(self, r: MosaicRevision) -> None:
+        """The keyframe graph moved earlier frames: their placements are replaced (the geometry as a whole)."""
+        moved = {seq: np.asarray(H, np.float64).reshape(3, 3) for seq, H in zip(r.frames, r.H)}
+        self.placed = [(s, moved.get(s, H), corr) for s, H, corr in self.placed]
+        if any(r.canvas):
+            self.box = list(r.canvas)
+        self.revision += 1
 
     def on_preview(self, p: MosaicPreview, width: int, height: int) -> None:
         box = self.boxes.get(p.seq, self.box)

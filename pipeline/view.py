@@ -26,6 +26,7 @@ from pipeline.livemap import RunMap
 from pipeline.processes import spawn
 from pipeline.session import open_session
 from schemas import DecodeError, Frame, MosaicPreview, MosaicUpdate, Registration, decode
+from schemas.messages import MosaicRevision
 
 if TYPE_CHECKING:
     from aiohttp import web
@@ -59,6 +60,7 @@ class ViewSource:
         self._sized: dict[str, Drain] = {}  # a run's capture frames, until one has told the frame size
         self._drains = [
             Drain(lambda h: sub(f"{base}/mosaic/update", h), 8192, self._on_update, "view updates"),
+            Drain(lambda h: sub(f"{base}/mosaic/revision", h), 256, self._on_revision, "view revisions"),
             Drain(lambda h: sub(f"{base}/mosaic/preview", h), 2, self._on_preview, "view previews"),
             Drain(lambda h: sub(f"{base}/register/registration", h), 64, self._on_registration, "view regs"),
         ]
@@ -88,6 +90,15 @@ class ViewSource:
         if u is not None:
             with self.lock:
                 self._map(key)[1].on_update(u)
+        if self.foxglove is not None:
+            self.foxglove.forward(key, payload)
+
+    def _on_revision(self, sample: zenoh.Sample) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        r = self._decode(payload, MosaicRevision)
+        if r is not None:
+            with self.lock:
+                self._map(key)[1].on_revision(r)
         if self.foxglove is not None:
             self.foxglove.forward(key, payload)
 

@@ -228,6 +228,7 @@ def test_the_live_map_puts_every_frame_centre_where_mosaic_png_has_it(tmp_path, 
     from pipeline.livemap import RunMap
     from pipeline.recording import read
     from schemas import Frame, MosaicUpdate, Registration
+    from schemas.messages import MosaicRevision
     res = run_cli("stitch", "synthetic:frames=120,seed=4", "-o", str(tmp_path), *sets, timeout=240)
     assert res.returncode == 0, res.stderr
     m, box = RunMap(), None
@@ -238,6 +239,10 @@ def test_the_live_map_puts_every_frame_centre_where_mosaic_png_has_it(tmp_path, 
             u = decode(r.data, MosaicUpdate)
             m.on_update(u)
             box = u.canvas
+        elif kind == "mosaic/revision":  # the keyframe graph moved earlier frames
+            v = decode(r.data, MosaicRevision)
+            m.on_revision(v)
+            box = v.canvas if any(v.canvas) else box
         elif kind == "mosaic/preview":
             p = decode(r.data, MosaicPreview)
             m.on_preview(p, p.image.width, p.image.height)

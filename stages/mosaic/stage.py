@@ -376,7 +376,14 @@ class MosaicStage(Stage):
             if revision is not None:
                 out.append(("revision", revision))
         if self.graph is not None:
+            before = list(self.canvas.box) if self.canvas is not None and self.canvas.box else None
             self._refresh(0.0)  # the files describe one map: every keyframe painted where it is placed
+            assert self.canvas is not None and self.canvas.box is not None
+            if list(self.canvas.box) != before:
+                # the repaint grew the canvas: a live view learns the final map's extent (mosaic.png's origin)
+                out.append(("revision", MosaicRevision(seq=self.last_seq, stamp_ns=self.last_stamp, frames=[], H=[],
+                                                       shift_px=[], loop_edges=self.counters.get("loop_edges", 0),
+                                                       canvas=list(self.canvas.box))))
         if self.canvas is not None:
             self._gauges()
         if self.params.output_dir:
