@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
 
@@ -85,20 +85,18 @@ class ViewSource:
             return None
 
     def _on_update(self, sample: zenoh.Sample) -> None:
-        key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        u = self._decode(payload, MosaicUpdate)
-        if u is not None:
-            with self.lock:
-                self._map(key)[1].on_update(u)
-        if self.foxglove is not None:
-            self.foxglove.forward(key, payload)
+        self._apply(sample, MosaicUpdate, RunMap.on_update)
 
     def _on_revision(self, sample: zenoh.Sample) -> None:
+        self._apply(sample, MosaicRevision, RunMap.on_revision)
+
+    def _apply(self, sample: zenoh.Sample, t: type, apply: Callable[[RunMap, Any], None]) -> None:
+        """Decode a map message, apply it to its run's map, and forward it to Foxglove."""
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        r = self._decode(payload, MosaicRevision)
-        if r is not None:
+        msg = self._decode(payload, t)
+        if msg is not None:
             with self.lock:
-                self._map(key)[1].on_revision(r)
+                apply(self._map(key)[1], msg)
         if self.foxglove is not None:
             self.foxglove.forward(key, payload)
 
