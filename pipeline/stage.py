@@ -336,7 +336,9 @@ class StageRunner:
         self.ctx.log(f"rejected message on {key}: {error}")
         report = ErrorReport(stage=self.name, instance=self.ctx.instance, key=key, error=error, seq=seq,
                              count=self.counters["rejected"])
-        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "error")).put(encode(report))
+        # recoverable like the streams: a report is counted by whoever watches the run, so none may go missing
+        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "error"), stream=True).put(
+            encode(report))
 
     def status(self) -> StageStatus:
         p50, p95 = self.timing.percentiles()
