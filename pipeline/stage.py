@@ -125,6 +125,7 @@ class Stage:
         self.params = params
         self.ctx = ctx
         self.counters: dict[str, int] = {}
+        self.reports: dict[str, dict[str, str | float | int]] = {}  # what the stage estimated, by topic
 
     @classmethod
     def preflight(cls, params: Any) -> int | None:
@@ -343,9 +344,11 @@ class StageRunner:
         counters = dict(self.counters, position=self.next_seq)
         if self.adapter is not None:
             counters.update(self.adapter.counters)
+        reports = dict(self.adapter.reports) if self.adapter is not None and self.adapter.reports \
+            else msgspec.UNSET
         return StageStatus(stage=self.name, instance=self.ctx.instance, pid=os.getpid(), state=self.state,
                            config_hash=self.hash, counters=counters, ms_p50=p50, ms_p95=p95,
-                           version=__version__, config=to_json(self.params), impl=self.impl)
+                           version=__version__, config=to_json(self.params), impl=self.impl, report=reports)
 
     def _publish_status(self) -> None:
         with self._lock:

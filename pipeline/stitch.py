@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from pipeline import __version__
@@ -287,6 +288,10 @@ def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | N
         for name, n in v.counters.items():
             if name.startswith("rejected_") and n:
                 rejected[name[len("rejected_"):]] = rejected.get(name[len("rejected_"):], 0) + n
+    reports: dict[str, Any] = {}  # what stages estimated (sharded instances agree: the first one's)
+    for _, v in sorted(st.items()):
+        for topic, values in ({} if v.report is msgspec.UNSET else v.report).items():
+            reports.setdefault(topic, dict(values, stage=v.stage))
     return {
         "frames_in": frames_in,
         "frames_placed": total(watch.graph.sinks, "placed"),
@@ -294,6 +299,7 @@ def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | N
         "frames_dropped": total(watch.graph.sources, "dropped"),
         "frames_unreadable": total(watch.graph.sources, "unreadable"),
         "rejected_implausible": rejected,
+        **({"reports": reports} if reports else {}),
         "lost": {k: v.counters["missing"] for k, v in st.items() if v.counters.get("missing")},
         "restarts": sup.restarts(),
         "errors_reported": watch.errors,

@@ -21,11 +21,12 @@ from schemas.messages import Message
 
 
 class Outputs(list):
-    """What a stage published, in order, as (output, message) pairs; ``counters`` are the adapter's, ``ms``
-    the time of each owned seq's call (process or failed output; decoding and encoding not included),
-    ``finish_ms`` that of ``finish``."""
+    """What a stage published, in order, as (output, message) pairs; ``counters`` and ``reports`` are the
+    adapter's, ``ms`` the time of each owned seq's call (process or failed output; decoding and encoding not
+    included), ``finish_ms`` that of ``finish``."""
 
     counters: dict[str, int]
+    reports: dict[str, dict]
     ms: list[float]
     finish_ms: float
 
@@ -88,4 +89,5 @@ def run_stage(cls: type[Stage], params: Any = None, messages: Iterable[tuple[str
     finally:
         adapter.close()
     outputs.counters = dict(adapter.counters)
+    outputs.reports = dict(adapter.reports)
     return outputs

@@ -56,6 +56,18 @@ class Image(Struct, forbid_unknown_fields=True, kw_only=True):
                 f"{self.width * self.height * _CHANNELS[self.encoding]} bytes, got {len(self.data)}")
 
 
+class AttitudeWindow(Struct, forbid_unknown_fields=True, kw_only=True):
+    """The attitude log's samples around a frame's stamp as logged (the source's convention, no clock offset
+    applied): what the register stage estimates an IMU's mounting, convention and clock offset from."""
+
+    dt_ns: Annotated[list[Annotated[int, Meta(ge=-10**9, le=10**9)]], Meta(max_length=4096)]  # sample - stamp
+    q: Annotated[list[Quaternion], Meta(max_length=4096)]
+
+    def __post_init__(self) -> None:
+        if len(self.dt_ns) != len(self.q) or not self.q:
+            raise ValueError("an attitude window has as many times as quaternions, at least one")
+
+
 class Frame(Message, tag="flapstitch.Frame/1"):
     """A camera frame (from capture) or a preprocessed one (from denoise, with ``sharpness`` set)."""
 
@@ -68,6 +80,7 @@ class Frame(Message, tag="flapstitch.Frame/1"):
     image: Image | None = None
     attitude: Quaternion | None = None
     sharpness: float | None = None
+    attitude_log: AttitudeWindow | msgspec.UnsetType = msgspec.UNSET  # with an attitude log: its raw samples
 
     def __post_init__(self) -> None:
         if (self.status == "ok") != (self.image is not None):
@@ -180,6 +193,7 @@ class StageStatus(Message, tag="flapstitch.StageStatus/1"):
     version: str = ""
     impl: str = ""
     config: str = "{}"
+    report: dict[str, dict[str, str | float | int]] | msgspec.UnsetType = msgspec.UNSET  # estimates, by topic
 
 
 class ErrorReport(Message, tag="flapstitch.ErrorReport/1"):

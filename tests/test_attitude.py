@@ -1,6 +1,6 @@
 """Gyro conventions and mountings: a body->world attitude log from an IMU mounted with its own axes gives the
 same flight as the simulator's world->camera attitude once capture.attitude_frame and
-register.imu_to_camera say so; and a gyro given wrongly never places fewer frames than no gyro."""
+register.imu_to_camera say so; and a gyro whose mounting is not given never places fewer frames than no gyro."""
 from __future__ import annotations
 
 import json
@@ -76,8 +76,11 @@ def test_an_imu_mounted_with_its_own_axes_in_ros_convention_flies_like_the_camer
                               "capture.attitude_frame=body_to_world", "--set", "register.imu_to_camera=x=y,y=x,z=-z")
     assert not failed, failed
     assert max(_shift(a, b) for a, b in zip(camera, imu)) < 0.5
-    # convention and mounting not given: the gyro disagrees with the images, and the run says so (the pairs it
-    # made fail are redone without it); that a wrong gyro places as many frames as none is not yet so (README)
-    _placements(tmp_path, "wrong", *GYRO, "--attitude", log)
-    counters = json.loads((tmp_path / "wrong" / "summary.json").read_text())["stages"]["register/0"]["counters"]
-    assert counters["gyro_ignored"] > 0 and counters["attitude_priors"] > 0, counters
+    # convention and mounting not given: they are estimated from the images, and until the fit is sure the
+    # gyro is not used. This flight is straight (no turn): the wing beat's rotation fits the mounting turned
+    # 180 deg half a beat later about as well, so the gyro stays unused, and the flight is as without it
+    _, alone = _placements(tmp_path, "alone")
+    _, wrong = _placements(tmp_path, "wrong", *GYRO, "--attitude", log)
+    assert len(wrong) <= len(alone), (wrong, alone)
+    summary = json.loads((tmp_path / "wrong" / "summary.json").read_text())
+    assert summary["reports"]["gyro"]["adopted_seq"] == -1 and "ambiguous" in summary["reports"]["gyro"]["why"]

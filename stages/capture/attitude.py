@@ -86,6 +86,18 @@ def at(t: np.ndarray, q: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, bool]:
     return slerp(q[i - 1], q[i], float(u)), True
 
 
+WINDOW_NS = 60_000_000  # the log around each frame: +-60 ms (the register stage estimates offsets up to +-50 ms)
+
+
+def window(t: np.ndarray, q: np.ndarray, stamp_ns: int, half_ns: int = WINDOW_NS) -> dict[str, list]:
+    """The log's samples within ``half_ns`` of ``stamp_ns`` and one beyond each end, as logged: ``dt_ns``
+    (sample time - stamp) and ``q``, the fields of ``schemas.messages.AttitudeWindow``."""
+    lo = max(0, int(np.searchsorted(t, stamp_ns - half_ns)) - 1)
+    hi = min(len(t), int(np.searchsorted(t, stamp_ns + half_ns, side="right")) + 1)
+    dt = np.clip(t[lo:hi] - stamp_ns, -10**9, 10**9)
+    return {"dt_ns": [int(v) for v in dt], "q": [[float(c) for c in r] for r in q[lo:hi]]}
+
+
 def world_to_body(q: np.ndarray, frame: str) -> list[float]:
     """An attitude quaternion in the pipeline's convention (world -> body, as the simulator writes) from
     ``frame``: ``world_to_body`` as it is, ``body_to_world`` (ROS ``sensor_msgs/Imu``) conjugated."""

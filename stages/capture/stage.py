@@ -13,6 +13,7 @@ import numpy as np
 from pipeline.recording import read
 from pipeline.stage import Output, Stage
 from schemas import Attitude, DecodeError, Frame, Image, decode
+from schemas.messages import AttitudeWindow
 from stages.capture import attitude, sources
 from stages.imagemsg import from_array
 
@@ -32,6 +33,9 @@ class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
         if not 0 < self.fps < math.inf or not 1 <= self.jpeg_quality <= 100 or self.max_frames < 0:
             raise ValueError("capture.fps must be a finite number > 0, capture.jpeg_quality in 1..100, "
                              "capture.max_frames >= 0")
+        if not abs(self.attitude_offset_ms) <= 10_000:
+            raise ValueError(f"capture.attitude_offset_ms={self.attitude_offset_ms:g}: give the gyro clock's "
+                             "offset in milliseconds, within +-10000")
 
 
 class CaptureStage(Stage):
@@ -101,7 +105,8 @@ class CaptureStage(Stage):
                 img = from_array(sources.as_uint8(raw.image), "bgr8" if p.encoding == "source" else p.encoding,
                                  p.jpeg_quality)
             yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source, image=img,
-                                 attitude=q)
+                                 attitude=q, attitude_log=msgspec.UNSET if self.log is None else
+                                 AttitudeWindow(**attitude.window(*self.log, raw.stamp_ns)))
 
     def _replay_recording(self, stop: threading.Event) -> Iterator[Output]:
         """An MCAP source: its recorded capture frames and attitude, in recorded order, as they were."""

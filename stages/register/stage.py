@@ -2,6 +2,12 @@
 pair fails it tries up to ``fallback`` earlier frames (a blurred or glitched frame then costs one frame, not
 the rest of the chain).
 
+With a gyro (``focal_px``) whose mounting is not given (``imu_to_camera`` empty) and frames that carry their
+attitude log's samples, the mounting, convention and clock offset are estimated from the first frames
+(``stages.register.handeye``): until the fit is confident the frames are registered without the gyro, after
+it with the gyro as the fit reads it. Every instance registers those first pairs itself (``observe``), so the
+estimate, and the seq it is adopted at, are the same for any number of instances.
+
 Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
 from __future__ import annotations
 
@@ -15,8 +21,13 @@ from pipeline.stage import Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.imagemsg import grey, image_of
-from stages.register.core import (RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
-                                  register_pair, rotation_quaternion, source_seed, warm_up)
+from stages.register import handeye
+from stages.register.core import (PairResult, RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix,
+                                  rectifier, register_pair, rotation_quaternion, source_seed, warm_up)
+
+FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FIT_EVERY pairs
+FIT_EVERY = 4
+FIT_PAIRS = 150     # no confident fit from this many pairs: the gyro stays unused (counted gyro_unconfirmed)
 
 
 class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -41,7 +52,10 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
     # a frame without attitude falls back to a homography (counted as no_attitude)
     attitude_frame: Literal["world_to_camera", "camera_to_world"] = "world_to_camera"
-    imu_to_camera: str = ""        # the IMU's mounting: a quaternion w,x,y,z or an axis map like x=y,y=x,z=-z
+    imu_to_camera: str = ""        # the IMU's mounting: a quaternion w,x,y,z or an axis map like x=y,y=x,z=-z;
+    # empty, with an attitude log: mounting, convention and clock offset estimated from the first frames
+    gyro_max_residual_deg: float = 0.6  # a fit is used once its RMS residual is below this ...
+    gyro_margin: float = 3.0        # ... and every other mounting or convention fits this many times worse
 
     def __post_init__(self) -> None:
         if self.block < 4 or self.range < 1:
@@ -50,6 +64,8 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("register.fallback must be >= 0")
         if self.imu_to_camera:
             parse_rotation(self.imu_to_camera)
+        if not self.gyro_max_residual_deg > 0 or not self.gyro_margin >= 1:
+            raise ValueError("register.gyro_max_residual_deg must be > 0 and register.gyro_margin >= 1")
         if self.model == "attitude" and self.focal_px <= 0:
             raise ValueError("register.model=attitude needs the camera's focal length: set register.focal_px")
 
@@ -57,11 +73,20 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
 def core_config(params: RegisterParams) -> RegisterConfig:
     """The pure core's configuration from the stage parameters."""
     values = msgspec.to_builtins(params)
-    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera"):
+    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera", "gyro_max_residual_deg",
+                       "gyro_margin"):
         values.pop(stage_only)
     if values["model"] == "attitude":  # the core fits it given rectifiers; without attitude: a homography
         values["model"] = "homography"
     return RegisterConfig(**values)
+
+
+Window = tuple[np.ndarray, np.ndarray]  # a frame's attitude log samples: (t - stamp ns, q as logged)
+
+
+def estimates(params: RegisterParams) -> bool:
+    """Whether the stage estimates the gyro's mounting (when the frames carry their attitude log)."""
+    return params.focal_px > 0 and not params.imu_to_camera
 
 
 def seed_of(params: RegisterParams, source: str) -> int:
@@ -90,12 +115,19 @@ class RegisterStage(Stage):
         self.cfg = core_config(params)
         warm_up(self.cfg)
         self.mount = parse_rotation(params.imu_to_camera) if params.imu_to_camera else None
-        self.history: deque[tuple[int, np.ndarray, list[float] | None]] = deque(maxlen=1 + params.fallback)
+        # (seq, grey, camera attitude, stamp, attitude log window or None), oldest first
+        self.history: deque[tuple[int, np.ndarray, list[float] | None, int, Window | None]] = \
+            deque(maxlen=1 + params.fallback)
+        self.log: dict[int, list[float]] = {}       # the gyro log's samples seen so far (estimating)
+        self.pairs: list[tuple[int, int, np.ndarray]] = []  # consecutive frames' stamps and free registration
+        self.fit: handeye.Mounting | None = None
+        self.fit_seq = -1                           # the first seq registered with the fit
 
     @classmethod
-    def memory(cls, params: RegisterParams) -> int:
-        """The pair and its fallbacks reach back over the last readable frames: a generous bound."""
-        return 8 * (1 + params.fallback)
+    def memory(cls, params: RegisterParams) -> int | None:
+        """The pair and its fallbacks reach back over the last readable frames: a generous bound; but a gyro
+        whose mounting is estimated makes every later pair depend on the first frames (checkpointed)."""
+        return None if estimates(params) else 8 * (1 + params.fallback)
 
     def failed(self, seq: int, inputs: dict[str, Message], reason: str) -> Registration:
         self.count("failed")
@@ -106,23 +138,73 @@ class RegisterStage(Stage):
     def observe(self, seq: int, inputs: dict[str, Message]) -> None:
         self._take(seq, inputs["frame"])
 
-    def _take(self, seq: int, frame: Frame) -> tuple[np.ndarray, list[float] | None, list]:
-        """The frame's grey pixels and camera attitude, and the earlier frames to pair it with (newest
-        first); the frame joins the history."""
+    def _take(self, seq: int, frame: Frame) -> tuple[np.ndarray, list[float] | None, list, PairResult | None]:
+        """The frame's grey pixels and camera attitude, the earlier frames to pair it with (newest first), and,
+        while the gyro's mounting is being estimated, the pair with the newest one registered without the
+        gyro (the estimate's input); the frame joins the history."""
         cur = grey(image_of(frame))
-        q = frame.attitude
-        if q is not None and self.mount is not None:  # the IMU's attitude -> the camera's
+        window = None
+        if estimates(self.params) and frame.attitude_log is not msgspec.UNSET:
+            window = (np.asarray(frame.attitude_log.dt_ns, np.int64), np.asarray(frame.attitude_log.q, float))
+        q = frame.attitude if window is None else self._camera(frame.stamp_ns, window)
+        if window is None and q is not None and self.mount is not None:  # the IMU's attitude -> the camera's
             R = quaternion_matrix(np.asarray(q))
             R = self.mount @ R if self.params.attitude_frame == "world_to_camera" else R @ self.mount.T
             q = [float(v) for v in rotation_quaternion(R)]
         refs = list(reversed(self.history))
-        self.history.append((seq, cur, q))
-        return cur, q, refs
+        self.history.append((seq, cur, q, frame.stamp_ns, window))
+        free = None
+        if window is not None and self.fit is None and len(self.pairs) < FIT_PAIRS:
+            free = self._learn(seq, frame, cur, window, refs)
+        return cur, q, refs, free
+
+    def _camera(self, stamp: int, window: Window) -> list[float] | None:
+        """The camera's world -> camera attitude at ``stamp`` from the frame's log window, by the fit (None
+        before there is one)."""
+        if self.fit is None:
+            return None
+        qi = handeye.slerp_at(window[0], window[1], np.array([-int(round(self.fit.offset_ms * 1e6))]))[0]
+        R = quaternion_matrix(qi)
+        if self.fit.convention == "body_to_world":
+            R = R.T
+        return [float(v) for v in rotation_quaternion(self.fit.imu_to_camera @ R)]
+
+    def _learn(self, seq: int, frame: Frame, cur: np.ndarray, window: Window, refs: list) -> PairResult | None:
+        """Register the frame against the previous one without the gyro, keep the pair and the log's samples,
+        and fit the mounting when it is time; a confident fit is used from the next seq on (the history's
+        attitudes are read by it). Returns the free registration (the pair ``process`` tries first)."""
+        stamp = frame.stamp_ns
+        for dt, q in zip(window[0].tolist(), window[1].tolist()):
+            self.log.setdefault(stamp + dt, q)
+        if not refs or refs[0][1].shape != cur.shape or refs[0][4] is None:
+            return None
+        res = register_pair(refs[0][1], cur, self.cfg, seed=seed_of(self.params, frame.source or f"#{seq}"))
+        if res.status != "ok":
+            return res
+        self.pairs.append((refs[0][3], stamp, res.H))
+        n = len(self.pairs)
+        if n >= FIT_FIRST and (n - FIT_FIRST) % FIT_EVERY == 0:
+            t = np.array(sorted(self.log), np.int64)
+            fit = handeye.estimate(self.pairs, t, np.array([self.log[k] for k in t.tolist()]), self.params.focal_px,
+                                   cur.shape)
+            limits = self.params.gyro_max_residual_deg, self.params.gyro_margin
+            if fit is not None and not fit.why_not(*limits):
+                self.fit, self.fit_seq = fit, seq + 1
+                self.log, self.pairs = {}, []
+                self.history = deque(((s_, g, self._camera(st, w) if w is not None else q, st, w)
+                                      for s_, g, q, st, w in self.history), maxlen=self.history.maxlen)
+                self.reports["gyro"] = fit.report(seq + 1)
+            else:  # the latest attempt, and why the gyro is not used yet
+                self.reports["gyro"] = dict(fit.report(-1), why=fit.why_not(*limits)) if fit else \
+                    {"adopted_seq": -1, "pairs": n, "why": "too few pairs turned the camera"}
+                if n + FIT_EVERY > FIT_PAIRS:
+                    self.count("gyro_unconfirmed")
+        return res
 
     def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
         frame = inputs["frame"]
         stamp = frame.stamp_ns
-        cur, q, refs = self._take(seq, frame)
+        cur, q, refs, free = self._take(seq, frame)
         if not refs:
             p = self.params
             rect = rectifier(np.asarray(q), p.focal_px, cur.shape, p.attitude_frame == "world_to_camera") \
@@ -134,21 +216,24 @@ class RegisterStage(Stage):
         tried, first = [], None
         if self.params.model == "attitude" and q is None:
             self.count("no_attitude")  # frames registered by a homography for want of their attitude
-        for ref_seq, ref, q_ref in refs:
+        for ref_seq, ref, q_ref, _, _ in refs:
             if ref.shape != cur.shape:
                 tried.append(f"vs {ref_seq}: frame size changed")
                 continue
             prior = rect = None
             p = self.params
             if p.focal_px > 0 and q is not None and q_ref is not None:
-                w2c = p.attitude_frame == "world_to_camera"
+                w2c = p.attitude_frame == "world_to_camera" or self.fit is not None  # the fit's: world -> camera
                 prior = attitude_prior(np.asarray(q_ref), np.asarray(q), p.focal_px, cur.shape, w2c)
                 self.count("attitude_priors")
                 if p.model == "attitude":
                     rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
                             rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
             seed = seed_of(p, frame.source or f"#{seq}")
-            res = register_pair(ref, cur, self.cfg, seed=seed, prior=prior, rectify=rect)
+            if free is not None and ref_seq == refs[0][0] and prior is None:
+                res = free  # registered already, for the mounting estimate
+            else:
+                res = register_pair(ref, cur, self.cfg, seed=seed, prior=prior, rectify=rect)
             if res.status != "ok" and prior is not None:  # a gyro must never make a pair fail: ask the images
                 free = register_pair(ref, cur, self.cfg, seed=seed)
                 if free.status == "ok":
