@@ -66,3 +66,56 @@ def test_mounting_convention_and_offset_are_recovered(flight, convention):
         assert got.convention == convention and got.axis_map == axis_map(M), (axis_map(M), clock_ms, got)
         assert abs(got.offset_ms + clock_ms) <= 2.0, (axis_map(M), clock_ms, got)  # puts the log on the frames' clock
         assert got.residual_deg < 0.2, got
+
+
+STAGE_SPEC = "synthetic:frames=40,seed=2,roll_deg=3,legs=60/90/300/90,map_size=800"  # turns from frame 10 on
+
+
+@pytest.fixture(scope="module")
+def stage_flight():
+    """The simulated flight's frames as capture publishes them (no log yet), and the flight."""
+    from pipeline.testing import run_stage
+    from stages.capture.sources import synthetic
+    from stages.capture.stage import CaptureStage
+    cfg, map_img = synthetic(STAGE_SPEC)
+    return Flight(cfg, map_img), run_stage(CaptureStage, {"source": STAGE_SPEC}).of("frame")
+
+
+def _with_log(frames, t: np.ndarray, q: np.ndarray) -> list:
+    """The frames as capture would publish them with the IMU's log as capture.attitude."""
+    import msgspec
+    from schemas.messages import AttitudeWindow
+    from stages.capture.attitude import at, window
+    return [("frame", msgspec.structs.replace(fr, attitude=[float(v) for v in at(t, q, fr.stamp_ns)[0]],
+                                              attitude_log=AttitudeWindow(**window(t, q, fr.stamp_ns))))
+            for fr in frames]
+
+
+@pytest.mark.parametrize("model", ["attitude", "homography"])
+def test_the_register_stage_estimates_the_mounting_and_never_registers_fewer_frames(stage_flight, model):
+    """Mountings x both conventions x clock offsets through the stage (in process): the fit is adopted, exact,
+    the offset within 2 ms, and no fewer pairs are registered than without the gyro; two instances estimate
+    the same and publish the same registrations as one."""
+    from pipeline.testing import run_stage
+    from stages.register.stage import RegisterStage
+    f, frames = stage_flight
+    focal = float(f.K[0, 0])
+    alone = sum(r.status == "ok" for r in run_stage(RegisterStage, {}, [("frame", fr) for fr in frames]).of(
+        "registration"))
+    cases = [("x=y,y=x,z=-z", "body_to_world", 40.0), ("x=z,y=x,z=y", "world_to_body", -40.0),
+             ("x=-x,y=-y,z=z", "body_to_world", -13.0)] if model == "attitude" else \
+        [("x=x,y=y,z=z", "world_to_body", 23.0), ("x=-y,y=x,z=z", "body_to_world", 0.0)]
+    for mount, convention, clock in cases:
+        inputs = _with_log(frames, *imu_log(f, parse_rotation(mount), convention, clock))
+        params = {"focal_px": focal, "model": model}
+        out = run_stage(RegisterStage, params, inputs)
+        got = out.reports["gyro"]
+        assert (got["imu_to_camera"], got["attitude_frame"]) == (mount, convention), got
+        assert abs(got["attitude_offset_ms"] + clock) <= 2.0 and 0 < got["adopted_seq"] < 30, got
+        regs = out.of("registration")
+        assert sum(r.status == "ok" for r in regs) >= alone
+        assert any(r.model == "attitude" for r in regs) == (model == "attitude")
+    shards = [run_stage(RegisterStage, params, inputs, index=i, count=2) for i in range(2)]
+    assert all(s.reports == out.reports for s in shards)
+    merged = sorted((r for s in shards for r in s.of("registration")), key=lambda r: r.seq)
+    assert [r.H for r in merged] == [r.H for r in regs]

@@ -27,6 +27,7 @@ from stages.register.core import (PairResult, RegisterConfig, attitude_prior, pa
 
 FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FIT_EVERY pairs
 FIT_EVERY = 4
+GYRO_DISAGREE_DEG = 1.0  # a registration whose rotation is this far from the gyro's is redone without it
 FIT_PAIRS = 150     # no confident fit from this many pairs: the gyro stays unused (counted gyro_unconfirmed)
 
 
@@ -204,7 +205,7 @@ class RegisterStage(Stage):
     def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
         frame = inputs["frame"]
         stamp = frame.stamp_ns
-        cur, q, refs, free = self._take(seq, frame)
+        cur, q, refs, learned = self._take(seq, frame)
         if not refs:
             p = self.params
             rect = rectifier(np.asarray(q), p.focal_px, cur.shape, p.attitude_frame == "world_to_camera") \
@@ -230,8 +231,8 @@ class RegisterStage(Stage):
                     rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
                             rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
             seed = seed_of(p, frame.source or f"#{seq}")
-            if free is not None and ref_seq == refs[0][0] and prior is None:
-                res = free  # registered already, for the mounting estimate
+            if learned is not None and ref_seq == refs[0][0] and prior is None:
+                res = learned  # registered already, for the mounting estimate
             else:
                 res = register_pair(ref, cur, self.cfg, seed=seed, prior=prior, rectify=rect)
             if res.status != "ok" and prior is not None:  # a gyro must never make a pair fail: ask the images
@@ -239,6 +240,12 @@ class RegisterStage(Stage):
                 if free.status == "ok":
                     self.count("gyro_ignored")
                     res, rect = free, None
+            if res.status == "ok" and prior is not None and rect is None and \
+                    self._disagreement(res.H, q_ref, q, w2c, cur.shape) > GYRO_DISAGREE_DEG:
+                alone = register_pair(ref, cur, self.cfg, seed=seed)  # the images say otherwise: ask them alone
+                if alone.status == "ok":
+                    self.count("gyro_disagreed")
+                    res = alone
             if res.status == "ok":
                 if tried:
                     self.count("fallbacks")
@@ -252,6 +259,14 @@ class RegisterStage(Stage):
         self.count(f"rejected_{first.kind or 'unknown'}" if first else "rejected_size_changed")
         yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].shape == cur.shape else None,
                                            "; ".join(tried))
+
+    def _disagreement(self, H: np.ndarray, q_ref, q_cur, w2c: bool, shape: tuple[int, int]) -> float:
+        """Degrees between the camera's rotation read off registration ``H`` and the gyro's."""
+        A, B = quaternion_matrix(np.asarray(q_ref)), quaternion_matrix(np.asarray(q_cur))
+        if not w2c:
+            A, B = A.T, B.T
+        V = handeye.visual_rotation(H, self.params.focal_px, shape)
+        return float(np.degrees(np.linalg.norm(handeye.rotvec(V @ (A @ B.T).T))))
 
     def _result(self, seq: int, stamp: int, ref_seq: int, res, reason: str, rectifier: np.ndarray | None = None
                 ) -> Registration:
