@@ -28,6 +28,8 @@ from stages.register.core import (PairResult, RegisterConfig, attitude_prior, pa
 FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FIT_EVERY pairs
 FIT_EVERY = 4
 GYRO_DISAGREE_DEG = 1.0  # a registration whose rotation is this far from the gyro's is redone without it
+FIT_MAX_RESIDUAL_DEG = 0.6  # a fit is used once its RMS residual is below this (0.1-0.3 deg on simulated flights)
+FIT_MARGIN = 3.0    # and every other mounting or convention fits this many times worse (ambiguous: ~1.1x)
 FIT_PAIRS = 150     # no confident fit from this many pairs: the gyro stays unused (counted gyro_unconfirmed)
 
 
@@ -55,8 +57,6 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
     attitude_frame: Literal["world_to_camera", "camera_to_world"] = "world_to_camera"
     imu_to_camera: str = ""        # the IMU's mounting: a quaternion w,x,y,z or an axis map like x=y,y=x,z=-z;
     # empty, with an attitude log: mounting, convention and clock offset estimated from the first frames
-    gyro_max_residual_deg: float = 0.6  # a fit is used once its RMS residual is below this ...
-    gyro_margin: float = 3.0        # ... and every other mounting or convention fits this many times worse
 
     def __post_init__(self) -> None:
         if self.block < 4 or self.range < 1:
@@ -65,8 +65,6 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("register.fallback must be >= 0")
         if self.imu_to_camera:
             parse_rotation(self.imu_to_camera)
-        if not self.gyro_max_residual_deg > 0 or not self.gyro_margin >= 1:
-            raise ValueError("register.gyro_max_residual_deg must be > 0 and register.gyro_margin >= 1")
         if self.model == "attitude" and self.focal_px <= 0:
             raise ValueError("register.model=attitude needs the camera's focal length: set register.focal_px")
 
@@ -74,8 +72,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
 def core_config(params: RegisterParams) -> RegisterConfig:
     """The pure core's configuration from the stage parameters."""
     values = msgspec.to_builtins(params)
-    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera", "gyro_max_residual_deg",
-                       "gyro_margin"):
+    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera"):
         values.pop(stage_only)
     if values["model"] == "attitude":  # the core fits it given rectifiers; without attitude: a homography
         values["model"] = "homography"
@@ -188,7 +185,7 @@ class RegisterStage(Stage):
             t = np.array(sorted(self.log), np.int64)
             fit = handeye.estimate(self.pairs, t, np.array([self.log[k] for k in t.tolist()]), self.params.focal_px,
                                    cur.shape)
-            limits = self.params.gyro_max_residual_deg, self.params.gyro_margin
+            limits = FIT_MAX_RESIDUAL_DEG, FIT_MARGIN
             if fit is not None and not fit.why_not(*limits):
                 self.fit, self.fit_seq = fit, seq + 1
                 self.log, self.pairs = {}, []
