@@ -1,12 +1,20 @@
-"""Gyro mounting, convention and clock offset recovered from real block-matching registrations.
+"""Gyro mounting, convention and clock offset: estimated offline from real registrations, and through the
+register stage.
 
-Flies the simulator (flapping, over every map in ../shared/data/maps), registers consecutive frames with the
-register stage's core (``register_pair``, default configuration, no gyro), and for every one of the 24
-axis-aligned IMU mountings, in both conventions, with the IMU's clock off by -40 .. +40 ms, estimates the
-mounting from the registrations and the IMU's log (``stages.register.handeye.estimate``). Prints how many
-were recovered exactly, the offset error and the fit's residual; writes bench/results/handeye.md.
+Flies the simulator (flapping, over every map in ../shared/data/maps, a turn early in the flight) and, for
+every one of the 24 axis-aligned IMU mountings, in both conventions, with the IMU's clock off by -40 .. +40 ms
+(in turn, or every offset for every mounting with ``--all-offsets``):
 
-Usage: .venv/bin/python bench/handeye.py [--frames N] [--map NAME] [--out FILE]
+- offline: consecutive frames registered by the core (``register_pair``, no gyro), the mounting estimated from
+  all of them (``stages.register.handeye.estimate``);
+- through the stage: the frames as capture publishes them with the IMU's log, registered by the register stage
+  in process (``pipeline.testing.run_stage``) with ``register.focal_px`` and ``register.model=attitude`` and
+  no mounting given: the stage's own estimate, the frame it adopts it at, and how many pairs it registered
+  against the same frames without a gyro.
+
+Prints the tables and writes bench/results/handeye.md.
+
+Usage: .venv/bin/python bench/handeye.py [--frames N] [--map NAME] [--all-offsets] [--smoke] [--out FILE]
 """
 from __future__ import annotations
 
@@ -16,6 +24,7 @@ import time
 from pathlib import Path
 
 import cv2
+import msgspec
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,39 +32,44 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from register import DATA, machine  # noqa: E402
-from stages.capture.simulate import Flight, FlightConfig, quaternion  # noqa: E402
+from pipeline.testing import run_stage  # noqa: E402
+from schemas.messages import AttitudeWindow  # noqa: E402
+from stages.capture.attitude import at, window  # noqa: E402
+from stages.capture.simulate import Flight, imu_log  # noqa: E402
+from stages.capture.sources import synthetic  # noqa: E402
+from stages.capture.stage import CaptureStage  # noqa: E402
 from stages.register.core import RegisterConfig, register_pair  # noqa: E402
 from stages.register.handeye import axis_aligned, axis_map, estimate  # noqa: E402
+from stages.register.stage import RegisterStage  # noqa: E402
 
 CLOCKS_MS = (-40.0, -13.0, 0.0, 23.0, 40.0)
+CONVENTIONS = ("world_to_body", "body_to_world")
 
 
-def imu_log(f: Flight, M: np.ndarray, convention: str, clock_ms: float) -> tuple[np.ndarray, np.ndarray]:
-    """What an IMU mounted so that camera = M imu logs at 200 Hz, its clock ``clock_ms`` ahead of the frames'."""
-    t = np.arange(-0.2, f.cfg.frames / f.cfg.fps + 0.2, 1 / 200)
-    qs = []
-    for s in t:
-        R = M.T @ f.pose(float(s))[1]
-        qs.append(quaternion(R if convention == "world_to_body" else R.T))
-    return np.round((t + clock_ms / 1000) * 1e9).astype(np.int64), np.array(qs)
+def spec(map_path: Path, frames: int) -> str:
+    return f"synthetic:frames={frames},roll_deg=3,exposure_s=0.008,legs=100/90/300/90,map={map_path}"
 
 
-def flight_rows(map_path: Path, frames: int) -> list[str]:
-    cfg = FlightConfig(frames=frames, roll_deg=3.0, exposure_s=0.008, legs="300/90/300/90")
-    f = Flight(cfg, cv2.imread(str(map_path), cv2.IMREAD_COLOR))
+def cases(mountings: list[np.ndarray], all_offsets: bool) -> list[tuple[int, np.ndarray, float]]:
+    """(index, mounting, clock offset) to try: each mounting with the next offset in turn, or with all."""
+    return [(i, M, c) for i, M in enumerate(mountings)
+            for c in (CLOCKS_MS if all_offsets else (CLOCKS_MS[i % len(CLOCKS_MS)],))]
+
+
+def offline_rows(f: Flight, name: str, todo: list) -> list[str]:
+    cfg = f.cfg
     grey = [cv2.cvtColor(s.image, cv2.COLOR_BGR2GRAY) for s in f.frames()]
     t0 = time.perf_counter()
     pairs = []
-    for k in range(1, frames):
+    for k in range(1, cfg.frames):
         res = register_pair(grey[k - 1], grey[k], RegisterConfig(), seed=k)
         if res.status == "ok":
             pairs.append((int(round((k - 1) / cfg.fps * 1e9)), int(round(k / cfg.fps * 1e9)), res.H))
     reg_s = time.perf_counter() - t0
     rows = []
-    for convention in ("world_to_body", "body_to_world"):
+    for convention in CONVENTIONS:
         exact, offs, resid, times = 0, [], [], []
-        for i, M in enumerate(axis_aligned()):
-            clock = CLOCKS_MS[i % len(CLOCKS_MS)]
+        for _, M, clock in todo:
             t, q = imu_log(f, M, convention, clock)
             t1 = time.perf_counter()
             got = estimate(pairs, t, q, f.K[0, 0], (cfg.height, cfg.width))
@@ -65,29 +79,77 @@ def flight_rows(map_path: Path, frames: int) -> list[str]:
             exact += got.convention == convention and got.axis_map == axis_map(M)
             offs.append(abs(got.offset_ms + clock))
             resid.append(got.residual_deg)
-        rows.append(f"| {map_path.name} | {convention} | {len(pairs)}/{frames - 1} ({reg_s:.1f} s) | {exact}/24 | "
-                    f"{np.median(offs):.2f} / {max(offs):.2f} | {np.median(resid):.3f} | {np.mean(times):.2f} |")
+        rows.append(f"| {name} | {convention} | {len(pairs)}/{cfg.frames - 1} ({reg_s:.1f} s) | {exact}/{len(todo)} | "
+                    f"{np.median(offs):.2f} / {max(offs):.2f} | {np.median(resid):.3f} | {np.mean(times):.3f} |")
+    return rows
+
+
+def stage_rows(f: Flight, source: str, name: str, todo: list) -> list[str]:
+    frames = run_stage(CaptureStage, {"source": source}).of("frame")
+    alone = sum(r.status == "ok" for r in run_stage(RegisterStage, {}, [("frame", x) for x in frames]).of(
+        "registration"))
+    params = {"focal_px": float(f.K[0, 0]), "model": "attitude"}
+    rows = []
+    for convention in CONVENTIONS:
+        exact, offs, adopted, worse, ms = 0, [], [], 0, []
+        for _, M, clock in todo:
+            t, q = imu_log(f, M, convention, clock)
+            inputs = [("frame", msgspec.structs.replace(x, attitude=[float(v) for v in at(t, q, x.stamp_ns)[0]],
+                                                        attitude_log=AttitudeWindow(**window(t, q, x.stamp_ns))))
+                      for x in frames]
+            out = run_stage(RegisterStage, params, inputs)
+            ms += out.ms
+            got = out.reports.get("gyro", {})
+            worse += sum(r.status == "ok" for r in out.of("registration")) < alone
+            if got.get("adopted_seq", -1) < 0:
+                continue
+            exact += got["attitude_frame"] == convention and got["imu_to_camera"] == axis_map(M)
+            offs.append(abs(got["attitude_offset_ms"] + clock))
+            adopted.append(got["adopted_seq"])
+        span = f"{min(adopted)} / {int(np.median(adopted))} / {max(adopted)}" if adopted else "never"
+        err = f"{np.median(offs):.2f} / {max(offs):.2f}" if offs else "-"
+        rows.append(f"| {name} | {convention} | {len(adopted)}/{len(todo)} | {exact}/{len(todo)} | {err} | {span} | "
+                    f"{alone}/{len(frames)} | {worse} | {np.median(ms):.0f} / {np.percentile(ms, 95):.0f} |")
     return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "handeye.md"))
     ap.add_argument("--map", default="", help="only the maps whose file name contains this")
+    ap.add_argument("--all-offsets", action="store_true", help="every clock offset for every mounting")
+    ap.add_argument("--smoke", action="store_true", help="one map, 40 frames, 3 mountings, through the stage only")
     args = ap.parse_args()
     maps = [m for m in sorted((DATA / "maps").glob("*.png")) + sorted((DATA / "maps").glob("*.tif"))
-            if args.map in m.name]
+            if (args.map or ("aukerman" if args.smoke else "")) in m.name]
     if not maps:
         sys.exit(f"no maps under {DATA / 'maps'}")
+    frames = 40 if args.smoke else args.frames
+    mountings = axis_aligned()[::8] if args.smoke else axis_aligned()
+    todo = cases(mountings, args.all_offsets)
+    clocks = ", ".join(f"{c:+g}" for c in CLOCKS_MS)
     lines = ["# Gyro mounting from the images", "", f"Machine: {machine()}", "",
-             f"Run: `bench/handeye.py --frames {args.frames}`: a flapping flight (roll 3 deg, 8 ms exposure) over "
-             "each map, consecutive frames registered by `register_pair` (no gyro); for each convention the 24 "
-             f"axis-aligned IMU mountings, the IMU clock off by {', '.join(f'{c:+g}' for c in CLOCKS_MS)} ms in turn.",
-             "", "| map | convention | pairs registered (time) | mounting and convention exact | offset error "
-             "median / max ms | residual deg (median) | s per estimate |", "|---|---|---|---|---|---|---|"]
+             f"Run: `bench/handeye.py --frames {frames}{' --all-offsets' if args.all_offsets else ''}"
+             f"{' --smoke' if args.smoke else ''}`: a flapping flight (roll 3 deg, 8 ms exposure, a 90 deg turn from "
+             f"frame 17 on) over each map; for each convention {len(mountings)} axis-aligned IMU mountings, the IMU "
+             f"clock off by {clocks} ms {'each' if args.all_offsets else 'in turn'} ({len(todo)} cases).", ""]
+    if not args.smoke:
+        lines += ["## Offline: every pair of the flight registered by `register_pair` (no gyro), one estimate", "",
+                  "| map | convention | pairs registered (time) | mounting and convention exact | offset error "
+                  "median / max ms | residual deg (median) | s per estimate |", "|---|---|---|---|---|---|---|"]
+        for m in maps:
+            cfg, img = synthetic(spec(m, frames))
+            lines += offline_rows(Flight(cfg, img), m.name, todo)
+        lines.append("")
+    lines += ["## Through the register stage (`register.model=attitude`, no mounting given)", "",
+              "| map | convention | fit adopted | mounting and convention exact | offset error median / max ms | "
+              "adopted at frame min / median / max | pairs registered without gyro | cases with fewer pairs "
+              "registered than without | ms per frame p50 / p95 |", "|---|---|---|---|---|---|---|---|---|"]
     for m in maps:
-        lines += flight_rows(m, args.frames)
+        source = spec(m, frames)
+        cfg, img = synthetic(source)
+        lines += stage_rows(Flight(cfg, img), source, m.name, todo)
     text = "\n".join(lines) + "\n"
     print(text)
     Path(args.out).write_text(text)

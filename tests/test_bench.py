@@ -22,7 +22,7 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "link.py": ["--frames-raw", "1", "--frames-jpeg", "2"],
     "fusion.py": ["--smoke"],
     "graph_solve.py": ["--nodes", "8"],
-    "handeye.py": ["--map", "aukerman"],
+    "handeye.py": ["--smoke"],
     "profile_stages.py": ["--clip", "recordings/airplane01-120.mjpeg", "--set", "capture.max_frames=12"],
 }
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stages.capture.simulate import Flight, FlightConfig, quaternion
+from stages.capture.simulate import Flight, FlightConfig, imu_log
 from stages.register.handeye import axis_aligned, axis_map, estimate, visual_rotation
 from stages.register.core import parse_rotation
 
@@ -25,16 +25,6 @@ def flight() -> tuple[Flight, list[tuple[int, int, np.ndarray]]]:
         J = np.eye(3) + rng.normal(0, 2e-4, (3, 3)) * [[1, 1, 100], [1, 1, 100], [0.01, 0.01, 0]]  # ~0.05 px noise
         pairs.append((int(round((k - 1) / CFG.fps * 1e9)), int(round(k / CFG.fps * 1e9)), H @ J))
     return f, pairs
-
-
-def imu_log(f: Flight, M: np.ndarray, convention: str, clock_ms: float) -> tuple[np.ndarray, np.ndarray]:
-    """What an IMU mounted so that camera = M imu logs at 200 Hz, its clock ``clock_ms`` ahead of the frames'."""
-    t = np.arange(-0.2, CFG.frames / CFG.fps + 0.2, 1 / 200)
-    qs = []
-    for s in t:
-        R = M.T @ f.pose(float(s))[1]                     # world -> imu
-        qs.append(quaternion(R if convention == "world_to_body" else R.T))
-    return np.round((t + clock_ms / 1000) * 1e9).astype(np.int64), np.array(qs)
 
 
 def test_the_camera_rotation_is_read_off_a_registration(flight):

@@ -241,3 +241,16 @@ class Flight:
         for i in range(int(c.frames / c.fps * c.attitude_hz) + 1):
             t = i / c.attitude_hz
             yield int(round(t * 1e9)), self.reported(t, gyro)
+
+
+def imu_log(flight: Flight, mount: np.ndarray, convention: str, clock_ms: float,
+            rate_hz: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
+    """What an IMU mounted so that camera = ``mount`` imu logs (t_ns, q w,x,y,z) from 0.2 s before the flight
+    to 0.2 s after it: its world -> IMU attitude (``world_to_body``) or the inverse (``body_to_world``, as
+    ROS's ``sensor_msgs/Imu``), its clock ``clock_ms`` ahead of the frames'."""
+    t = np.arange(-0.2, flight.cfg.frames / flight.cfg.fps + 0.2, 1 / rate_hz)
+    qs = []
+    for s in t:
+        R = mount.T @ flight.pose(float(s))[1]
+        qs.append(quaternion(R if convention == "world_to_body" else R.T))
+    return np.round((t + clock_ms / 1000) * 1e9).astype(np.int64), np.array(qs)

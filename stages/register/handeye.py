@@ -46,6 +46,11 @@ class Mounting:
             return f"ambiguous: another mounting or convention fits within {self.runner_up_deg:.2f} deg"
         return ""
 
+    def agrees(self, other: "Mounting", offset_ms: float = 2.0) -> bool:
+        """The same convention and mounting, the offset within ``offset_ms``."""
+        return (self.convention, self.axis_map) == (other.convention, other.axis_map) and \
+            abs(self.offset_ms - other.offset_ms) <= offset_ms
+
     def report(self, seq: int) -> dict[str, str | float | int]:
         """The fit as summary.json shows it; ``seq``: the first frame registered with it."""
         q = rotation_quaternion(self.imu_to_camera)

@@ -29,7 +29,9 @@ FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FI
 FIT_EVERY = 4
 GYRO_DISAGREE_DEG = 1.0  # a registration whose rotation is this far from the gyro's is redone without it
 FIT_MAX_RESIDUAL_DEG = 0.6  # a fit is used once its RMS residual is below this (0.1-0.3 deg on simulated flights)
-FIT_MARGIN = 3.0    # and every other mounting or convention fits this many times worse (ambiguous: ~1.1x)
+FIT_MARGIN = 1.6    # and every other mounting or convention fits this many times worse, in two fits running
+# (simulated flights: straight ones, where the wing beat cannot tell two mountings apart, up to 1.49x; after
+# a turn 1.6-2.5x with block-matching registrations, 5x with exact ones)
 FIT_PAIRS = 150     # no confident fit from this many pairs: the gyro stays unused (counted gyro_unconfirmed)
 
 
@@ -119,6 +121,7 @@ class RegisterStage(Stage):
         self.log: dict[int, list[float]] = {}       # the gyro log's samples seen so far (estimating)
         self.pairs: list[tuple[int, int, np.ndarray]] = []  # consecutive frames' stamps and free registration
         self.fit: handeye.Mounting | None = None
+        self.candidate: handeye.Mounting | None = None  # the last fit, if confident: the next must agree
         self.fit_seq = -1                           # the first seq registered with the fit
 
     @classmethod
@@ -186,15 +189,18 @@ class RegisterStage(Stage):
             fit = handeye.estimate(self.pairs, t, np.array([self.log[k] for k in t.tolist()]), self.params.focal_px,
                                    cur.shape)
             limits = FIT_MAX_RESIDUAL_DEG, FIT_MARGIN
-            if fit is not None and not fit.why_not(*limits):
+            why = fit.why_not(*limits) if fit else "too few pairs turned the camera"
+            seen, self.candidate = self.candidate, None if why else fit
+            if not why and not (seen and seen.agrees(fit)):
+                why = "confident once: waiting for the next fit to agree"
+            if not why:
                 self.fit, self.fit_seq = fit, seq + 1
                 self.log, self.pairs = {}, []
                 self.history = deque(((s_, g, self._camera(st, w) if w is not None else q, st, w)
                                       for s_, g, q, st, w in self.history), maxlen=self.history.maxlen)
                 self.reports["gyro"] = fit.report(seq + 1)
             else:  # the latest attempt, and why the gyro is not used yet
-                self.reports["gyro"] = dict(fit.report(-1), why=fit.why_not(*limits)) if fit else \
-                    {"adopted_seq": -1, "pairs": n, "why": "too few pairs turned the camera"}
+                self.reports["gyro"] = dict(fit.report(-1) if fit else {"adopted_seq": -1, "pairs": n}, why=why)
                 if n + FIT_EVERY > FIT_PAIRS:
                     self.count("gyro_unconfirmed")
         return res
