@@ -66,6 +66,10 @@ class AttitudeWindow(Struct, forbid_unknown_fields=True, kw_only=True):
     def __post_init__(self) -> None:
         if len(self.dt_ns) != len(self.q) or not self.q:
             raise ValueError("an attitude window has as many times as quaternions, at least one")
+        if any(b <= a for a, b in zip(self.dt_ns, self.dt_ns[1:])):
+            raise ValueError("an attitude window's times increase")
+        if any(not 0.99 <= sum(c * c for c in q) <= 1.01 for q in self.q):
+            raise ValueError("an attitude window's quaternions are unit quaternions")
 
 
 class Frame(Message, tag="flapstitch.Frame/1"):

@@ -90,12 +90,13 @@ WINDOW_NS = 60_000_000  # the log around each frame: +-60 ms (the register stage
 
 
 def window(t: np.ndarray, q: np.ndarray, stamp_ns: int, half_ns: int = WINDOW_NS) -> dict[str, list]:
-    """The log's samples within ``half_ns`` of ``stamp_ns`` and one beyond each end, as logged: ``dt_ns``
-    (sample time - stamp) and ``q``, the fields of ``schemas.messages.AttitudeWindow``."""
+    """The log's samples within ``half_ns`` of ``stamp_ns`` and one beyond each end, as logged (a time the log
+    repeats: its first sample): ``dt_ns`` (sample time - stamp) and ``q``, the fields of
+    ``schemas.messages.AttitudeWindow``."""
     lo = max(0, int(np.searchsorted(t, stamp_ns - half_ns)) - 1)
     hi = min(len(t), int(np.searchsorted(t, stamp_ns + half_ns, side="right")) + 1)
-    dt = np.clip(t[lo:hi] - stamp_ns, -10**9, 10**9)
-    return {"dt_ns": [int(v) for v in dt], "q": [[float(c) for c in r] for r in q[lo:hi]]}
+    dt, first = np.unique(np.clip(t[lo:hi] - stamp_ns, -10**9, 10**9), return_index=True)  # a repeated time once
+    return {"dt_ns": [int(v) for v in dt], "q": [[float(c) for c in r] for r in q[lo:hi][first]]}
 
 
 def world_to_body(q: np.ndarray, frame: str) -> list[float]:
