@@ -10,7 +10,8 @@ every one of the 24 axis-aligned IMU mountings, in both conventions, with the IM
 - through the stage: the frames as capture publishes them with the IMU's log, registered by the register stage
   in process (``pipeline.testing.run_stage``) with ``register.focal_px`` and ``register.model=attitude`` and
   no mounting given: the stage's own estimate, the frame it adopts it at, and how many pairs it registered
-  against the same frames without a gyro.
+  against the same frames without a gyro; and the same with the three given (``capture.attitude_frame`` and
+  ``capture.attitude_offset_ms`` as capture applies them, ``register.imu_to_camera``).
 
 Prints the tables and writes bench/results/handeye.md.
 
@@ -34,7 +35,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from register import DATA, machine  # noqa: E402
 from pipeline.testing import run_stage  # noqa: E402
 from schemas.messages import AttitudeWindow  # noqa: E402
-from stages.capture.attitude import at, window  # noqa: E402
+from stages.capture.attitude import at, window, world_to_body  # noqa: E402
 from stages.capture.simulate import Flight, imu_log  # noqa: E402
 from stages.capture.sources import synthetic  # noqa: E402
 from stages.capture.stage import CaptureStage  # noqa: E402
@@ -91,7 +92,7 @@ def stage_rows(f: Flight, source: str, name: str, todo: list) -> list[str]:
     params = {"focal_px": float(f.K[0, 0]), "model": "attitude"}
     rows = []
     for convention in CONVENTIONS:
-        exact, offs, adopted, worse, ms = 0, [], [], 0, []
+        exact, offs, adopted, worse, worse_given, ms = 0, [], [], 0, 0, []
         for _, M, clock in todo:
             t, q = imu_log(f, M, convention, clock)
             inputs = [("frame", msgspec.structs.replace(x, attitude=[float(v) for v in at(t, q, x.stamp_ns)[0]],
@@ -101,6 +102,11 @@ def stage_rows(f: Flight, source: str, name: str, todo: list) -> list[str]:
             ms += out.ms
             got = out.reports.get("gyro", {})
             worse += sum(r.status == "ok" for r in out.of("registration")) < alone
+            # the same log with all three given: capture's attitude (convention, offset), the stage's mounting
+            given = [("frame", msgspec.structs.replace(x, attitude=world_to_body(
+                at(t, q, x.stamp_ns + int(round(clock * 1e6)))[0], convention))) for x in frames]
+            out = run_stage(RegisterStage, dict(params, imu_to_camera=axis_map(M)), given)
+            worse_given += sum(r.status == "ok" for r in out.of("registration")) < alone
             if got.get("adopted_seq", -1) < 0:
                 continue
             exact += got["attitude_frame"] == convention and got["imu_to_camera"] == axis_map(M)
@@ -109,7 +115,8 @@ def stage_rows(f: Flight, source: str, name: str, todo: list) -> list[str]:
         span = f"{min(adopted)} / {int(np.median(adopted))} / {max(adopted)}" if adopted else "never"
         err = f"{np.median(offs):.2f} / {max(offs):.2f}" if offs else "-"
         rows.append(f"| {name} | {convention} | {len(adopted)}/{len(todo)} | {exact}/{len(todo)} | {err} | {span} | "
-                    f"{alone}/{len(frames)} | {worse} | {np.median(ms):.0f} / {np.percentile(ms, 95):.0f} |")
+                    f"{alone}/{len(frames)} | {worse} | {worse_given} | {np.median(ms):.0f} / "
+                    f"{np.percentile(ms, 95):.0f} |")
     return rows
 
 
@@ -142,10 +149,11 @@ def main() -> None:
             cfg, img = synthetic(spec(m, frames))
             lines += offline_rows(Flight(cfg, img), m.name, todo)
         lines.append("")
-    lines += ["## Through the register stage (`register.model=attitude`, no mounting given)", "",
+    lines += ["## Through the register stage (`register.model=attitude`): mounting estimated, and given", "",
               "| map | convention | fit adopted | mounting and convention exact | offset error median / max ms | "
               "adopted at frame min / median / max | pairs registered without gyro | cases with fewer pairs "
-              "registered than without | ms per frame p50 / p95 |", "|---|---|---|---|---|---|---|---|---|"]
+              "registered than without, estimated | the same, all given | ms per frame p50 / p95 (estimated) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for m in maps:
         source = spec(m, frames)
         cfg, img = synthetic(source)
