@@ -17,8 +17,9 @@ from scipy.optimize import least_squares
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from stages.geometry import frame_corners  # noqa: E402
 from stages.mosaic import loops  # noqa: E402
-from stages.mosaic.graph import Edge, PoseGraph, corners  # noqa: E402
+from stages.mosaic.graph import Edge, PoseGraph  # noqa: E402
 
 SHAPE = (240, 320)
 
@@ -67,7 +68,7 @@ def timed(n: int, model: str, analytic: bool) -> tuple[float, int, float]:
     dt = time.perf_counter() - t
     H0 = np.stack([g.H[k] for k in act])
     new = g._posed(act, res.x, H0, g._centres(act))
-    c = np.column_stack([corners(SHAPE), np.ones(4)])
+    c = np.column_stack([frame_corners(SHAPE), np.ones(4)])
     err = 0.0
     for k, H in zip(act, new):
         a, b = c @ H.T, c @ truth[k].T

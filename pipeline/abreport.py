@@ -14,7 +14,8 @@ import numpy as np
 
 from pipeline.recording import Recording, read
 from schemas import DecodeError, Registration, decode
-from stages.imagemsg import ImageError, grey, to_array
+from stages.geometry import grey
+from stages.imagemsg import ImageError, to_array
 from stages.mosaic.compare import corner_shift, placement_shifts, side_by_side
 from stages.register.core import normalise_pair, overlap_fraction, overlap_ncc
 

@@ -7,6 +7,7 @@ import simplejpeg
 
 from pipeline.stage import InputError
 from schemas import MAX_HEIGHT, MAX_PIXELS, MAX_WIDTH, Image
+from stages.geometry import grey
 
 MIN_SIDE = 32  # px: the smallest frame side any stage accepts (a few blocks to match, a canvas to blend)
 
@@ -150,11 +151,6 @@ def from_array(arr: np.ndarray, encoding: str = "raw", jpeg_quality: int = 90) -
         if not ok:
             raise ImageError("jpeg encoding failed")
         return Image(width=w, height=h, encoding="jpeg", data=buf.tobytes())
-    if encoding == "mono8" and arr.ndim == 3:
-        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY)
+    if encoding == "mono8":
+        arr = grey(arr)
     return Image(width=w, height=h, encoding="mono8" if arr.ndim == 2 else "bgr8", data=arr.tobytes())
-
-
-def grey(arr: np.ndarray) -> np.ndarray:
-    """Grey uint8 view of an image."""
-    return arr if arr.ndim == 2 else cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY)

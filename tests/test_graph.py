@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from stages.capture.simulate import Flight, FlightConfig
+from stages.geometry import frame_corners
 from stages.mosaic import loops
-from stages.mosaic.graph import Edge, PoseGraph, corners
+from stages.mosaic.graph import Edge, PoseGraph
 
 
 def shifted(dx: float, dy: float, deg: float = 0.0) -> np.ndarray:
@@ -44,13 +45,13 @@ def edge(truth: list[np.ndarray], i: int, j: int, kind: str, sigma: float, rng, 
 
 
 def worst_corner_error(g: PoseGraph, truth: list[np.ndarray]) -> float:
-    c = corners(SHAPE)
+    c = frame_corners(SHAPE)
     return max(float(np.linalg.norm(apply(H, c) - apply(T, c), axis=1).max()) for H, T in zip(g.H, truth))
 
 
 def crossing_error(g: PoseGraph, truth: list[np.ndarray]) -> float:
     """How far the last keyframe is from where the first one says it is (corners, pixels)."""
-    c = corners(SHAPE)
+    c = frame_corners(SHAPE)
     a, b = np.linalg.inv(g.H[0]) @ g.H[-1], np.linalg.inv(truth[0]) @ truth[-1]
     return float(np.linalg.norm(apply(a, c) - apply(b, c), axis=1).max())
 

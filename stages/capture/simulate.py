@@ -17,6 +17,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from stages.geometry import intrinsics
+
 
 @dataclass(frozen=True)
 class FlightConfig:
@@ -130,7 +132,7 @@ class Flight:
         if self.map.ndim == 2:
             self.map = cv2.cvtColor(self.map, cv2.COLOR_GRAY2BGR)
         f = (cfg.width / 2) / np.tan(np.radians(cfg.fov_deg) / 2)
-        self.K = np.array([[f, 0, cfg.width / 2], [0, f, cfg.height / 2], [0, 0, 1.0]])
+        self.K = intrinsics(f, (cfg.height, cfg.width))
         self.phase = np.random.default_rng(cfg.seed + 1).uniform(0, 2 * np.pi, 3)
         self._legs = [float(v) for v in cfg.legs.split("/") if v.strip()] or [1e9]
         self._path = self._plan()

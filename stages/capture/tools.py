@@ -10,6 +10,7 @@ from pipeline.errors import UserError
 from pipeline.outputs import prepare_dir
 from pipeline.progress import Progress
 from stages.capture import simulate, sources
+from stages.geometry import matrix_list
 
 
 FLIGHT_OUTPUTS = ("frames", "gt.jsonl", "attitude.csv", "map.png", "flight.json")
@@ -32,7 +33,7 @@ def write_flight(spec: str, out: str, force: bool = False) -> dict:
             if not cv2.imwrite(str(frames_dir / f"{f.seq:06d}.png"), f.image):
                 raise UserError(f"cannot write {frames_dir}")
             gt.write(json.dumps({"seq": f.seq, "stamp_ns": f.stamp_ns, "file": f"frames/{f.seq:06d}.png",
-                                 "H": [round(float(v), 12) for v in f.H.ravel()],
+                                 "H": matrix_list(f.H, digits=12),
                                  "q": [round(float(v), 12) for v in f.q]}) + "\n")
             progress.update(f.seq + 1)
     progress.close()

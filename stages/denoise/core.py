@@ -4,6 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from stages.geometry import grey
+
 METHODS = ("none", "gaussian", "median", "bilateral", "nlmeans")
 
 
@@ -33,6 +35,5 @@ def denoise(img: np.ndarray, method: str = "gaussian", *, sigma: float = 1.0, ks
 
 def sharpness(img: np.ndarray) -> float:
     """Variance of the Laplacian of the grey image (Pech-Pacheco et al. 2000): higher is sharper."""
-    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    lap = cv2.Laplacian(grey(img), cv2.CV_32F, ksize=3)
     return float(np.float64(lap.var()))

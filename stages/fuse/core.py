@@ -25,6 +25,8 @@ import cv2
 import numpy as np
 import pywt
 
+from stages.geometry import grey
+
 METHODS = ("none", "average", "region", "wavelet")
 
 
@@ -70,8 +72,7 @@ def region(images: list[np.ndarray], masks: list[np.ndarray], *, window: int = 5
     valid = [m if f else cv2.erode(m.astype(np.uint8), inner) > 0 for m, f in zip(masks, full)]
     act = []
     for img, v, f in zip(images, valid, full):
-        grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        a = cv2.sqrBoxFilter(cv2.Laplacian(grey, cv2.CV_32F), -1, (window, window))
+        a = cv2.sqrBoxFilter(cv2.Laplacian(grey(img), cv2.CV_32F), -1, (window, window))
         if not f:
             np.putmask(a, ~v, -1.0)
         act.append(a)
@@ -191,8 +192,7 @@ def fuse(images: list[np.ndarray], masks: list[np.ndarray], method: str, sharpne
 # ---- quality measures ------------------------------------------------------------------------------
 
 def _grey(img: np.ndarray) -> np.ndarray:
-    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    return g.astype(np.float64)
+    return grey(img).astype(np.float64)
 
 
 def _sobel(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -12,6 +12,7 @@ from pipeline.params import resolve
 from stages.denoise.core import sharpness
 from stages.fuse import core
 from stages.fuse.stage import FuseParams
+from stages.geometry import grey, matrix_list
 from stages.imagemsg import ImageError, read_image
 from stages.register.core import register_pair
 from stages.register.stage import RegisterParams, core_config, seed_of
@@ -30,7 +31,7 @@ def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_va
     A, B = _read(a), _read(b)
     if A.shape != B.shape:
         raise UserError(f"{a} and {b} differ in size; fuse needs two frames of one camera")
-    ga, gb = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (A, B))
+    ga, gb = grey(A), grey(B)
     reg = register_pair(ga, gb, core_config(rp), seed=seed_of(rp, Path(b).name))
     if reg.status != "ok":
         raise UserError(f"{b} does not register onto {a}: {reg.reason}")
@@ -53,6 +54,6 @@ def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_va
     score = lambda f: {"qabf": round(core.qabf(A[crop], Bw[crop], f[crop]), 4),  # noqa: E731
                        "spatial_frequency": round(core.spatial_frequency(f[crop]), 3),
                        "entropy": round(core.entropy(f[crop]), 4)}
-    return {"method": method, "H": [round(float(v), 9) for v in reg.H.ravel()], "overlap": round(float(m.mean()), 4),
+    return {"method": method, "H": matrix_list(reg.H, digits=9), "overlap": round(float(m.mean()), 4),
             "sharpness": [round(float(s), 2) for s in weights], "fused": score(fused), "average": score(avg),
             "out": out}

@@ -11,6 +11,8 @@ import math
 import cv2
 import numpy as np
 
+from stages.geometry import frame_corners
+
 Key = tuple[int, int]
 
 
@@ -40,8 +42,7 @@ class TiledCanvas:
         self.box: tuple[int, int, int, int] | None = None  # x0, y0, x1, y1 (exclusive)
 
     def footprint(self, H: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-        h, w = shape
-        c = cv2.perspectiveTransform(np.array([[[0, 0], [w, 0], [w, h], [0, h]]], np.float64), H)[0]
+        c = cv2.perspectiveTransform(frame_corners(shape)[None], H)[0]
         x0, y0 = np.floor(c.min(0)).astype(int)
         x1, y1 = np.ceil(c.max(0)).astype(int)
         return int(x0), int(y0), int(x1), int(y1)

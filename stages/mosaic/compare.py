@@ -5,19 +5,19 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from stages.geometry import frame_corners
+
 Placements = dict[int, np.ndarray]  # seq -> H, frame pixels -> that run's mosaic.png pixels
 
 
 def _corners(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    h, w = shape
-    c = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)[None]
+    c = frame_corners(shape)[None]
     return cv2.perspectiveTransform(c, H)[0]
 
 
 def corner_shift(A: np.ndarray, B: np.ndarray, shape: tuple[int, int]) -> float:
     """Largest distance between the frame corners mapped by ``A`` and by ``B``."""
-    h, w = shape
-    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float).T
+    c = np.column_stack([frame_corners(shape), np.ones(4)]).T
     a, b = A @ c, B @ c
     return float(np.linalg.norm(a[:2] / a[2] - b[:2] / b[2], axis=0).max())
 

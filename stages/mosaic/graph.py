@@ -30,6 +30,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 
+from stages.geometry import frame_corners
+
 
 @dataclass
 class Edge:
@@ -46,11 +48,6 @@ class SolveReport:
     moved: dict[int, float]     # node -> largest corner shift in canvas pixels
     rejected: int               # edges dropped for a large residual
     evaluations: int
-
-
-def corners(shape: tuple[int, int]) -> np.ndarray:
-    h, w = shape
-    return np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
 
 
 def _apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -138,7 +135,7 @@ class PoseGraph:
         H0 = np.stack([self.H[k] for k in act])
         new = self._posed(act, x, H0, self._centres(act))
         moved = {}
-        c = corners(self.shape)
+        c = frame_corners(self.shape)
         for k, H in zip(act.tolist(), new):
             H = H / H[2, 2]
             moved[k] = float(np.linalg.norm(_apply(self.S @ H, c) - _apply(self.S @ self.H[k], c), axis=1).max())

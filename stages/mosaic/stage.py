@@ -34,7 +34,8 @@ import numpy as np
 from pipeline.stage import Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message, MosaicRevision
-from stages.imagemsg import from_array, grey, image_of
+from stages.geometry import grey, matrix_list
+from stages.imagemsg import from_array, image_of
 from stages.mosaic import blend, compare, loops
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
@@ -203,7 +204,7 @@ class MosaicStage(Stage):
                              "reason": "re-anchored on the canvas" if anchored else ""})
         assert self.canvas is not None and self.canvas.box is not None
         yield "update", MosaicUpdate(seq=seq, stamp_ns=f.stamp_ns, source=f.source, status="ok",
-                                     H=[float(v) for v in H.ravel()], correction_px=round(correction, 4),
+                                     H=matrix_list(H), correction_px=round(correction, 4),
                                      canvas=list(self.canvas.box))
         if p.refine == "keyframe":
             revision = None
@@ -302,8 +303,8 @@ class MosaicStage(Stage):
                                interpolation=cv2.INTER_AREA)
             pre = np.diag([img.shape[1] / small.shape[1], img.shape[0] / small.shape[0], 1.0])
             img = small
-        if img.ndim == 3 and self.canvas.channels == 1:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if self.canvas.channels == 1:
+            img = grey(img)
         elif img.ndim == 2 and self.canvas.channels == 3:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         self._blend(img, self.S @ H @ pre)
@@ -492,7 +493,7 @@ class MosaicStage(Stage):
                                               round(max(m[2] for m in moved)))
         assert self.canvas.box is not None
         return MosaicRevision(seq=seq, stamp_ns=stamp, frames=[m[0] for m in moved],
-                              H=[[float(v) for v in m[1].ravel()] for m in moved],
+                              H=[matrix_list(m[1]) for m in moved],
                               shift_px=[round(m[2], 4) for m in moved], tiles=len(tiles),
                               loop_edges=self.counters.get("loop_edges", 0), canvas=list(self.canvas.box))
 
@@ -553,7 +554,7 @@ class MosaicStage(Stage):
         T = np.array([[1, 0, -box[0]], [0, 1, -box[1]], [0, 0, 1]], np.float64) @ S
         lines = []
         for r in self.records:
-            H = None if r["H"] is None else [round(float(v), 9) for v in (T @ r["H"]).ravel()]
+            H = None if r["H"] is None else matrix_list(T @ r["H"], digits=9)
             lines.append(json.dumps({"seq": r["seq"], "source": r["source"], "H": H, "status": r["status"],
                                      "reason": r["reason"]}) + "\n")
         img = self.canvas.render() if self.canvas else np.zeros((1, 1, 3), np.uint8)

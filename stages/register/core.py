@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from stages.geometry import frame_corners, intrinsics
 from stages.register import features, globalmotion
 from stages.register.blockmatch import block_motion, global_shift
 
@@ -204,7 +205,7 @@ def block_predictions(H: np.ndarray, shape: tuple[int, int], block: int) -> np.n
 def overlap_fraction(H: np.ndarray, shape: tuple[int, int]) -> float:
     """Fraction of the current frame's area that lands inside the reference frame under ``H``."""
     h, w = shape
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
+    corners = frame_corners(shape, np.float32)
     warped = globalmotion.apply(H, corners.astype(float)).astype(np.float32)
     area, _ = cv2.intersectConvexConvex(warped, corners)
     return float(area) / float(w * h)
@@ -214,7 +215,7 @@ def jacobian_dets(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Local area change of ``H`` (det of its Jacobian) at the four corners and the centre of a frame;
     negative or infinite where the map folds the frame over or sends part of it beyond the horizon."""
     h, w = shape
-    pts = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, h / 2]], float)
+    pts = np.vstack([frame_corners(shape), [[w / 2, h / 2]]])
     den = pts @ H[2, :2] + H[2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(den > 0, np.linalg.det(H) / den ** 3, -np.inf)
@@ -269,8 +270,7 @@ def corner_step(H_from: np.ndarray, H_to: np.ndarray, shape: tuple[int, int]) ->
     """How far a frame moved between two placements (its pixels -> a map's): the largest distance of its
     corners under ``H_to`` from where ``H_from`` puts them, in the pixels of the frame placed by ``H_from``
     (so the map's own scale does not count)."""
-    h, w = shape
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+    corners = frame_corners(shape)
     M = np.linalg.solve(H_from, H_to)
     return float(np.linalg.norm(globalmotion.apply(M, corners) - corners, axis=1).max())
 
@@ -458,7 +458,7 @@ def attitude_prior(q_ref: np.ndarray, q_cur: np.ndarray, focal_px: float, shape:
     homography K R_ref R_cur^T K^-1 of a pure rotation (the wing beat's roll and pitch dominate the
     frame-to-frame motion of a flapping-wing camera)."""
     h, w = shape
-    K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
+    K = intrinsics(focal_px, shape)
     Rr, Rc = quaternion_matrix(q_ref), quaternion_matrix(q_cur)
     if not world_to_camera:
         Rr, Rc = Rr.T, Rc.T
@@ -472,8 +472,7 @@ def rectifier(q: np.ndarray, focal_px: float, shape: tuple[int, int], world_to_c
     """Homography K R^T K^-1 taking a frame's pixels to the view of a camera at the same place with the
     world's orientation (looking straight down for a nadir world frame). Between two such views of flat
     ground only scale and translation remain."""
-    h, w = shape
-    K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
+    K = intrinsics(focal_px, shape)
     R = quaternion_matrix(q)
     return K @ (R.T if world_to_camera else R) @ np.linalg.inv(K)
 

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from stages.capture.attitude import at
+from stages.geometry import intrinsics
 from stages.register.core import quaternion_matrix
 
 Convention = Literal["world_to_body", "body_to_world"]
@@ -40,8 +41,7 @@ def visual_rotation(H: np.ndarray, focal_px: float, shape: tuple[int, int]) -> n
     ref pixels) of a camera looking at the ground: for a plane whose normal is the optical axis
     ``K^-1 H K = s (R + t n^T / d)`` differs from a rotation only in its third column, so the first two
     columns, normalised and made orthonormal, and their cross product give ``R``."""
-    h, w = shape
-    K = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
+    K = intrinsics(focal_px, shape)
     G = np.linalg.solve(K, H @ K)
     c = G[:, :2] / np.sqrt(np.linalg.norm(G[:, 0]) * np.linalg.norm(G[:, 1]))
     u, _, vt = np.linalg.svd(c, full_matrices=False)  # the nearest pair of orthonormal columns

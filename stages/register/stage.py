@@ -14,7 +14,8 @@ import numpy as np
 from pipeline.stage import Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
-from stages.imagemsg import grey, image_of
+from stages.geometry import grey, matrix_list
+from stages.imagemsg import image_of
 from stages.register.core import (RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
                                   register_pair, rotation_quaternion, source_seed, warm_up)
 
@@ -74,7 +75,7 @@ def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None
                   model: str, **extra) -> Registration:
     H = np.eye(3) if H is None else H
     return Registration(seq=frame_seq, stamp_ns=stamp, reference_seq=ref_seq, model=model,
-                        H=[float(v) for v in H.ravel()], status=status, reason=reason, **extra)
+                        H=matrix_list(H), status=status, reason=reason, **extra)
 
 
 class RegisterStage(Stage):
@@ -129,7 +130,7 @@ class RegisterStage(Stage):
                 if p.model == "attitude" and q is not None else None
             yield "registration", _registration(seq, stamp, -1, None, "ok", "first frame", "identity",
                                                 confidence=1.0,
-                                                rectifier=None if rect is None else [float(v) for v in rect.ravel()])
+                                                rectifier=None if rect is None else matrix_list(rect))
             return
         tried, first = [], None
         if self.params.model == "attitude" and q is None:
@@ -174,6 +175,6 @@ class RegisterStage(Stage):
             return _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
         return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason,
                              "attitude" if rectifier is not None else self.cfg.model,
-                             rectifier=None if rectifier is None else [float(v) for v in rectifier.ravel()],
+                             rectifier=None if rectifier is None else matrix_list(rectifier),
                              inliers=res.inliers, blocks=res.blocks, residual=res.residual,
                              confidence=res.confidence, search_points=res.search_points)

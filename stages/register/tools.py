@@ -9,7 +9,8 @@ import numpy as np
 from pipeline.errors import UserError
 from pipeline.limits import check_finite, check_sizes
 from pipeline.params import resolve
-from stages.imagemsg import ImageError, grey, read_image
+from stages.geometry import grey, matrix_list
+from stages.imagemsg import ImageError, read_image
 from stages.register.blockmatch import block_motion, compensate, psnr
 from stages.register.core import register_pair, textured_blocks
 from stages.register.stage import RegisterParams, core_config, seed_of
@@ -56,6 +57,6 @@ def register(a: str, b: str, values: dict[str, Any]) -> dict[str, Any]:
     ref, cur = _pair(a, b, p)
     res = register_pair(ref, cur, core_config(p), seed=seed_of(p, Path(b).name))
     return {"status": res.status, "reason": res.reason, "kind": res.kind, "ncc": res.ncc, "model": p.model,
-            "H": [round(float(v), 9) for v in res.H.ravel()], "inliers": res.inliers, "blocks": res.blocks,
+            "H": matrix_list(res.H, digits=9), "inliers": res.inliers, "blocks": res.blocks,
             "residual_px": res.residual, "confidence": res.confidence,
             "points_per_block": round(res.search_points, 3)}

@@ -1,0 +1,32 @@
+"""Small pure helpers every stage shares: a frame's corners, the pinhole intrinsics, a matrix as a message's
+list and an image's grey pixels. numpy in, numpy (or plain values) out."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def frame_corners(shape: tuple[int, int], dtype: type = np.float64) -> np.ndarray:
+    """The four corners (x, y) of a frame of ``shape`` (h, w), clockwise from the origin (4 x 2)."""
+    h, w = shape[:2]
+    return np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype)
+
+
+def intrinsics(focal_px: float, shape: tuple[int, int]) -> np.ndarray:
+    """Pinhole camera matrix K of a frame of ``shape`` (h, w): focal length in pixels, principal point at the
+    frame's centre."""
+    h, w = shape[:2]
+    return np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1.0]])
+
+
+def matrix_list(M: np.ndarray, *, digits: int | None = None) -> list[float]:
+    """``M`` row-major as a flat list of Python floats (a message's or a JSON file's form), rounded to
+    ``digits`` when given."""
+    if digits is None:
+        return [float(v) for v in np.asarray(M).ravel()]
+    return [round(float(v), digits) for v in np.asarray(M).ravel()]
+
+
+def grey(img: np.ndarray) -> np.ndarray:
+    """The grey pixels of a grey or BGR uint8 image (a grey image as it is)."""
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
