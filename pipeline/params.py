@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import typing
 from typing import Any
@@ -9,6 +10,15 @@ from typing import Any
 import msgspec
 
 from pipeline.errors import UserError
+
+
+def default_of(fn: Any, name: str) -> Any:
+    """The default of keyword ``name`` of a core function (or class): a stage parameter that passes it on
+    takes its default from there, so there is one default, next to the code it tunes."""
+    default = inspect.signature(fn).parameters[name].default
+    if default is inspect.Parameter.empty:
+        raise TypeError(f"{fn.__qualname__}: {name} has no default")
+    return default
 
 
 def parse_value(text: str) -> Any:

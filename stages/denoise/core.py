@@ -9,7 +9,7 @@ from stages.geometry import grey
 METHODS = ("none", "gaussian", "median", "bilateral", "nlmeans")
 
 
-def denoise(img: np.ndarray, method: str = "gaussian", *, sigma: float = 1.0, ksize: int = 3,
+def denoise(img: np.ndarray, method: str = "gaussian", *, sigma: float = 0.8, ksize: int = 3,
             d: int = 5, sigma_color: float = 30.0, sigma_space: float = 5.0, h: float = 5.0,
             template: int = 7, search: int = 21) -> np.ndarray:
     """Filter a uint8 grey or BGR image.

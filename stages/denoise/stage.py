@@ -5,6 +5,7 @@ from typing import Iterable, Literal
 
 import msgspec
 
+from pipeline.params import default_of
 from pipeline.stage import Output, Stage
 from schemas import Frame
 from schemas.messages import Message
@@ -13,15 +14,17 @@ from stages.imagemsg import from_array, to_array
 
 
 class DenoiseParams(msgspec.Struct, forbid_unknown_fields=True):
-    method: Literal["none", "gaussian", "median", "bilateral", "nlmeans"] = "gaussian"
-    sigma: float = 0.8
-    ksize: int = 3
-    d: int = 5
-    sigma_color: float = 30.0
-    sigma_space: float = 5.0
-    h: float = 5.0
-    template: int = 7
-    search: int = 21
+    """``core.denoise``'s options, with its defaults."""
+
+    method: Literal["none", "gaussian", "median", "bilateral", "nlmeans"] = default_of(core.denoise, "method")
+    sigma: float = default_of(core.denoise, "sigma")
+    ksize: int = default_of(core.denoise, "ksize")
+    d: int = default_of(core.denoise, "d")
+    sigma_color: float = default_of(core.denoise, "sigma_color")
+    sigma_space: float = default_of(core.denoise, "sigma_space")
+    h: float = default_of(core.denoise, "h")
+    template: int = default_of(core.denoise, "template")
+    search: int = default_of(core.denoise, "search")
 
     def __post_init__(self) -> None:
         if not (self.sigma > 0 and self.sigma_color > 0 and self.sigma_space > 0 and self.h > 0):

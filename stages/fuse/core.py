@@ -61,8 +61,8 @@ def _most(values: list[np.ndarray]) -> np.ndarray:
     return index
 
 
-def region(images: list[np.ndarray], masks: list[np.ndarray], *, window: int = 5, consistency: int = 15,
-           feather: float = 1.0) -> np.ndarray:
+def region(images: list[np.ndarray], masks: list[np.ndarray], *, window: int, consistency: int,
+           feather: float) -> np.ndarray:
     """Region-based fusion of aligned images (grey or BGR uint8) after Li, Manjunath & Mitra 1995: activity is
     the energy of the Laplacian in a ``window`` box, each pixel's source is the most active valid one, a
     majority vote over a ``consistency`` box makes the choice consistent, and the one-hot choice is feathered
@@ -143,7 +143,7 @@ def _fuse_plane(planes: np.ndarray, s: np.ndarray, wavelet_name: str, level: int
 
 
 def wavelet(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[float] | None = None, *,
-            wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0) -> np.ndarray:
+            wavelet_name: str, level: int, transform: str, match: float) -> np.ndarray:
     """Wavelet fusion of aligned images (grey or BGR uint8). ``transform`` ``swt`` is the stationary
     (undecimated) transform, which Rockinger 1997 showed to avoid the shift-variance artefacts of the
     decimated ``dwt`` when the sources are not perfectly aligned. Colour images are fused on the luminance
@@ -176,7 +176,8 @@ def wavelet(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
 def fuse(images: list[np.ndarray], masks: list[np.ndarray], method: str, sharpness: list[float] | None = None,
          *, wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0,
          window: int = 5, consistency: int = 15, feather: float = 1.0) -> np.ndarray:
-    """Fuse images[0] with its aligned neighbours images[1:] by ``method``."""
+    """Fuse images[0] with its aligned neighbours images[1:] by ``method``; the options' defaults here are the
+    only ones (the fuse stage's parameters take theirs from them)."""
     if method == "none" or len(images) == 1:
         return images[0]
     if method == "average":

@@ -12,6 +12,7 @@ import cv2
 import msgspec
 import numpy as np
 
+from pipeline.params import default_of
 from pipeline.stage import Output, Stage
 from schemas import Frame, FusedFrame, Registration
 from schemas.messages import Message
@@ -23,13 +24,13 @@ class FuseParams(msgspec.Struct, forbid_unknown_fields=True):
     method: Literal["none", "average", "region", "wavelet"] = "none"
     window: int = 1                 # earlier frames fused into each frame
     sharper: float = 1.0            # region: a neighbour joins only if its sharpness is above this factor of the frame's
-    activity: int = 5               # region: side of the box in which the Laplacian's energy is the activity
-    consistency: int = 15           # region: side of the majority-vote box (1: no consistency verification)
-    feather: float = 1.0            # region: Gaussian sigma (px) of the seams between chosen sources (0: hard)
-    wavelet: str = "haar"
-    level: int = 3
-    transform: Literal["swt", "dwt"] = "swt"   # stationary (shift-invariant) or decimated wavelet transform
-    match: float = 0.0              # Burt & Kolczynski match threshold: average above it, select below
+    activity: int = default_of(core.fuse, "window")  # region: side of the box whose Laplacian energy is the activity
+    consistency: int = default_of(core.fuse, "consistency")  # region: side of the majority-vote box (1: no vote)
+    feather: float = default_of(core.fuse, "feather")  # region: Gaussian sigma (px) of the seams (0: hard)
+    wavelet: str = default_of(core.fuse, "wavelet_name")
+    level: int = default_of(core.fuse, "level")
+    transform: Literal["swt", "dwt"] = default_of(core.fuse, "transform")  # stationary (shift-invariant) or decimated
+    match: float = default_of(core.fuse, "match")  # Burt & Kolczynski match threshold: average above, select below
     min_overlap: float = 0.5        # a neighbour must cover this fraction of the frame
 
     def __post_init__(self) -> None:

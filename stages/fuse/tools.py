@@ -43,7 +43,8 @@ def fuse_pair(a: str, b: str, out: str, fuse_values: dict[str, Any], register_va
     weights = [sharpness(A[crop]), sharpness(Bw[crop])]
     method = fuse_values.get("method", "wavelet")  # the command fuses; an explicit none leaves A as it is
     fused = core.fuse([A, Bw], [np.ones((h, w), bool), mask], method, weights, wavelet_name=p.wavelet,
-                      level=p.level, transform=p.transform, match=p.match)
+                      level=p.level, transform=p.transform, match=p.match, window=p.activity,
+                      consistency=p.consistency, feather=p.feather)
     avg = core.average([A, Bw], [np.ones((h, w), bool), mask], weights)
     try:
         written = cv2.imwrite(out, fused)

@@ -31,12 +31,14 @@ import cv2
 import msgspec
 import numpy as np
 
+from pipeline.params import default_of
 from pipeline.stage import Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message, MosaicRevision
 from stages.geometry import grey, matrix_list
 from stages.imagemsg import from_array, image_of
 from stages.mosaic import blend, compare, loops
+from stages.mosaic.blend import multiband
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph
@@ -54,7 +56,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     output_dir: str = ""
     preview_every: int = 25
     preview_width: int = 640
-    tile: int = 256
+    tile: int = default_of(TiledCanvas, "tile")
     freeze_after: int = 100         # pastes after which an untouched tile is frozen (compressed); 0: never
     frame: Literal["level", "first"] = "level"  # the canvas: the gyro's level view of frame 0, or its pixels
     refine: Literal["keyframe", "canvas", "none"] = "keyframe"
@@ -69,7 +71,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     loop_span: int = 64             # a loop re-solves at most this many keyframes back (bounds a solve)
     revise_px: float = 1.0          # canvas px; a keyframe moved further has its tiles painted again
     compare_with: str = ""          # an earlier run's folder: compare.png, A/B with its mosaic
-    bands: int = 5                  # multiband levels
+    bands: int = default_of(multiband, "levels")  # multiband levels
 
     def __post_init__(self) -> None:
         if not 0 <= self.scale <= 4:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -17,13 +18,21 @@ from stages.register import features, globalmotion
 from stages.register.blockmatch import block_motion, global_shift
 
 
+Search = Literal["full", "tss", "ntss", "4ss", "diamond", "hexagon", "arps", "hierarchical"]
+Criterion = Literal["sad", "mad", "mse", "ncc"]
+Model = Literal["translation", "euclidean", "similarity", "affine", "homography"]
+
+
 @dataclass(frozen=True)
 class RegisterConfig:
-    search: str = "diamond"
-    criterion: str = "sad"
+    """The registration's options and their defaults, defined here once: the register stage's parameters
+    are these fields (but the judge's thresholds, ``JUDGE``) with these types and defaults."""
+
+    search: Search = "diamond"
+    criterion: Criterion = "sad"
     block: int = 16
     range: int = 7
-    model: str = "homography"
+    model: Model = "homography"
     threshold: float = 1.0
     iterations: int = 200
     texture: float = 4.0
@@ -43,6 +52,11 @@ class RegisterConfig:
     max_area: float = 4.0           # area change bound either way (x1/4 .. x4: 2x zoom in or out)
     max_anisotropy: float = 1.6     # ratio of the singular values of the Jacobian at the frame centre
     max_perspective: float = 3.0    # ratio of the largest to the smallest area change over the frame
+
+
+# the core's own thresholds, not stage parameters (a parameter is part of the RANSAC seed: adding one would
+# change every recorded result)
+JUDGE = ("min_ncc", "min_ncc_peak", "max_area", "max_anisotropy", "max_perspective")
 
 
 # why a pair failed, in words a counter can carry (``rejected_<kind>``)

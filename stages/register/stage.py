@@ -5,6 +5,8 @@ the rest of the chain).
 Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
 from __future__ import annotations
 
+import dataclasses
+import typing
 from collections import deque
 from typing import Iterable, Literal
 
@@ -16,27 +18,25 @@ from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.geometry import grey, matrix_list
 from stages.imagemsg import image_of
-from stages.register.core import (RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
+from stages.register.core import (JUDGE, Model, RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
                                   register_pair, rotation_quaternion, source_seed, warm_up)
 
 
-class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
-    search: Literal["full", "tss", "ntss", "4ss", "diamond", "hexagon", "arps", "hierarchical"] = "diamond"
-    criterion: Literal["sad", "mad", "mse", "ncc"] = "sad"
-    block: int = 16
-    range: int = 7
-    model: Literal["translation", "euclidean", "similarity", "affine", "homography", "attitude"] = "homography"
-    threshold: float = 1.0
-    iterations: int = 200
-    texture: float = 4.0
-    min_blocks: int = 8
-    min_inlier_ratio: float = 0.35
-    min_overlap: float = 0.15
-    coarse_range: int = 6
-    work_width: int = 480
-    max_blocks: int = 128
-    normalise: bool = True
-    features: bool = True           # SIFT keypoints when the blocks find no consistent motion
+def _core_fields() -> list[tuple[str, typing.Any, typing.Any]]:
+    """The core's RegisterConfig fields but its judge's thresholds, with their types and defaults."""
+    hints = typing.get_type_hints(RegisterConfig)
+    return [(f.name, hints[f.name], f.default) for f in dataclasses.fields(RegisterConfig) if f.name not in JUDGE]
+
+
+CoreParams = msgspec.defstruct("CoreParams", _core_fields())
+
+
+class RegisterParams(CoreParams, forbid_unknown_fields=True):
+    """The core's options first (``RegisterConfig``: search, criterion, block, range, model, threshold, ...,
+    features; their defaults are defined there only), then the stage's own. The field order is the encoding,
+    which seeds RANSAC: new fields go last."""
+
+    model: Literal[Model, "attitude"] = RegisterConfig.model
     fallback: int = 3
     focal_px: float = 0.0          # > 0: predict from the frames' attitude (camera focal length, pixels)
     # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
@@ -57,9 +57,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
 
 def core_config(params: RegisterParams) -> RegisterConfig:
     """The pure core's configuration from the stage parameters."""
-    values = msgspec.to_builtins(params)
-    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera"):
-        values.pop(stage_only)
+    values = {name: getattr(params, name) for name in CoreParams.__struct_fields__}
     if values["model"] == "attitude":  # the core fits it given rectifiers; without attitude: a homography
         values["model"] = "homography"
     return RegisterConfig(**values)
