@@ -117,10 +117,8 @@ class Recorder:
             "config_hash": st.config_hash, "config": st.config})
 
     def _flush_chunk(self) -> None:
-        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)  # mcap has no public flush
-        if finalize is not None:
-            finalize()
-        self._fh.flush()
+        """Close the chunk in progress and write it out, so a killed recorder leaves it readable."""
+        self._writer.flush()  # public since mcap 1.6 (pyproject pins it)
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         with self._lock:
