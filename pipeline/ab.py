@@ -94,7 +94,7 @@ def build_variant(name: str, items: list[str], rec: Recording, base: Graph) -> V
     return Variant(check_chunk("variant", name), items, graph, sets)
 
 
-def _same(rec: Recording, v: Variant, stage: str, base: Graph) -> bool:
+def _same(rec: Recording, ns: Namespace, v: Variant, stage: str, base: Graph) -> bool:
     """Whether ``stage`` computes in ``v`` what it computed in the recording: same implementation, wiring
     and (resolved) parameters."""
     if stage not in v.graph or stage not in base:
@@ -102,7 +102,7 @@ def _same(rec: Recording, v: Variant, stage: str, base: Graph) -> bool:
     mine, theirs = v.graph[stage], base[stage]
     if mine.impl != theirs.impl or mine.inputs != theirs.inputs:
         return False
-    recorded = rec.configs().get(f"{stage}/0", {}).get("config")
+    recorded = rec.configs(ns.variant).get(f"{stage}/0", {}).get("config")
     if not v.sets.get(stage):
         return True
     vals = dict(json.loads(recorded) if recorded else {}, **v.sets[stage])
@@ -115,7 +115,7 @@ def common_upstream(rec: Recording, ns: Namespace, variants: list[Variant], base
     order = base.names
     upstream = [n.name for n in base.sources]
     for stage in order[len(upstream):]:
-        if all(_same(rec, v, stage, base) for v in variants):
+        if all(_same(rec, ns, v, stage, base) for v in variants):
             upstream.append(stage)
         else:
             break
@@ -177,7 +177,7 @@ def ab(file: str, out: str, given: dict[str, list[str]], sweep: list[str], *, fo
     upstream = common_upstream(rec, ns, variants, base)
     for v in variants:
         v.stages = [s for s in v.graph.names if s not in upstream]
-        v.values = stage_values(rec, v.graph, v.stages, v.sets, out_dir / v.name)
+        v.values = stage_values(rec, ns.variant, v.graph, v.stages, v.sets, out_dir / v.name)
         for stage in v.stages:
             fields = v.graph[stage].cls.Params.__struct_fields__
             if "compare_with" in fields and "compare_with" not in v.sets.get(stage, {}):

@@ -45,7 +45,7 @@ def summary(path: str) -> dict[str, Any]:
                 info["missing"] = _span(gaps)
         topics[topic] = info
     return {"file": str(rec.path), "complete": rec.complete, "stopped": rec.stopped,
-            "messages": len(rec.messages), "topics": topics, "configs": rec.configs(),
+            "messages": len(rec.messages), "topics": topics, "configs": {k.split("/", 1)[1]: v for k, v in rec.metadata.items() if k.startswith("config/")},
             "metadata": {k: v for k, v in rec.metadata.items() if not k.startswith("config/")}}
 
 

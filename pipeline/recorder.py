@@ -15,6 +15,8 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from pipeline import __version__, foxglove
+from pipeline.keys import ROOT
+from pipeline.recording import config_name
 from schemas import MESSAGE_TYPES, DecodeError, MosaicPreview, StageStatus, decode, json_schema, peek
 
 PROFILE = "flapstitch"
@@ -34,7 +36,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._configs: set[tuple[str, str, str]] = set()
+        self._configs: set[tuple[str, str, str, str]] = set()
         self._flush_s = flush_s
         self._last_flush = time.monotonic()
         self.messages = 0
@@ -79,7 +81,7 @@ class Recorder:
             self.messages += 1
             self.bytes += len(payload)
             if tag == StageStatus.__struct_config__.tag:
-                self._note_config(payload)
+                self._note_config(key, payload)
             elif tag == MosaicPreview.__struct_config__.tag:
                 self._write_foxglove(key, payload, log_time)
             now = time.monotonic()
@@ -103,16 +105,19 @@ class Recorder:
         self._writer.add_message(cid, log_time=log_time, data=foxglove.compressed_image(preview),
                                  publish_time=preview.stamp_ns, sequence=preview.seq & 0xFFFFFFFF)
 
-    def _note_config(self, payload: bytes) -> None:
+    def _note_config(self, key: str, payload: bytes) -> None:
+        """A stage instance's configuration from its heartbeat on ``fs/<run>/<variant>/...``, once per variant."""
         try:
             st = decode(payload, StageStatus)
         except DecodeError:
             return
-        ident = (st.stage, st.instance, st.config_hash)
+        parts = key.split("/")
+        variant = parts[2] if len(parts) > 3 and parts[0] == ROOT else "main"
+        ident = (variant, st.stage, st.instance, st.config_hash)
         if ident in self._configs:
             return
         self._configs.add(ident)
-        self._writer.add_metadata(f"config/{st.stage}/{st.instance}", {
+        self._writer.add_metadata(config_name(variant, st.stage, st.instance), {
             "stage": st.stage, "instance": st.instance, "impl": st.impl, "version": st.version,
             "config_hash": st.config_hash, "config": st.config})
 

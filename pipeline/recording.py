@@ -46,9 +46,21 @@ class Recording:
             out.setdefault(m.topic, []).append(m)
         return out
 
-    def configs(self) -> dict[str, dict[str, str]]:
-        """Recorded stage configurations, by ``stage/instance``."""
-        return {k.split("/", 1)[1]: v for k, v in self.metadata.items() if k.startswith("config/")}
+    def configs(self, variant: str = "main") -> dict[str, dict[str, str]]:
+        """The recorded stage configurations of ``variant``, by ``stage/instance`` (named as ``config_name``)."""
+        out = {}
+        for name, value in self.metadata.items():
+            parts = name.split("/")
+            if parts[0] == "config" and len(parts) >= 3 and parts[1:-2] == ([] if variant == "main" else [variant]):
+                out["/".join(parts[-2:])] = value
+        return out
+
+
+def config_name(variant: str, stage: str, instance: str) -> str:
+    """The metadata name of a stage instance's configuration: ``config/<stage>/<instance>`` in the main variant
+    (every plain recording), ``config/<variant>/<stage>/<instance>`` in another (an A/B recording holds each
+    variant's configurations side by side)."""
+    return f"config/{stage}/{instance}" if variant == "main" else f"config/{variant}/{stage}/{instance}"
 
 
 def read(path: str | Path) -> Recording:

@@ -68,11 +68,11 @@ def namespace_of(rec: Recording, variant: str | None, graph: Graph) -> Namespace
     return Namespace(*found.pop())
 
 
-def stage_values(rec: Recording, graph: Graph, stages: list[str], sets: dict[str, dict[str, Any]], out: Path
-                 ) -> dict[str, dict[str, Any]]:
-    """The recorded configuration of each stage to re-run, with ``--set`` on top, validated;
+def stage_values(rec: Recording, variant: str, graph: Graph, stages: list[str], sets: dict[str, dict[str, Any]],
+                 out: Path) -> dict[str, dict[str, Any]]:
+    """The configuration ``variant`` recorded for each stage to re-run, with ``--set`` on top, validated;
     ``output_dir`` is ``out``, and ``compare_with`` the recorded run's folder if its outputs are beside it."""
-    configs = rec.configs()
+    configs = rec.configs(variant)
     values: dict[str, dict[str, Any]] = {}
     for stage in stages:
         recorded = configs.get(f"{stage}/0", {})
@@ -199,10 +199,10 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
     return f"{path or '.'}: {a!r} vs {b!r}"
 
 
-def compare(old: Recording, new: Recording, graph: Graph, stages: list[str], n: int, with_eos: bool = True
-            ) -> dict[str, Any]:
-    """Compare the regenerated stream messages of ``stages`` (seq < n) with the recorded ones, on the topics
-    the recording holds: how many were compared, which topics differ (and in how many messages), and the
+def compare(old: Recording, new: Recording, ns: Namespace, graph: Graph, stages: list[str], n: int,
+            with_eos: bool = True) -> dict[str, Any]:
+    """Compare the regenerated stream messages of ``stages`` (seq < n) in ``ns`` with the recorded ones (an A/B
+    recording's other variants are not this replay's), on the topics the recording holds: how many were compared, which topics differ (and in how many messages), and the
     first difference (topic, seq, field). Ends of stream are compared by the length they announce
     (``with_eos``: not for a partial replay, whose recording speaks of a longer stream)."""
     def index(rec: Recording) -> dict[tuple[str, int], Any]:
@@ -211,13 +211,15 @@ def compare(old: Recording, new: Recording, graph: Graph, stages: list[str], n: 
         out: dict[tuple[str, int], Any] = {}
         for m in rec.messages:
             p = _parse_topic(m.topic, graph)
-            if p and p[2] in stages and p[3] == "eos" and with_eos:
+            if p is None or (p[0], p[1]) != (ns.run, ns.variant):
+                continue
+            if p[2] in stages and p[3] == "eos" and with_eos:
                 try:
                     count = decode(m.data, EndOfStream).count
                 except DecodeError as exc:
                     count = str(exc)
                 out[(m.topic, -1)] = out.get((m.topic, -1), frozenset()) | {count}
-            elif p and p[2] in stages and p[3] != "eos" and m.sequence < n:
+            elif p[2] in stages and p[3] != "eos" and m.sequence < n:
                 out[(m.topic, m.sequence)] = m.data
         return out
     a, b = index(old), index(new)
@@ -286,7 +288,7 @@ def replay(file: str, out: str, *, from_stage: str | None = None, rate: str = "m
                         "(a lean recording leaves the images after the source out)"
                         + (f"; replay --from {usable}" if usable else ""))
     out_dir = Path(out).resolve()
-    values = stage_values(rec, graph, downstream, parsed, out_dir)
+    values = stage_values(rec, ns.variant, graph, downstream, parsed, out_dir)
     params = {stage: resolve(stage, graph[stage].cls.Params, values[stage]) for stage in downstream}
     for stage, p in params.items():
         check_finite(stage, p)
@@ -302,7 +304,7 @@ def replay(file: str, out: str, *, from_stage: str | None = None, rate: str = "m
                    recording_complete=rec.complete, partial=gap)
     code = 0
     if verify:
-        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), graph, downstream, n,
+        summary["verify"] = compare(rec, read(out_dir / "recording.mcap"), ns, graph, downstream, n,
                                     with_eos=gap is None)
         code = 1 if summary["verify"]["first_difference"] or (gap and not allow_partial) else 0
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -9,6 +9,7 @@ import cv2
 import pytest
 
 from conftest import ROOT, run_cli
+from pipeline.recording import read
 
 SHIPPED = ROOT / "recordings" / "airplane01-120.mcap"
 
@@ -62,6 +63,17 @@ def test_ab_writes_the_report_and_pictures_and_reports_the_crashing_variant(ab_r
     for pic in report["pictures"]:
         assert cv2.imread(str(out / pic)) is not None, pic
     assert {"mosaics.png", "diff_a_b.png", "frames.png"} <= set(report["pictures"])
+
+
+def test_the_ab_recording_keeps_each_variants_configuration_and_replays_as_that_variant(ab_run, tmp_path):
+    _, out, _ = ab_run
+    rec = read(out / "recording.mcap")
+    assert json.loads(rec.configs("a")["register/0"]["config"])["search"] == "full"
+    assert json.loads(rec.configs("b")["register/0"]["config"])["search"] == "diamond"
+    assert rec.configs("b")["register/0"]["impl"].endswith("mine.py:MyRegister") and rec.configs() == {}
+    r = run_cli("replay", str(out / "recording.mcap"), "-o", str(tmp_path / "a"), "--variant", "a", "--from",
+                "register", "--verify")
+    assert r.returncode == 0 and "all identical" in r.stdout, r.stdout + r.stderr
 
 
 def test_a_variant_equals_a_plain_replay_with_its_settings(ab_run, tmp_path):
