@@ -44,8 +44,9 @@ def summary(path: str) -> dict[str, Any]:
             if gaps:
                 info["missing"] = _span(gaps)
         topics[topic] = info
+    configs = {k.split("/", 1)[1]: v for k, v in rec.metadata.items() if k.startswith("config/")}  # every variant's
     return {"file": str(rec.path), "complete": rec.complete, "stopped": rec.stopped,
-            "messages": len(rec.messages), "topics": topics, "configs": {k.split("/", 1)[1]: v for k, v in rec.metadata.items() if k.startswith("config/")},
+            "messages": len(rec.messages), "topics": topics, "configs": configs,
             "metadata": {k: v for k, v in rec.metadata.items() if not k.startswith("config/")}}
 
 

@@ -202,8 +202,8 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
 def compare(old: Recording, new: Recording, ns: Namespace, graph: Graph, stages: list[str], n: int,
             with_eos: bool = True) -> dict[str, Any]:
     """Compare the regenerated stream messages of ``stages`` (seq < n) in ``ns`` with the recorded ones (an A/B
-    recording's other variants are not this replay's), on the topics the recording holds: how many were compared, which topics differ (and in how many messages), and the
-    first difference (topic, seq, field). Ends of stream are compared by the length they announce
+    recording's other variants are not this replay's), on the topics the recording holds: how many were
+    compared, which topics differ (and in how many messages), and the first difference (topic, seq, field). Ends of stream are compared by the length they announce
     (``with_eos``: not for a partial replay, whose recording speaks of a longer stream)."""
     def index(rec: Recording) -> dict[tuple[str, int], Any]:
         """(topic, seq) -> payload; (eos topic, -1) -> the stream lengths its ends of stream say (one per

@@ -18,8 +18,8 @@ from schemas import Frame, Registration
 from schemas.messages import Message
 from stages.geometry import grey, matrix_list
 from stages.imagemsg import image_of
-from stages.register.core import (JUDGE, Model, RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix, rectifier,
-                                  register_pair, rotation_quaternion, source_seed, warm_up)
+from stages.register.core import (JUDGE, Model, RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix,
+                                  rectifier, register_pair, rotation_quaternion, source_seed, warm_up)
 
 
 def _core_fields() -> list[tuple[str, typing.Any, typing.Any]]:
