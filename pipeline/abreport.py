@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from pipeline.recording import Recording, read
-from schemas import DecodeError, Registration, decode
+from schemas import DecodeError, FrameTiming, Registration, decode
 from stages.geometry import grey
 from stages.imagemsg import ImageError, to_array
 from stages.mosaic.compare import corner_shift, placement_shifts, side_by_side
@@ -111,6 +111,34 @@ def _plot(series: dict[str, list[float | None]], title: str, unit: str, size: tu
     return img
 
 
+def frame_times(rec: Recording, run: str, variant: str, stages: list[str], n: int
+                ) -> dict[str, list[float | None]]:
+    """Per stage instance (``stage/instance``) of ``variant``: ms spent on each seq (None where it said
+    nothing), from its FrameTiming messages (``<stage>/<instance>/timing``); a seq done twice (a restart) keeps
+    its last time."""
+    prefix = f"fs/{run}/{variant}/"
+    out: dict[str, list[float | None]] = {}
+    for m in rec.messages:
+        parts = m.topic[len(prefix):].split("/") if m.topic.startswith(prefix) else []
+        if len(parts) != 3 or parts[2] != "timing" or parts[0] not in stages:
+            continue
+        try:
+            t = decode(m.data, FrameTiming)
+        except DecodeError:
+            continue
+        if t.seq < n:
+            out.setdefault(f"{t.stage}/{t.instance}", [None] * n)[t.seq] = t.ms
+    return dict(sorted(out.items()))
+
+
+def _percentiles(xs: list[float | None]) -> dict[str, float | None]:
+    v = np.array([x for x in xs if x is not None], float)
+    if not len(v):
+        return {"ms_p50": None, "ms_p95": None, "frames": 0}
+    p50, p95 = np.percentile(v, [50, 95])
+    return {"ms_p50": round(float(p50), 3), "ms_p95": round(float(p95), 3), "frames": int(len(v))}
+
+
 def _stats(xs: list[float | None]) -> dict[str, float | None]:
     v = np.array([x for x in xs if x is not None], float)
     if not len(v):
@@ -129,15 +157,14 @@ def write_report(out: Path, rec: Recording, ns, variants, upstream: list[str], n
     truth = truth_of(rec, n)
     doc: dict[str, Any] = {"recording": str(rec.path), "frames": n, "replayed_from": variants[0].stages[:1],
                            "upstream_replayed": upstream, "wall_s": round(wall, 1), "variants": {}}
-    placements, mosaics, errors = {}, {}, {}
+    placements, mosaics, errors, times = {}, {}, {}, {}
     for v in variants:
         H, failed, total = _placements(out / v.name)
         placements[v.name] = H
         img = cv2.imread(str(out / v.name / "mosaic.png"))
         mosaics[v.name] = img
-        st = v.watch.statuses if v.watch else {}
-        timing = {k: {"ms_p50": s.ms_p50, "ms_p95": s.ms_p95} for k, s in sorted(st.items()) if k.split("/")[0]
-                  in v.stages}
+        times[v.name] = frame_times(new, ns.run, v.name, v.stages, n)
+        timing = {k: _percentiles(t) for k, t in times[v.name].items()}
         points = []
         for stage in v.stages:
             for output, typ in v.graph[stage].cls.outputs.items():
@@ -155,6 +182,7 @@ def write_report(out: Path, rec: Recording, ns, variants, upstream: list[str], n
             entry["corner_error_px"] = _stats(errors[v.name])
         doc["variants"][v.name] = entry
     _pictures(out, variants, placements, mosaics, errors, shape, doc)
+    _time_plots(out, times, variants[0].graph.names, doc)
     (out / "report.md").write_text(_markdown(doc))
     return doc
 
@@ -198,6 +226,19 @@ def _pictures(out: Path, variants, placements, mosaics, errors, shape, doc) -> N
         cv2.imwrite(str(out / "frames.png"), np.vstack(plots))
         pictures.append("frames.png")
     doc["pictures"] = pictures
+
+
+def _time_plots(out: Path, times: dict[str, dict[str, list[float | None]]], order: list[str],
+                doc: dict[str, Any]) -> None:
+    """times.png: ms per frame, one plot per stage instance (in the graph's order), one line per variant (the
+    series ms_per_frame's percentiles are taken from)."""
+    rank = {s: i for i, s in enumerate(order)}
+    keys = sorted({k for t in times.values() for k in t}, key=lambda k: (rank.get(k.split("/")[0], len(rank)), k))
+    plots = [_plot({v: t[k] for v, t in times.items() if k in t}, f"{k}: processing time per frame", "ms")
+             for k in keys]
+    if plots:
+        cv2.imwrite(str(out / "times.png"), np.vstack(plots))
+        doc["pictures"].append("times.png")
 
 
 def _markdown(doc: dict[str, Any]) -> str:

@@ -34,7 +34,7 @@ from pipeline.keys import Namespace, barrier_wildcard
 from pipeline.params import config_hash, to_json
 from pipeline.session import declare_barrier, flush
 from pipeline.transport import StreamSubscriber, stream_publisher
-from schemas import DecodeError, EndOfStream, ErrorReport, StageStatus, decode, encode, peek
+from schemas import DecodeError, EndOfStream, ErrorReport, FrameTiming, StageStatus, decode, encode, peek
 from schemas.messages import Message
 
 Output = tuple[str, Message]
@@ -338,6 +338,14 @@ class StageRunner:
                              count=self.counters["rejected"])
         self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "error")).put(encode(report))
 
+    def _timed(self, seq: int, stamp_ns: int, seconds: float) -> None:
+        """Count the work on ``seq`` in the heartbeat's percentiles and say it on ``<stage>/<instance>/timing``
+        (a per-frame time for ``flapstitch ab``'s plot; operational, apart from the verified stream)."""
+        self.timing.add(seconds)
+        msg = FrameTiming(stage=self.name, instance=self.ctx.instance, seq=seq, stamp_ns=max(0, stamp_ns),
+                          ms=round(seconds * 1000.0, 3))
+        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "timing")).put(encode(msg))
+
     def status(self) -> StageStatus:
         p50, p95 = self.timing.percentiles()
         counters = dict(self.counters, position=self.next_seq)
@@ -633,7 +641,7 @@ class StageRunner:
                 if main:
                     self.next_seq = max(self.next_seq, seq + 1)
                     self.counters["processed"] += 1
-                    self.timing.add(time.perf_counter() - t0)
+                    self._timed(seq, getattr(out[1], "stamp_ns", 0), time.perf_counter() - t0)
             if self.stop.is_set():
                 return False
 
@@ -894,7 +902,7 @@ class StageRunner:
                 for out in outs:
                     self.publish(*out)
             if owned:
-                self.timing.add(time.perf_counter() - t0)
+                self._timed(seq, next((getattr(o[1], "stamp_ns", 0) for o in outs), 0), time.perf_counter() - t0)
                 self.counters["processed"] += 1
             self.next_seq = seq + 1
         if self.ctx.count > 1:

@@ -193,6 +193,17 @@ class ErrorReport(Message, tag="flapstitch.ErrorReport/1"):
     count: int = 1
 
 
+class FrameTiming(Message, tag="flapstitch.FrameTiming/1"):
+    """How long one stage instance worked on one seq (operational data like StageStatus, on its own key
+    ``<stage>/<instance>/timing``: wall-clock, so never replayed nor compared by ``replay --verify``)."""
+
+    stage: Name
+    instance: Name
+    seq: Seq
+    stamp_ns: Stamp
+    ms: Annotated[float, Meta(ge=0)]
+
+
 class EndOfStream(Message, tag="flapstitch.EndOfStream/1"):
     """The end of a stage's output stream: ``count`` stream messages (seq 0..count-1) were sent."""
 
@@ -203,7 +214,7 @@ class EndOfStream(Message, tag="flapstitch.EndOfStream/1"):
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Frame, Attitude, Registration, FusedFrame, MosaicUpdate, MosaicRevision, MosaicPreview, StageStatus, ErrorReport,
-    EndOfStream,
+    EndOfStream, FrameTiming,
 )
 
 assert all(isinstance(t.__struct_config__.tag, str) for t in ALL_MESSAGES)

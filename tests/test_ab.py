@@ -57,12 +57,15 @@ def test_ab_writes_the_report_and_pictures_and_reports_the_crashing_variant(ab_r
     for v in (a, b):
         assert 0.5 < v["ncc_neighbours"] <= 1 and v["ncc_gap30"] is not None
         assert set(v["ms_per_frame"]) >= {"register/0", "mosaic/0"} and v["map_size"][0] > 320
+        assert all(t["frames"] == 120 and 0 < t["ms_p50"] <= t["ms_p95"] for t in v["ms_per_frame"].values())
+    assert c["ms_per_frame"]["register/0"]["frames"] == 5  # its time plot ends where it crashed
     assert "b_vs" not in b and "placement_shift_vs_a_px" in b
     md = (out / "report.md").read_text()
     assert "| a | register.search=full | complete | 120 |" in md and "crashed" in md
     for pic in report["pictures"]:
         assert cv2.imread(str(out / pic)) is not None, pic
-    assert {"mosaics.png", "diff_a_b.png", "frames.png"} <= set(report["pictures"])
+    assert {"mosaics.png", "diff_a_b.png", "frames.png", "times.png"} <= set(report["pictures"])
+    assert cv2.imread(str(out / "times.png")).shape[0] >= 4 * 300  # a plot per stage the variants re-ran
 
 
 def test_the_ab_recording_keeps_each_variants_configuration_and_replays_as_that_variant(ab_run, tmp_path):
