@@ -2,14 +2,17 @@
 
 A complete file and a truncated one are read the same way: records streamed from the start (the mcap
 stream reader, unsorted, no summary needed), stopping cleanly at the first record that is cut off. What
-was readable is returned together with why reading stopped.
+was readable is returned together with why reading stopped. ``messages`` is that stream, one message at a
+time (a source replaying a long flight never holds it in memory); ``read`` keeps them all, for the commands
+that go over a recording several times (replay, verify, ab, inspect).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
-from mcap.exceptions import EndOfFile
+from mcap.exceptions import EndOfFile, InvalidMagic
 from mcap.reader import make_reader
 from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -63,12 +66,14 @@ def config_name(variant: str, stage: str, instance: str) -> str:
     return f"config/{stage}/{instance}" if variant == "main" else f"config/{variant}/{stage}/{instance}"
 
 
-def read(path: str | Path) -> Recording:
-    """Everything readable in ``path``; ``complete`` is False for a file cut short (``stopped`` says why)."""
+def messages(path: str | Path, into: Recording | None = None) -> Iterator[Recorded]:
+    """The messages of ``path`` in file order, as they are read; stops quietly at the first record a crash cut
+    off. ``into`` (if given) gets the schemas and metadata met on the way and, once the stream is exhausted,
+    whether the file was complete and why reading stopped."""
     p = Path(path)
     if not p.is_file():
         raise UserError(f"recording {path} does not exist")
-    rec = Recording(p)
+    rec = into if into is not None else Recording(p)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     with open(p, "rb") as fh:
@@ -81,24 +86,29 @@ def read(path: str | Path) -> Recording:
                     channels[r.id] = r
                 elif isinstance(r, Message):
                     ch = channels.get(r.channel_id)
-                    if ch is None:
-                        continue
-                    sc = schemas.get(ch.schema_id)
-                    rec.messages.append(Recorded(ch.topic, sc.name if sc else "", ch.message_encoding,
-                                                 r.log_time, r.publish_time, r.sequence, r.data))
+                    if ch is not None:
+                        sc = schemas.get(ch.schema_id)
+                        yield Recorded(ch.topic, sc.name if sc else "", ch.message_encoding, r.log_time,
+                                       r.publish_time, r.sequence, r.data)
                 elif isinstance(r, Metadata):
                     rec.metadata[r.name] = dict(r.metadata)
                 elif isinstance(r, (DataEnd, Footer)):
                     rec.complete = True
         except Exception as exc:  # noqa: BLE001 - a record cut off mid-way raises whatever the parser meets
-            if not rec.messages and not channels and "magic" in str(exc).lower():
+            if isinstance(exc, InvalidMagic) and not channels:  # the opening magic: no MCAP at all
                 raise UserError(f"{path} is not an MCAP file") from None
             rec.stopped = "the file ends mid-record (cut short)" if isinstance(exc, EndOfFile) else \
                 f"{type(exc).__name__}: {exc}"
             rec.complete = False
     if not rec.complete and not rec.stopped:
         rec.stopped = "file ends without a footer (the recorder did not close it)"
-    rec.counts = summary_counts(p)
+
+
+def read(path: str | Path) -> Recording:
+    """Everything readable in ``path``, kept; ``complete`` is False for a file cut short (``stopped`` says why)."""
+    rec = Recording(Path(path))
+    rec.messages = list(messages(path, rec))
+    rec.counts = summary_counts(rec.path)
     return rec
 
 

@@ -10,7 +10,7 @@ from typing import Iterator, Literal
 import msgspec
 import numpy as np
 
-from pipeline.recording import read
+from pipeline.recording import messages
 from pipeline.stage import Output, Stage
 from schemas import Attitude, DecodeError, Frame, Image, decode
 from stages.capture import attitude, sources
@@ -54,7 +54,7 @@ class CaptureStage(Stage):
                 raise ValueError(str(exc)) from None
         n = sources.count(params.source)
         if sources.check(params.source) == "mcap":
-            n = sum(1 for m in read(params.source).messages if m.topic.endswith("/capture/frame"))
+            n = sum(1 for m in messages(params.source) if m.topic.endswith("/capture/frame"))
         return min(n, params.max_frames) if (n is not None and params.max_frames) else n
 
     @classmethod
@@ -106,7 +106,7 @@ class CaptureStage(Stage):
     def _replay_recording(self, stop: threading.Event) -> Iterator[Output]:
         """An MCAP source: its recorded capture frames and attitude, in recorded order, as they were."""
         n = 0
-        for m in read(self.params.source).messages:
+        for m in messages(self.params.source):
             if stop.is_set() or (self.params.max_frames and n >= self.params.max_frames):
                 return
             kind = m.topic.rsplit("/", 2)
