@@ -50,6 +50,11 @@ def make_config(mode: str, *, connect: list[str] | None = None, listen: list[str
     return conf
 
 
+class SessionUnavailable(UserError):
+    """No session on the endpoints (no router there yet, or a bad endpoint): worth trying again later,
+    unlike a port already in use."""
+
+
 def open_session(mode: str = "client", *, connect: list[str] | None = None, listen: list[str] | None = None,
                  config_file: str | None = None) -> zenoh.Session:
     """Open a session; failures (port in use, bad endpoint, no router) become one-line UserErrors."""
@@ -62,7 +67,7 @@ def open_session(mode: str = "client", *, connect: list[str] | None = None, list
             raise UserError(f"cannot listen on {', '.join(listen or ['the configured endpoint'])}: the port is "
                             "already in use; stop the other router or pick another port with --listen") from None
         target = ", ".join(connect or listen or ["the configured endpoints"])
-        raise UserError(f"cannot open a Zenoh {mode} session on {target}: {msg}") from None
+        raise SessionUnavailable(f"cannot open a Zenoh {mode} session on {target}: {msg}") from None
 
 
 def open_when_up(mode: str, connect: list[str], say, stop=None, *, config_file: str | None = None
@@ -73,9 +78,7 @@ def open_when_up(mode: str, connect: list[str], say, stop=None, *, config_file: 
     while True:
         try:
             return open_session(mode, connect=connect, config_file=config_file)
-        except UserError as exc:
-            if "cannot open" not in str(exc):
-                raise
+        except SessionUnavailable:
             if not said:
                 say(f"waiting for the router at {', '.join(connect)} (is it started?)")
                 said = True

@@ -158,7 +158,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     sup = Supervisor(max_restarts, lambda text: progress.say(f"{label}: {text}"))
     downstream = [n for n in graph.nodes if n.name in values and n.inputs]
     sources = [n for n in graph.sources if n.name in values] if feed is None else []
-    ended = "running"
+    ended, failed = "running", False  # failed: the run ended in an error (``ended`` says which, for people)
 
     def write_summary() -> dict[str, Any]:
         summary = summarise(watch, time.monotonic() - t0, sup, recorder)
@@ -168,7 +168,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             summary["startup_s"] = round(watch.first_frame - t0, 3)
             summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
         summary["latency_ms"] = latency(watch.latency_s)
-        if ended.startswith("failed") and recorder:
+        if failed and recorder:
             summary["rebuild"] = f"flapstitch replay {recorder.path} -o {out}-replay"
         write_json(out / "summary.json", summary)
         return summary
@@ -218,7 +218,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
         ended = "interrupted"
         raise
     except (RunFailed, UserError) as exc:
-        ended = f"failed: {exc}"
+        ended, failed = f"failed: {exc}", True
         if recorder and isinstance(exc, RunFailed):
             raise RunFailed(f"{exc}; what was recorded can rebuild the run: flapstitch replay {recorder.path} "
                             f"-o {out}-replay") from None
