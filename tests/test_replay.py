@@ -191,3 +191,22 @@ def test_record_command_records_a_running_pipeline_until_ctrl_c(router, tmp_path
     assert rec.returncode == 0
     got = read(target)
     assert got.complete and [m.topic for m in got.messages] == ["fs/t-record/main/capture/eos"] * 5
+
+
+def test_a_recorder_that_is_never_closed_leaves_what_it_wrote_up_to_its_last_flush(tmp_path):
+    """What a recorder killed mid-run leaves behind: the chunk in progress is closed every ``flush_s`` (mcap's
+    Writer.flush), so the file holds every message up to then although the chunk was far from full."""
+    from pipeline.recorder import Recorder
+    from schemas import EndOfStream, encode
+    path = tmp_path / "open.mcap"
+    recorder = Recorder(path, chunk_size=64 << 20, flush_s=0.2)
+    eos = [encode(EndOfStream(stage="capture", instance="0", count=i)) for i in range(8)]
+    for payload in eos[:5]:
+        recorder.write("fs/t/main/capture/eos", payload)
+    time.sleep(0.3)
+    recorder.write("fs/t/main/capture/eos", eos[5])  # the first write after flush_s closes the chunk
+    recorder.write("fs/t/main/capture/eos", eos[6])  # in the next chunk, not written out yet
+    got = read(path)  # as SIGKILL leaves it: no footer
+    assert not got.complete and [m.data for m in got.messages] == eos[:6]
+    recorder.close()
+    assert [m.data for m in read(path).messages] == eos[:7]
