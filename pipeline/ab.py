@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -190,58 +191,56 @@ def ab(file: str, out: str, given: dict[str, list[str]], sweep: list[str], *, fo
     logs = out_dir / "logs"
     logs.mkdir(exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    router = open_session("router", listen=[endpoint])
-    recorder = Recorder(out_dir / "recording.mcap")
-    recorder.add_metadata("run", {"command": "ab", "source": str(file), "version": __version__,
-                                  "variants": json.dumps({v.name: v.items for v in variants})})
-    for v in variants:
-        v.watch = Watch(Namespace(ns.run, v.name), v.graph)
-        v.sup = Supervisor(max_restarts, lambda text, v=v: print(f"ab {v.name}: {text}", flush=True))
+    with ExitStack() as stack:
+        router = stack.enter_context(open_session("router", listen=[endpoint]))
+        recorder = stack.enter_context(Recorder(out_dir / "recording.mcap"))
+        recorder.add_metadata("run", {"command": "ab", "source": str(file), "version": __version__,
+                                      "variants": json.dumps({v.name: v.items for v in variants})})
+        for v in variants:
+            v.watch = Watch(Namespace(ns.run, v.name), v.graph)
+            v.sup = Supervisor(max_restarts, lambda text, v=v: print(f"ab {v.name}: {text}", flush=True))
 
-    def on_message(key: str, payload: bytes) -> None:
-        recorder.write(key, payload)
-        for v in variants:
-            v.watch.on_message(key, payload)
-    tap = Tap(router, run_wildcard(ns.run), on_message)
-    barrier = declare_barrier(router, ns.barrier_key("ab"))
-    stop = threading.Event()
-    t0 = time.monotonic()
-    try:
-        for v in variants:
-            vns = Namespace(ns.run, v.name)
-            for stage in v.stages:
-                node = v.graph[stage]
-                cmd = stage_command(stage, node=node, connect=endpoint, ns=vns, values=v.values[stage],
-                                    state_dir=out_dir / ".state")
-                v.sup.start(Child(f"{stage}/0", cmd, logs / f"{v.name}-{stage}-0.log"))
-        _wait_up(router, ns, variants, time.monotonic() + 120)
-        threading.Thread(target=_feed, args=(router, ns, variants, msgs, n, upstream, stop), daemon=True,
-                         name="ab feed").start()
-        moved = {v.name: (-1, time.monotonic()) for v in variants}
-        while any(v.outcome == "running" for v in variants):
+        def on_message(key: str, payload: bytes) -> None:
+            recorder.write(key, payload)
             for v in variants:
-                if v.outcome != "running":
-                    continue
-                gave_up = v.sup.poll()
-                now = time.monotonic()
-                if gave_up:
-                    v.outcome = f"crashed: {gave_up[0].name}: {tail(gave_up[0].log, 1) or 'no output'}"
-                    v.sup.stop_all()
-                elif v.watch.done.is_set():
-                    v.outcome = "complete"
-                elif v.watch.updates != moved[v.name][0]:
-                    moved[v.name] = (v.watch.updates, now)
-                elif now - moved[v.name][1] > timeout_s:
-                    v.outcome = f"stalled: no progress for {timeout_s:.0f} s at frame {v.watch.updates}"
-            time.sleep(0.1)
-    finally:
-        stop.set()
-        for v in variants:
-            v.sup.stop_all()
-        tap.close()
-        barrier.undeclare()
-        recorder.close()
-        router.close()
+                v.watch.on_message(key, payload)
+        stack.enter_context(Tap(router, run_wildcard(ns.run), on_message))
+        stack.enter_context(declare_barrier(router, ns.barrier_key("ab")))
+        stop = threading.Event()
+        t0 = time.monotonic()
+        try:
+            for v in variants:
+                vns = Namespace(ns.run, v.name)
+                for stage in v.stages:
+                    node = v.graph[stage]
+                    cmd = stage_command(stage, node=node, connect=endpoint, ns=vns, values=v.values[stage],
+                                        state_dir=out_dir / ".state")
+                    v.sup.start(Child(f"{stage}/0", cmd, logs / f"{v.name}-{stage}-0.log"))
+            _wait_up(router, ns, variants, time.monotonic() + 120)
+            threading.Thread(target=_feed, args=(router, ns, variants, msgs, n, upstream, stop), daemon=True,
+                             name="ab feed").start()
+            moved = {v.name: (-1, time.monotonic()) for v in variants}
+            while any(v.outcome == "running" for v in variants):
+                for v in variants:
+                    if v.outcome != "running":
+                        continue
+                    gave_up = v.sup.poll()
+                    now = time.monotonic()
+                    if gave_up:
+                        v.outcome = f"crashed: {gave_up[0].name}: {tail(gave_up[0].log, 1) or 'no output'}"
+                        v.sup.stop_all()
+                    elif v.watch.done.is_set():
+                        v.outcome = "complete"
+                    elif v.watch.updates != moved[v.name][0]:
+                        moved[v.name] = (v.watch.updates, now)
+                    elif now - moved[v.name][1] > timeout_s:
+                        v.outcome = f"stalled: no progress for {timeout_s:.0f} s at frame {v.watch.updates}"
+                time.sleep(0.1)
+        finally:
+            stop.set()
+            for v in variants:
+                v.sup.stop_all()
+            stack.close()  # the barrier, the tap (it hands over everything it got), the recorder, the router
     wall = time.monotonic() - t0
     report = write_report(out_dir, rec, ns, variants, upstream, n, wall)
     write_json(out_dir / "report.json", report)

@@ -264,10 +264,8 @@ def cmd_stage(a: argparse.Namespace) -> int:
                          resume=a.resume, state_dir=a.state_dir, restarts=a.restarts, rate=a.rate, live=a.live,
                          linger=a.linger)
     runner.stop = stop
-    try:
+    with session:
         return runner.run()
-    finally:
-        session.close()
 
 
 def cmd_replay(a: argparse.Namespace) -> int:

@@ -220,6 +220,12 @@ class HealthMonitor:
         for d in self._drains:
             d.close()
 
+    def __enter__(self) -> "HealthMonitor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 def table(snap: dict[str, Any]) -> str:
     """The text form of a snapshot: per run its graph, then one line per instance and its last errors."""
@@ -250,21 +256,18 @@ def status(connect: str, *, run: str | None = None, as_json: bool = False, watch
 
     from pipeline.session import open_session
 
-    session = open_session("client", connect=[connect], config_file=zenoh_config)
-    monitor = HealthMonitor(session)
-    try:
-        time.sleep(wait_s)
-        while True:
-            snap = monitor.snapshot()
-            if run:
-                snap["runs"] = {k: v for k, v in snap["runs"].items() if v["run"] == run}
-            text = json.dumps(snap) if as_json else table(snap)
-            print(("\033[H\033[J" if watch and sys.stdout.isatty() else "") + text, flush=True)
-            if not watch:
-                return 0
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        return 0
-    finally:
-        monitor.close()
-        session.close()
+    with open_session("client", connect=[connect], config_file=zenoh_config) as session, \
+            HealthMonitor(session) as monitor:
+        try:
+            time.sleep(wait_s)
+            while True:
+                snap = monitor.snapshot()
+                if run:
+                    snap["runs"] = {k: v for k, v in snap["runs"].items() if v["run"] == run}
+                text = json.dumps(snap) if as_json else table(snap)
+                print(("\033[H\033[J" if watch and sys.stdout.isatty() else "") + text, flush=True)
+                if not watch:
+                    return 0
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +138,12 @@ class Recorder:
             self._writer.finish()
             self._fh.close()
 
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: float = 0, force: bool = False) -> int:
     """``flapstitch record``: record ``key`` from a running router until Ctrl-C/SIGTERM, optionally
@@ -162,8 +169,6 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
         return base if not (split_mb or split_s) else base.with_name(f"{base.stem}-{part:03d}{base.suffix}")
 
     prepare_file(str(path()), force)
-    session = open_session("client", connect=[connect])
-    current = Recorder(path())
     lock = threading.Lock()
     started = time.monotonic()
 
@@ -171,10 +176,17 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
         with lock:
             current.write(k, payload)
 
-    tap = Tap(session, key, on_message)
-    barrier = declare_barrier(session, "fs/*/*/barrier/record")  # stages flush to us before they exit
-    print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
-    try:
+    def close_current() -> None:
+        with lock:
+            current.close()
+
+    with ExitStack() as stack:  # closed in reverse: barrier, tap (it hands over all it got), file, session
+        session = stack.enter_context(open_session("client", connect=[connect]))
+        current = Recorder(path())
+        stack.callback(close_current)  # the file of the moment, after the tap has handed over
+        stack.enter_context(Tap(session, key, on_message))
+        stack.enter_context(declare_barrier(session, "fs/*/*/barrier/record"))  # stages flush to us on exit
+        print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
         while not stop.wait(0.5):
             due = (split_mb and current.bytes >= split_mb * 1e6) or (split_s and time.monotonic() - started >= split_s)
             if due:
@@ -184,11 +196,5 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
                     current = Recorder(path())
                     started = time.monotonic()
                 print(f"recording continues in {path()}", flush=True)
-    finally:
-        tap.close()
-        barrier.undeclare()
-        with lock:
-            current.close()
-        session.close()
     print(f"recorded {current.messages} messages to {path()}", flush=True)
     return 0

@@ -38,13 +38,10 @@ def serve(listen: list[str] | None, config: str | None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    session = open_session("router", listen=listen, config_file=config)
-    try:
+    with open_session("router", listen=listen, config_file=config) as session:
         shown = ", ".join(listen or config_endpoints(config) or [f"the endpoints of {config}"])
         print(f"flapstitch router {session.zid()} listening on {shown}", flush=True)
         while not stop.wait(0.5):
             pass
-    finally:
-        session.close()
     print("router stopped", flush=True)
     return 0

@@ -22,6 +22,7 @@ import time
 import typing
 from pathlib import Path
 from collections import deque
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar, Iterable, Iterator, Literal
 
@@ -587,11 +588,10 @@ class StageRunner:
                 seen.append(head.seq)
             except DecodeError:
                 pass
-        subs = [StreamSubscriber(self.session, self.ctx.ns.key(s.split("/")[0], "*"), on_sample)
-                for s in dict.fromkeys(self.wait_for)]
-        time.sleep(1.0)
-        for sub in subs:
-            sub.undeclare()
+        with ExitStack() as subs:  # a second of every waited-for stage's stream, caches included
+            for s in dict.fromkeys(self.wait_for):
+                subs.enter_context(StreamSubscriber(self.session, self.ctx.ns.key(s.split("/")[0], "*"), on_sample))
+            time.sleep(1.0)
         offset = max(seen) + 1
         self.report_error(self.ctx.ns.key(self.name, self.cls.stream_output),
                           f"restarted during a live capture: the frames of the outage are lost; seqs go on at {offset}",
@@ -779,37 +779,36 @@ class StageRunner:
                 return
             if st.stage != self.name and "position" in st.counters:
                 positions[f"{st.stage}/{st.instance}"] = st.counters["position"]
-        statuses = self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status)
-        t_start = refetched = time.monotonic()
-        quiet_since = None
-        base = None
-        while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
-            try:
-                kind, inp, key, payload = self.queue.get(timeout=0.1)
-            except queue.Empty:
-                now = time.monotonic()
-                quiet_since = quiet_since or now
-                base = _common_start(seen)
-                done = min(positions.values()) if positions else None
-                settled = now - t_start > 1.5 and now - quiet_since > 0.3  # every heartbeat has come by too
-                if settled and (base is None and now - quiet_since > 3 or
-                                base is not None and (done is None or base <= done)) or now - t_start > 45:
-                    break
-                if settled and base is not None and done is not None and now - refetched > 3:
-                    self._refetch(base)  # the history came back short of what a consumer lacks: ask again
-                    refetched = now
-                continue
+        with self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status):
+            t_start = refetched = time.monotonic()
             quiet_since = None
-            if kind == "eos":
-                self._take_eos(key, payload, totals)
-                continue
-            msg = self._decode(inp, key, payload)
-            if msg is not None:
-                seq = msg.seq  # type: ignore[attr-defined]
-                assert inp is not None
-                seen[inp.name].add(seq)
-                pending.setdefault(seq, {})[inp.name] = msg
-        statuses.undeclare()
+            base = None
+            while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
+                try:
+                    kind, inp, key, payload = self.queue.get(timeout=0.1)
+                except queue.Empty:
+                    now = time.monotonic()
+                    quiet_since = quiet_since or now
+                    base = _common_start(seen)
+                    done = min(positions.values()) if positions else None
+                    settled = now - t_start > 1.5 and now - quiet_since > 0.3  # every heartbeat has come by too
+                    if settled and (base is None and now - quiet_since > 3 or
+                                    base is not None and (done is None or base <= done)) or now - t_start > 45:
+                        break
+                    if settled and base is not None and done is not None and now - refetched > 3:
+                        self._refetch(base)  # the history came back short of what a consumer lacks: ask again
+                        refetched = now
+                    continue
+                quiet_since = None
+                if kind == "eos":
+                    self._take_eos(key, payload, totals)
+                    continue
+                msg = self._decode(inp, key, payload)
+                if msg is not None:
+                    seq = msg.seq  # type: ignore[attr-defined]
+                    assert inp is not None
+                    seen[inp.name].add(seq)
+                    pending.setdefault(seq, {})[inp.name] = msg
         base = _common_start(seen) or 0
         for seq in [s for s in pending if s < base]:
             del pending[seq]

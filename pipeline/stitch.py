@@ -7,6 +7,7 @@ import os
 import signal
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -135,108 +136,107 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
     state = out / ".state"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     t0 = time.monotonic()
-    router = open_session("router", listen=[endpoint])
-    viewer = start_view(endpoint, ns.run, view, logs / "view.log") if view else None
-    recorder = Recorder(out / "recording.mcap", skip=lean_skip(graph) if record == "lean" else ()) \
-        if record != "off" else None
-    if recorder and meta:
-        recorder.add_metadata("run", meta)
-    if recorder:
-        recorder.add_metadata("graph", {"toml": graph.dump()})
-    watch = Watch(ns, graph)
-
-    def on_message(key: str, payload: bytes) -> None:
+    with ExitStack() as stack:
+        router = stack.enter_context(open_session("router", listen=[endpoint]))
+        viewer = start_view(endpoint, ns.run, view, logs / "view.log") if view else None
+        stack.callback(stop_view, viewer)
+        recorder = stack.enter_context(Recorder(out / "recording.mcap", skip=lean_skip(graph) if record == "lean"
+                                                else ())) if record != "off" else None
+        if recorder and meta:
+            recorder.add_metadata("run", meta)
         if recorder:
-            recorder.write(key, payload)
-        watch.on_message(key, payload)
+            recorder.add_metadata("graph", {"toml": graph.dump()})
+        watch = Watch(ns, graph)
 
-    # one ordered, lossless tap feeds both: the recording ends with the last message, the watch sees every
-    # update before the end of stream, and the statuses are the final ones
-    tap = Tap(router, run_wildcard(ns.run), on_message)
-    barrier = declare_barrier(router, ns.barrier_key("stitch"))  # stages flush to the tap before exiting
-    progress = Progress(label, expected)
-    sup = Supervisor(max_restarts, lambda text: progress.say(f"{label}: {text}"))
-    downstream = [n for n in graph.nodes if n.name in values and n.inputs]
-    sources = [n for n in graph.sources if n.name in values] if feed is None else []
-    ended, failed = "running", False  # failed: the run ended in an error (``ended`` says which, for people)
+        def on_message(key: str, payload: bytes) -> None:
+            if recorder:
+                recorder.write(key, payload)
+            watch.on_message(key, payload)
 
-    def write_summary() -> dict[str, Any]:
-        summary = summarise(watch, time.monotonic() - t0, sup, recorder)
-        summary.update(extra or {}, ended=ended)
-        if watch.updates and watch.first_frame:  # throughput once frames flow, without process start-up
-            stream = watch.last_update - watch.first_frame  # from the first frame in to the last placement out
-            summary["startup_s"] = round(watch.first_frame - t0, 3)
-            summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
-        summary["latency_ms"] = latency(watch.latency_s)
-        if failed and recorder:
-            summary["rebuild"] = f"flapstitch replay {recorder.path} -o {out}-replay"
-        write_json(out / "summary.json", summary)
-        return summary
+        # one ordered, lossless tap feeds both: the recording ends with the last message, the watch sees every
+        # update before the end of stream, and the statuses are the final ones
+        stack.enter_context(Tap(router, run_wildcard(ns.run), on_message))
+        stack.enter_context(declare_barrier(router, ns.barrier_key("stitch")))  # stages flush to the tap before exit
+        progress = Progress(label, expected)
+        sup = Supervisor(max_restarts, lambda text: progress.say(f"{label}: {text}"))
+        stack.callback(sup.stop_all)
+        stack.callback(progress.close)
+        downstream = [n for n in graph.nodes if n.name in values and n.inputs]
+        sources = [n for n in graph.sources if n.name in values] if feed is None else []
+        ended, failed = "running", False  # failed: the run ended in an error (``ended`` says which, for people)
 
-    try:
-        for node in downstream:
-            n = (instances or {}).get(node.name, 1)
-            for i in range(n):
-                cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, instance=str(i), index=i,
-                                    count=n, values=values.get(node.name, {}), state_dir=state)
-                sup.start(Child(f"{node.name}/{i}", cmd, logs / f"{node.name}-{i}.log"))
-        _wait_alive(router, ns, [c.name for c in sup.children], sup, time.monotonic() + 120)
-        feeder_error: list[BaseException] = []
-        waiting = [c.name for c in sup.children]  # in topological order: the last is a sink, for the credit
-        for node in sources:
-            cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, values=values.get(node.name, {}),
-                                wait_for=waiting, state_dir=state, rate=rate, live=live)
-            sup.start(Child(f"{node.name}/0", cmd, logs / f"{node.name}-0.log"))
-        if feed is not None:
-            def run_feed() -> None:
-                try:
-                    feed(router, watch)
-                except BaseException as exc:  # noqa: BLE001 - reported by the main loop
-                    feeder_error.append(exc)
-            threading.Thread(target=run_feed, name="feed", daemon=True).start()
-        last, last_change, last_summary = -1, time.monotonic(), time.monotonic()
-        while not watch.done.is_set():
-            gave_up = sup.poll()
-            if gave_up:
-                raise RunFailed(f"stage {gave_up[0].name} kept crashing ({gave_up[0].restarts} restarts): "
-                                f"{tail(gave_up[0].log, 1) or 'no output'} (log: {gave_up[0].log})")
-            if feeder_error:
-                raise feeder_error[0]
-            now = time.monotonic()
-            if watch.updates != last:
-                last, last_change = watch.updates, now
-                progress.update(last)
-            elif now - last_change > timeout_s:
-                raise RunFailed(f"no progress for {timeout_s:.0f} s; stage logs are in {logs}")
-            if now - last_summary > 2.0:
-                write_summary()
-                last_summary = now
-            watch.done.wait(0.1)
-        progress.update(watch.updates)
-        ended = "eos"
-    except KeyboardInterrupt:
-        ended = "interrupted"
-        raise
-    except (RunFailed, UserError) as exc:
-        ended, failed = f"failed: {exc}", True
-        if recorder and isinstance(exc, RunFailed):
-            raise RunFailed(f"{exc}; what was recorded can rebuild the run: flapstitch replay {recorder.path} "
-                            f"-o {out}-replay") from None
-        raise
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the outputs short
-        progress.close()
-        stop_view(viewer)
-        sup.stop_all()
-        tap.close()
-        barrier.undeclare()
-        if recorder:
-            recorder.close()
-        router.close()
-        if state.is_dir() and not any(state.iterdir()):
-            state.rmdir()
-        summary = write_summary()
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        def write_summary() -> dict[str, Any]:
+            summary = summarise(watch, time.monotonic() - t0, sup, recorder)
+            summary.update(extra or {}, ended=ended)
+            if watch.updates and watch.first_frame:  # throughput once frames flow, without process start-up
+                stream = watch.last_update - watch.first_frame  # from the first frame in to the last placement out
+                summary["startup_s"] = round(watch.first_frame - t0, 3)
+                summary["stream_fps"] = round(watch.updates / stream, 2) if stream > 0 else 0.0
+            summary["latency_ms"] = latency(watch.latency_s)
+            if failed and recorder:
+                summary["rebuild"] = f"flapstitch replay {recorder.path} -o {out}-replay"
+            write_json(out / "summary.json", summary)
+            return summary
+
+        try:
+            for node in downstream:
+                n = (instances or {}).get(node.name, 1)
+                for i in range(n):
+                    cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, instance=str(i), index=i,
+                                        count=n, values=values.get(node.name, {}), state_dir=state)
+                    sup.start(Child(f"{node.name}/{i}", cmd, logs / f"{node.name}-{i}.log"))
+            _wait_alive(router, ns, [c.name for c in sup.children], sup, time.monotonic() + 120)
+            feeder_error: list[BaseException] = []
+            waiting = [c.name for c in sup.children]  # in topological order: the last is a sink, for the credit
+            for node in sources:
+                cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, values=values.get(node.name, {}),
+                                    wait_for=waiting, state_dir=state, rate=rate, live=live)
+                sup.start(Child(f"{node.name}/0", cmd, logs / f"{node.name}-0.log"))
+            if feed is not None:
+                def run_feed() -> None:
+                    try:
+                        feed(router, watch)
+                    except BaseException as exc:  # noqa: BLE001 - reported by the main loop
+                        feeder_error.append(exc)
+                threading.Thread(target=run_feed, name="feed", daemon=True).start()
+            last, last_change, last_summary = -1, time.monotonic(), time.monotonic()
+            while not watch.done.is_set():
+                gave_up = sup.poll()
+                if gave_up:
+                    raise RunFailed(f"stage {gave_up[0].name} kept crashing ({gave_up[0].restarts} restarts): "
+                                    f"{tail(gave_up[0].log, 1) or 'no output'} (log: {gave_up[0].log})")
+                if feeder_error:
+                    raise feeder_error[0]
+                now = time.monotonic()
+                if watch.updates != last:
+                    last, last_change = watch.updates, now
+                    progress.update(last)
+                elif now - last_change > timeout_s:
+                    raise RunFailed(f"no progress for {timeout_s:.0f} s; stage logs are in {logs}")
+                if now - last_summary > 2.0:
+                    write_summary()
+                    last_summary = now
+                watch.done.wait(0.1)
+            progress.update(watch.updates)
+            ended = "eos"
+        except KeyboardInterrupt:
+            ended = "interrupted"
+            raise
+        except (RunFailed, UserError) as exc:
+            ended, failed = f"failed: {exc}", True
+            if recorder and isinstance(exc, RunFailed):
+                raise RunFailed(f"{exc}; what was recorded can rebuild the run: flapstitch replay {recorder.path} "
+                                f"-o {out}-replay") from None
+            raise
+        finally:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the outputs short
+            # in reverse: the progress line, the stages, the barrier, the tap (it hands over everything it got),
+            # the recorder, the view, the router
+            stack.close()
+            if state.is_dir() and not any(state.iterdir()):
+                state.rmdir()
+            summary = write_summary()
+            signal.signal(signal.SIGINT, signal.default_int_handler)
     return summary
 
 

@@ -61,3 +61,9 @@ class Tap:
             self._session.delete(self._marker, allowed_destination=zenoh.Locality.SESSION_LOCAL)
             self._thread.join(timeout_s)
         self._sub.undeclare()
+
+    def __enter__(self) -> "Tap":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

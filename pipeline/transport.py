@@ -43,3 +43,9 @@ class StreamSubscriber:
         if self._misses is not None:
             self._misses.undeclare()
         self._sub.undeclare()
+
+    def __enter__(self) -> "StreamSubscriber":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.undeclare()

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -281,39 +282,37 @@ def serve(connect: str, listen: str, run: str | None = None, foxglove_port: int 
     host, port = parse_listen(listen)
     if run:
         check_chunk("run", run)
-    bridge = None
-    if foxglove_port is not None:
-        from pipeline.foxglove import LiveBridge
-        bridge = LiveBridge(host, foxglove_port)
-    session = open_session("client", connect=[connect], config_file=zenoh_config)
-    source = ViewSource(session, run, bridge)
+    with ExitStack() as stack:  # closed in reverse: the view's source, the session, the Foxglove bridge
+        bridge = None
+        if foxglove_port is not None:
+            from pipeline.foxglove import LiveBridge
+            bridge = LiveBridge(host, foxglove_port)
+            stack.callback(bridge.close)
+        session = stack.enter_context(open_session("client", connect=[connect], config_file=zenoh_config))
+        source = ViewSource(session, run, bridge)
+        stack.callback(source.close)
 
-    async def main() -> None:
-        from aiohttp import web
-        runner = web.AppRunner(make_app(source), access_log=None)
-        await runner.setup()
-        try:
-            await web.TCPSite(runner, host, port).start()
-        except OSError as exc:
-            raise UserError(f"cannot listen on {host}:{port}: {exc.strerror}; pick another with --listen") from None
-        print(f"view: http://{host}:{port}/ (run {run or 'any'} on {connect})"
-              + (f"; foxglove ws://{host}:{foxglove_port}" if bridge else ""), file=sys.stderr, flush=True)
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
-        try:
-            await stop.wait()
-        finally:
-            await runner.cleanup()
+        async def main() -> None:
+            from aiohttp import web
+            runner = web.AppRunner(make_app(source), access_log=None)
+            await runner.setup()
+            try:
+                await web.TCPSite(runner, host, port).start()
+            except OSError as exc:
+                raise UserError(f"cannot listen on {host}:{port}: {exc.strerror}; pick another with --listen") \
+                    from None
+            print(f"view: http://{host}:{port}/ (run {run or 'any'} on {connect})"
+                  + (f"; foxglove ws://{host}:{foxglove_port}" if bridge else ""), file=sys.stderr, flush=True)
+            stop = asyncio.Event()
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, stop.set)
+            try:
+                await stop.wait()
+            finally:
+                await runner.cleanup()
 
-    try:
         asyncio.run(main())
-    finally:
-        source.close()
-        if bridge is not None:
-            bridge.close()
-        session.close()
     return 0
 
 
