@@ -9,12 +9,15 @@ from __future__ import annotations
 import json
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
 from pipeline import __version__, foxglove
+from pipeline.keys import ROOT
+from pipeline.recording import config_name
 from schemas import MESSAGE_TYPES, DecodeError, MosaicPreview, StageStatus, decode, json_schema, peek
 
 PROFILE = "flapstitch"
@@ -34,7 +37,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._configs: set[tuple[str, str, str]] = set()
+        self._configs: set[tuple[str, str, str, str]] = set()
         self._flush_s = flush_s
         self._last_flush = time.monotonic()
         self.messages = 0
@@ -79,7 +82,7 @@ class Recorder:
             self.messages += 1
             self.bytes += len(payload)
             if tag == StageStatus.__struct_config__.tag:
-                self._note_config(payload)
+                self._note_config(key, payload)
             elif tag == MosaicPreview.__struct_config__.tag:
                 self._write_foxglove(key, payload, log_time)
             now = time.monotonic()
@@ -103,24 +106,25 @@ class Recorder:
         self._writer.add_message(cid, log_time=log_time, data=foxglove.compressed_image(preview),
                                  publish_time=preview.stamp_ns, sequence=preview.seq & 0xFFFFFFFF)
 
-    def _note_config(self, payload: bytes) -> None:
+    def _note_config(self, key: str, payload: bytes) -> None:
+        """A stage instance's configuration from its heartbeat on ``fs/<run>/<variant>/...``, once per variant."""
         try:
             st = decode(payload, StageStatus)
         except DecodeError:
             return
-        ident = (st.stage, st.instance, st.config_hash)
+        parts = key.split("/")
+        variant = parts[2] if len(parts) > 3 and parts[0] == ROOT else "main"
+        ident = (variant, st.stage, st.instance, st.config_hash)
         if ident in self._configs:
             return
         self._configs.add(ident)
-        self._writer.add_metadata(f"config/{st.stage}/{st.instance}", {
+        self._writer.add_metadata(config_name(variant, st.stage, st.instance), {
             "stage": st.stage, "instance": st.instance, "impl": st.impl, "version": st.version,
             "config_hash": st.config_hash, "config": st.config})
 
     def _flush_chunk(self) -> None:
-        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)  # mcap has no public flush
-        if finalize is not None:
-            finalize()
-        self._fh.flush()
+        """Close the chunk in progress and write it out, so a killed recorder leaves it readable."""
+        self._writer.flush()  # public since mcap 1.6 (pyproject pins it)
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         with self._lock:
@@ -133,6 +137,12 @@ class Recorder:
             self._closed = True
             self._writer.finish()
             self._fh.close()
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: float = 0, force: bool = False) -> int:
@@ -159,8 +169,6 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
         return base if not (split_mb or split_s) else base.with_name(f"{base.stem}-{part:03d}{base.suffix}")
 
     prepare_file(str(path()), force)
-    session = open_session("client", connect=[connect])
-    current = Recorder(path())
     lock = threading.Lock()
     started = time.monotonic()
 
@@ -168,10 +176,17 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
         with lock:
             current.write(k, payload)
 
-    tap = Tap(session, key, on_message)
-    barrier = declare_barrier(session, "fs/*/*/barrier/record")  # stages flush to us before they exit
-    print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
-    try:
+    def close_current() -> None:
+        with lock:
+            current.close()
+
+    with ExitStack() as stack:  # closed in reverse: barrier, tap (it hands over all it got), file, session
+        session = stack.enter_context(open_session("client", connect=[connect]))
+        current = Recorder(path())
+        stack.callback(close_current)  # the file of the moment, after the tap has handed over
+        stack.enter_context(Tap(session, key, on_message))
+        stack.enter_context(declare_barrier(session, "fs/*/*/barrier/record"))  # stages flush to us on exit
+        print(f"recording {key} from {connect} to {path()} (Ctrl-C stops)", flush=True)
         while not stop.wait(0.5):
             due = (split_mb and current.bytes >= split_mb * 1e6) or (split_s and time.monotonic() - started >= split_s)
             if due:
@@ -181,11 +196,5 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
                     current = Recorder(path())
                     started = time.monotonic()
                 print(f"recording continues in {path()}", flush=True)
-    finally:
-        tap.close()
-        barrier.undeclare()
-        with lock:
-            current.close()
-        session.close()
     print(f"recorded {current.messages} messages to {path()}", flush=True)
     return 0

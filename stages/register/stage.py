@@ -11,6 +11,8 @@ estimate, and the seq it is adopted at, are the same for any number of instances
 Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
 from __future__ import annotations
 
+import dataclasses
+import typing
 from collections import deque
 from typing import Iterable, Literal
 
@@ -20,10 +22,12 @@ import numpy as np
 from pipeline.stage import Output, Stage
 from schemas import Frame, Registration
 from schemas.messages import Message
-from stages.imagemsg import grey, image_of
+from stages.geometry import grey, matrix_list
+from stages.imagemsg import image_of
 from stages.register import handeye
-from stages.register.core import (PairResult, RegisterConfig, attitude_prior, parse_rotation, quaternion_matrix,
-                                  rectifier, register_pair, rotation_quaternion, source_seed, warm_up)
+from stages.register.core import (JUDGE, Model, PairResult, RegisterConfig, attitude_prior, parse_rotation,
+                                  quaternion_matrix, rectifier, register_pair, rotation_quaternion, source_seed,
+                                  warm_up)
 
 FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FIT_EVERY pairs
 FIT_EVERY = 4
@@ -35,23 +39,21 @@ FIT_MARGIN = 1.6    # and every other mounting or convention fits this many time
 FIT_PAIRS = 150     # no confident fit from this many pairs: the gyro stays unused (counted gyro_unconfirmed)
 
 
-class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
-    search: Literal["full", "tss", "ntss", "4ss", "diamond", "hexagon", "arps", "hierarchical"] = "diamond"
-    criterion: Literal["sad", "mad", "mse", "ncc"] = "sad"
-    block: int = 16
-    range: int = 7
-    model: Literal["translation", "euclidean", "similarity", "affine", "homography", "attitude"] = "homography"
-    threshold: float = 1.0
-    iterations: int = 200
-    texture: float = 4.0
-    min_blocks: int = 8
-    min_inlier_ratio: float = 0.35
-    min_overlap: float = 0.15
-    coarse_range: int = 6
-    work_width: int = 480
-    max_blocks: int = 128
-    normalise: bool = True
-    features: bool = True           # SIFT keypoints when the blocks find no consistent motion
+def _core_fields() -> list[tuple[str, typing.Any, typing.Any]]:
+    """The core's RegisterConfig fields but its judge's thresholds, with their types and defaults."""
+    hints = typing.get_type_hints(RegisterConfig)
+    return [(f.name, hints[f.name], f.default) for f in dataclasses.fields(RegisterConfig) if f.name not in JUDGE]
+
+
+CoreParams = msgspec.defstruct("CoreParams", _core_fields())
+
+
+class RegisterParams(CoreParams, forbid_unknown_fields=True):
+    """The core's options first (``RegisterConfig``: search, criterion, block, range, model, threshold, ...,
+    features; their defaults are defined there only), then the stage's own. The field order is the encoding,
+    which seeds RANSAC: new fields go last."""
+
+    model: Literal[Model, "attitude"] = RegisterConfig.model
     fallback: int = 3
     focal_px: float = 0.0          # > 0: predict from the frames' attitude (camera focal length, pixels)
     # model "attitude": rotation from the gyro, scale and translation from the blocks (needs focal_px);
@@ -73,9 +75,7 @@ class RegisterParams(msgspec.Struct, forbid_unknown_fields=True):
 
 def core_config(params: RegisterParams) -> RegisterConfig:
     """The pure core's configuration from the stage parameters."""
-    values = msgspec.to_builtins(params)
-    for stage_only in ("fallback", "focal_px", "attitude_frame", "imu_to_camera"):
-        values.pop(stage_only)
+    values = {name: getattr(params, name) for name in CoreParams.__struct_fields__}
     if values["model"] == "attitude":  # the core fits it given rectifiers; without attitude: a homography
         values["model"] = "homography"
     return RegisterConfig(**values)
@@ -99,7 +99,7 @@ def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None
                   model: str, **extra) -> Registration:
     H = np.eye(3) if H is None else H
     return Registration(seq=frame_seq, stamp_ns=stamp, reference_seq=ref_seq, model=model,
-                        H=[float(v) for v in H.ravel()], status=status, reason=reason, **extra)
+                        H=matrix_list(H), status=status, reason=reason, **extra)
 
 
 class RegisterStage(Stage):
@@ -215,7 +215,7 @@ class RegisterStage(Stage):
                 if p.model == "attitude" and q is not None else None
             yield "registration", _registration(seq, stamp, -1, None, "ok", "first frame", "identity",
                                                 confidence=1.0,
-                                                rectifier=None if rect is None else [float(v) for v in rect.ravel()])
+                                                rectifier=None if rect is None else matrix_list(rect))
             return
         tried, first = [], None
         if self.params.model == "attitude" and q is None:
@@ -277,6 +277,6 @@ class RegisterStage(Stage):
             return _registration(seq, stamp, ref_seq, None, "failed", reason, "identity")
         return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason,
                              "attitude" if rectifier is not None else self.cfg.model,
-                             rectifier=None if rectifier is None else [float(v) for v in rectifier.ravel()],
+                             rectifier=None if rectifier is None else matrix_list(rectifier),
                              inliers=res.inliers, blocks=res.blocks, residual=res.residual,
                              confidence=res.confidence, search_points=res.search_points)
