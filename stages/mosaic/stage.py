@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable, Literal
 
@@ -45,6 +46,7 @@ from stages.register.core import (RegisterConfig, motion_problem, overlap_fracti
 
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
 SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
+SUBMAP_CACHE_BYTES = 96 << 20  # complete submaps kept decoded for repaints (the most recently used first)
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -116,12 +118,19 @@ class MosaicStage(Stage):
         self.relative: dict[int, tuple[int, np.ndarray]] = {}  # seq -> (node, frame pixels -> node pixels)
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
+        self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
         warm_up(self.refine_cfg)
 
     @classmethod
     def memory(cls, params: MosaicParams) -> None:
         """The canvas holds every frame so far: the runner checkpoints this stage."""
         return None
+
+    def snapshot(self) -> dict:
+        """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels)."""
+        state = super().snapshot()
+        state["decoded"] = OrderedDict()
+        return state
 
     def save(self, ended: str) -> None:
         """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop)."""
@@ -324,14 +333,15 @@ class MosaicStage(Stage):
     def _blend(self, img: np.ndarray, Hc: np.ndarray, only: set[tuple[int, int]] | None = None,
                weight: np.ndarray | None = None) -> None:
         """Blend canvas-ready ``img`` (canvas scale and channels) in through ``Hc`` (its pixels -> canvas),
-        into the tiles ``only`` if given; ``weight`` (a submap's, per pixel) instead of the blend's map.
-        With ``weight`` the pixels are resampled weighted (what is unpainted does not darken the edge)."""
+        into the tiles ``only`` if given; ``weight`` (a submap's, per pixel) instead of the blend's map, and
+        then ``img`` is weighted already (pixels times ``weight``): the pixels are resampled weighted (what is
+        unpainted does not darken the edge)."""
         p: MosaicParams = self.params
         assert self.canvas is not None
         if weight is None:
             x0, y0, patch, wpatch = self.canvas.warp(img, self._weight(img.shape[:2]), Hc)
         else:
-            x0, y0, patch, wpatch = self.canvas.warp(img * weight.reshape(*weight.shape, -1), weight, Hc)
+            x0, y0, patch, wpatch = self.canvas.warp(img, weight, Hc)
             patch = patch.reshape(*wpatch.shape, -1) / np.maximum(wpatch, 1e-12)[..., None]
         if p.blend in ("overwrite", "average", "hat", "feather"):
             self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite", only=only)
@@ -532,11 +542,31 @@ class MosaicStage(Stage):
             under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
             if not under & tiles:
                 continue
-            assert sub.box is not None
-            img, wgt = sub.read(sub.box)
+            img, wgt = self._submap_pixels(k)
             self._blend(img, Hc, tiles, weight=wgt)
             if under | self.canvas.tile_keys(self.canvas.footprint(old, size)) <= tiles:
                 self.painted[k] = self.graph.H[k]
+
+    def _submap_pixels(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Keyframe ``k``'s submap as weighted pixels (pixels times weight) and weights, as ``_blend`` takes
+        them. A complete (frozen) submap never changes: the most recently used ones are kept decoded, up to
+        ``SUBMAP_CACHE_BYTES``, so a repaint does not decompress and multiply the same submaps again (each new
+        keyframe repaints the tiles of the ~``window`` keyframes the solve moved, and every submap under them)."""
+        sub = self.submaps[k]
+        hit = self.decoded.get(k)
+        if hit is not None:
+            self.decoded.move_to_end(k)
+            return hit
+        assert sub.box is not None
+        img, wgt = sub.read(sub.box)
+        out = (img * wgt.reshape(*wgt.shape, -1), wgt)
+        if not sub.acc:  # complete: cache it
+            self.decoded[k] = out
+            held = sum(a.nbytes + w.nbytes for a, w in self.decoded.values())
+            while held > SUBMAP_CACHE_BYTES and len(self.decoded) > 1:
+                a, w = self.decoded.popitem(last=False)[1]
+                held -= a.nbytes + w.nbytes
+        return out
 
     @classmethod
     def preflight(cls, params: MosaicParams) -> None:
