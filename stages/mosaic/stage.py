@@ -11,7 +11,7 @@ a racetrack's next lap). After each new keyframe the graph is solved over a wind
 whatever a new loop spans; frames whose keyframe moved get their new placement in a MosaicRevision, and
 the canvas tiles under keyframes now more than ``revise_px`` from where they are painted are painted again.
 For that each keyframe keeps a submap: its frames blended in its own pixels (weighted sums and weights, in
-frozen PNG tiles once the next keyframe starts), so a repaint composites the same frames, with the same
+frozen compressed tiles once the next keyframe starts), so a repaint composites the same frames, with the same
 weights, as the live pastes did, at the placements the revisions publish; at the end every keyframe that
 moved at all is painted again, so mosaic.png and transforms.jsonl describe the same map. A frame whose
 registration failed is not pasted; the next good frame is re-anchored against the canvas.
