@@ -19,6 +19,7 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "accuracy.py": ["--smoke"],
     "e2e.py": ["--smoke"],
     "cpu.py": ["--smoke"],
+    "stage_phases.py": ["--smoke"],
     "record_replay.py": ["--smoke"],
     "link.py": ["--frames-raw", "1", "--frames-jpeg", "2"],
     "fusion.py": ["--smoke"],
@@ -38,7 +39,7 @@ def test_bench_smoke(bench, tmp_path):
     if bench == "link.py" and os.environ.get("FLAPSTITCH_LINK_TEST") != "1":
         pytest.skip("bench/link.py shapes a link between network namespaces (root): FLAPSTITCH_LINK_TEST=1 runs it")
     args = list(SMOKE[bench])
-    if bench not in ("e2e.py", "cpu.py", "record_replay.py", "link.py", "graph_solve.py"):
+    if bench not in ("e2e.py", "cpu.py", "stage_phases.py", "record_replay.py", "link.py", "graph_solve.py"):
         args += ["--out", str(tmp_path / "result.md")]
     r = subprocess.run([sys.executable, str(ROOT / "bench" / bench), *args], cwd=ROOT, env=child_env(),
                        capture_output=True, text=True, timeout=560)

@@ -1,0 +1,116 @@
+"""Where the mosaic's and the register stage's CPU goes, phase by phase: the stage adapter run in-process
+(``pipeline.testing.run_stage``) on the inputs a full recording holds, its main functions timed with the
+calling thread's CPU time (``time.thread_time``: the same on a loaded machine, less cache effects), in ms
+per frame. Phases nest (a keyframe's solve includes its repaint); the stage total includes decoding.
+
+Without ``--recording`` the clip is stitched first with ``--record full`` (``--frames`` frames).
+
+Usage: .venv/bin/python bench/stage_phases.py [--recording FILE.mcap | --clip FILE] [--frames N] [--smoke]
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.update({k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")})
+
+import cv2  # noqa: E402
+
+from pipeline import recording  # noqa: E402
+from pipeline.testing import run_stage  # noqa: E402
+from schemas import decode  # noqa: E402
+
+DATA = Path(os.environ.get("FLAPSTITCH_DATA", ROOT.parent / "shared" / "data"))
+PHASES = {  # stage -> (input topic suffix, [(module, owner or "", function)])
+    "mosaic": ("fuse/frame", [("stages.mosaic.stage", "MosaicStage", f) for f in (
+        "_refine", "_paste", "_paste_local", "_add_keyframe", "_solve", "_repaint", "_loop_blocks", "_preview")]
+        + [("stages.mosaic.stage", "", "register_pair"), ("stages.mosaic.graph", "PoseGraph", "solve"),
+           ("stages.mosaic.canvas", "TiledCanvas", "_freeze"), ("stages.mosaic.loops", "", "describe"),
+           ("stages.mosaic.loops", "", "shared_points")]),
+    "register": ("denoise/frame", [("stages.register.stage", "", "register_pair")]
+                 + [("stages.register.core", "", f) for f in (
+                     "normalise_pair", "coarse_motion", "_block_vectors", "_fit", "_judge", "_feature_pair",
+                     "global_motion_search")]),
+}
+CLASSES = {"mosaic": ("stages.mosaic.stage", "MosaicStage"), "register": ("stages.register.stage", "RegisterStage")}
+
+
+def _timed(where: dict, calls: dict, label: str, f):
+    @functools.wraps(f)
+    def g(*a, **k):
+        t = time.thread_time()
+        try:
+            return f(*a, **k)
+        finally:
+            where[label] += time.thread_time() - t
+            calls[label] += 1
+    return g
+
+
+def phases(rec: recording.Recording, stage: str) -> list[str]:
+    import importlib
+    topic, targets = PHASES[stage]
+    mod, name = CLASSES[stage]
+    cls = getattr(importlib.import_module(mod), name)
+    port = next(iter(cls.inputs))
+    msgs = [(port, decode(m.data, cls.inputs[port])) for m in rec.messages if m.topic.endswith(topic)]
+    spent: dict[str, float] = defaultdict(float)
+    calls: dict[str, int] = defaultdict(int)
+    undo = []
+    for module, owner, fn in targets:
+        m = importlib.import_module(module)
+        holder = getattr(m, owner) if owner else m
+        label = f"{owner + '.' if owner else ''}{fn}".replace("MosaicStage.", "")
+        undo.append((holder, fn, getattr(holder, fn)))
+        setattr(holder, fn, _timed(spent, calls, label, getattr(holder, fn)))
+    try:
+        t0 = time.thread_time()
+        run_stage(cls, {}, msgs)
+        total = time.thread_time() - t0
+    finally:
+        for holder, fn, f in undo:
+            setattr(holder, fn, f)
+    n = max(len(msgs), 1)
+    lines = [f"### {stage}: {len(msgs)} frames, {1000 * total / n:.2f} CPU ms per frame "
+             f"(load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", "",
+             "| phase | ms per frame | calls | ms per call |", "|---|---|---|---|"]
+    for label, v in sorted(spent.items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {label} | {1000 * v / n:.2f} | {calls[label]} | {1000 * v / calls[label]:.1f} |")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--recording", help="a recording made with --record full")
+    ap.add_argument("--clip", default=str(DATA / "video" / "airplane01.mjpeg"), help="else: this clip, stitched")
+    ap.add_argument("--frames", type=int, default=300, help="frames of the clip to stitch (default 300)")
+    ap.add_argument("--stage", action="append", choices=sorted(PHASES), help="default: mosaic and register")
+    ap.add_argument("--smoke", action="store_true", help="that it runs: 30 frames of the sample clip")
+    a = ap.parse_args()
+    if a.smoke:
+        a.clip, a.frames, a.recording = str(ROOT / "recordings" / "airplane01-120.mjpeg"), 30, None
+    cv2.setNumThreads(1)  # as in the stage processes
+    with tempfile.TemporaryDirectory() as tmp:
+        path = a.recording
+        if not path:
+            subprocess.run([sys.executable, "-m", "pipeline.cli", "stitch", a.clip, "-o", f"{tmp}/run", "--force",
+                            "--record", "full", "--set", f"capture.max_frames={a.frames}"],
+                           check=True, cwd=ROOT, capture_output=True)
+            path = f"{tmp}/run/recording.mcap"
+        rec = recording.read(path)
+        print(f"# CPU per phase, in-process, {Path(a.recording or a.clip).name}\n")
+        for stage in a.stage or ["mosaic", "register"]:
+            print("\n".join(phases(rec, stage)) + "\n", flush=True)
+
+
+if __name__ == "__main__":
+    main()
