@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -25,7 +26,8 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "fusion.py": ["--smoke"],
     "graph_solve.py": ["--nodes", "8"],
     "handeye.py": ["--smoke"],
-    "profile_stages.py": ["--clip", "recordings/airplane01-120.mjpeg", "--set", "capture.max_frames=12"],
+    "profile_stages.py": ["--clip", "recordings/airplane01-120.mjpeg", "--set", "capture.max_frames=12",
+                          "--rate", "25"],
 }
 
 
@@ -33,15 +35,36 @@ def test_every_bench_has_a_smoke_run():
     assert sorted(SMOKE) == sorted(p.name for p in (ROOT / "bench").glob("*.py"))
 
 
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize("bench", sorted(SMOKE))
-def test_bench_smoke(bench, tmp_path):
+def skipped(bench: str) -> str | None:
     if bench == "link.py" and os.environ.get("FLAPSTITCH_LINK_TEST") != "1":
-        pytest.skip("bench/link.py shapes a link between network namespaces (root): FLAPSTITCH_LINK_TEST=1 runs it")
-    args = list(SMOKE[bench])
-    if bench not in ("e2e.py", "cpu.py", "stage_phases.py", "record_replay.py", "link.py", "graph_solve.py"):
-        args += ["--out", str(tmp_path / "result.md")]
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / bench), *args], cwd=ROOT, env=child_env(),
-                       capture_output=True, text=True, timeout=560)
+        return "bench/link.py shapes a link between network namespaces (root): FLAPSTITCH_LINK_TEST=1 runs it"
+    return None
+
+
+@pytest.fixture(scope="module")
+def smoke_runs(tmp_path_factory) -> dict[str, subprocess.CompletedProcess]:
+    """Every bench's smoke run, two at a time: each is mostly a pipeline starting up (imports, sessions,
+    liveliness), which leaves a core idle; run one after another they took 4.6 min of the suite."""
+    def args(bench: str) -> list[str]:
+        if bench in ("e2e.py", "cpu.py", "stage_phases.py", "record_replay.py", "link.py", "graph_solve.py"):
+            return list(SMOKE[bench])
+        return [*SMOKE[bench], "--out", str(tmp_path_factory.mktemp(bench.removesuffix(".py")) / "result.md")]
+
+    def run(bench_args: tuple[str, list[str]]) -> subprocess.CompletedProcess:
+        bench, a = bench_args
+        return subprocess.run([sys.executable, str(ROOT / "bench" / bench), *a], cwd=ROOT, env=child_env(),
+                              capture_output=True, text=True, timeout=560)
+    # the folders are made here, not in the threads: pytest's temporary folders are not made thread-safely
+    todo = [(b, args(b)) for b in sorted(SMOKE) if skipped(b) is None]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip((b for b, _ in todo), pool.map(run, todo)))
+
+
+@pytest.mark.timeout(1200)
+@pytest.mark.parametrize("bench", sorted(SMOKE))
+def test_bench_smoke(bench, smoke_runs):
+    if skipped(bench):
+        pytest.skip(skipped(bench))
+    r = smoke_runs[bench]
     assert r.returncode == 0, r.stderr[-3000:]
     assert "|" in r.stdout or "fps" in r.stdout, r.stdout[-2000:]

@@ -81,15 +81,17 @@ def pair_errors(a: list[dict], b: list[dict], shape=(240, 320)) -> np.ndarray:
 def test_airplane01_places_all_300_frames_and_diamond_agrees_with_full_search(tmp_path):
     runs = {}
     # the default run is checked against the frames; the two searches are compared on chained
-    # registrations (mosaic.refine=none), where nothing but the search differs
-    for name, sets in (("default", []), ("diamond", ["mosaic.refine=none"]),
-                       ("full", ["register.search=full", "mosaic.refine=none"])):
+    # registrations (mosaic.refine=none), where nothing but the search differs, over the first 120 frames
+    # (full search is the suite's slowest stage)
+    both = ["mosaic.refine=none", "capture.max_frames=120"]
+    for name, sets in (("default", []), ("diamond", both), ("full", ["register.search=full", *both])):
         out = tmp_path / name
         r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--record", "off",
                     *[a for x in sets for a in ("--set", x)])
         assert r.returncode == 0, r.stderr
         summary, records, mosaic = read_run(out)
-        assert summary["frames_placed"] == 300, [x for x in records if x["status"] != "ok"][:3]
+        assert summary["frames_placed"] == (300 if name == "default" else 120), \
+            [x for x in records if x["status"] != "ok"][:3]
         assert len({v["pid"] for v in summary["stages"].values()}) == 5
         runs[name] = records
         if name == "default":
