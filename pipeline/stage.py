@@ -321,16 +321,18 @@ class StageRunner:
         self._tokens_lock = threading.Lock()  # not _lock: that one is held across (blocking) publications
 
     # ---- bus helpers -------------------------------------------------------------------------------
-    def _publisher(self, key: str, stream: bool = False):
+    def _publisher(self, key: str):
+        """Every key a stage says anything on gets a stream publisher. A plain publisher's samples carry no
+        source sequence, so an advanced subscriber (the run's tap, the view) orders them by the router's
+        timestamps alone and drops any that arrive after a later-stamped one from another stage: the fuzz test
+        once saw 26 of 27 error reports, and ab's per-frame times lost 1-8 of 120 frames per stage."""
         pub = self._pubs.get(key)
         if pub is None:
-            pub = stream_publisher(self.session, key, self.depth) if stream else self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
-            self._pubs[key] = pub
+            pub = self._pubs[key] = stream_publisher(self.session, key, self.depth)
         return pub
 
     def publish(self, output: str, msg: Message) -> None:
-        self._publisher(self.ctx.ns.key(self.name, output), stream=True).put(encode(msg))
+        self._publisher(self.ctx.ns.key(self.name, output)).put(encode(msg))
         self.counters["published"] += 1
 
     def report_error(self, key: str, error: str, seq: int | None = None) -> None:
@@ -338,9 +340,7 @@ class StageRunner:
         self.ctx.log(f"rejected message on {key}: {error}")
         report = ErrorReport(stage=self.name, instance=self.ctx.instance, key=key, error=error, seq=seq,
                              count=self.counters["rejected"])
-        # recoverable like the streams: a report is counted by whoever watches the run, so none may go missing
-        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "error"), stream=True).put(
-            encode(report))
+        self._publisher(self.ctx.ns.instance_key(self.name, self.ctx.instance, "error")).put(encode(report))
 
     def _timed(self, seq: int, stamp_ns: int, seconds: float) -> None:
         """Count the work on ``seq`` in the heartbeat's percentiles and say it on ``<stage>/<instance>/timing``
