@@ -4,7 +4,10 @@ The camera is a pinhole (horizontal field of view ``fov_deg``) at altitude ``alt
 the map plane, flying a path of straight legs and turns at ``speed`` map pixels per second. The wing beat at
 ``flap_hz`` rocks it in roll and pitch and bobs its altitude (amplitudes as parameters); the exposure
 integrates that motion (blur that follows the beat); the sensor adds noise, vignetting, exposure flicker and,
-optionally, JPEG artefacts. For every frame it returns the exact homography from frame pixels to map pixels
+optionally, JPEG artefacts. An oblique view (``tilt_deg`` off nadir, towards the top of the frame) sees the
+ground fade into haze and, above the horizon, a smooth bright sky; ``climb`` raises the altitude over the
+flight (a take-off); ``water`` lays a flat lake (radius as a fraction of the map's smaller side, at the map
+centre) on which the sun's specular reflection moves with the camera. For every frame it returns the exact homography from frame pixels to map pixels
 at mid-exposure and the camera attitude quaternion, and a gyro-rate attitude log.
 
 Pure: numpy/OpenCV in, numpy out, no I/O; everything random comes from ``seed``.
@@ -42,6 +45,9 @@ class FlightConfig:
     attitude_hz: float = 200.0      # rate of the attitude log
     gyro_noise_deg: float = 0.0     # white noise (per axis, degrees) on the attitude the robot reports
     gyro_drift_deg_s: float = 0.0   # yaw drift of the reported attitude (degrees per second)
+    tilt_deg: float = 0.0           # camera pitched off nadir, towards the top of the frame
+    climb: float = 0.0              # altitude rises by this fraction over the flight (take-off)
+    water: float = 0.0              # lake radius, fraction of the map's smaller side (0: none)
     seed: int = 1
     map_size: int = 2400            # procedural map side (when no map image is given)
 
@@ -134,6 +140,9 @@ class Flight:
         self.phase = np.random.default_rng(cfg.seed + 1).uniform(0, 2 * np.pi, 3)
         self._legs = [float(v) for v in cfg.legs.split("/") if v.strip()] or [1e9]
         self._path = self._plan()
+        C0, R0 = self.pose(0.0)  # the sun's reflection: seen first just below the centre of frame 0
+        g = np.array([cfg.width / 2, cfg.height * 0.65, 1.0]) @ np.linalg.inv(self.K).T @ R0
+        self._glint = g / np.linalg.norm(g)
 
     def _plan(self) -> list[tuple[float, float, float, float, float]]:
         """Segments (t0, t1, x0, y0, heading0, turn rate) covering the whole flight, from the map centre."""
@@ -178,9 +187,9 @@ class Flight:
         w = 2 * np.pi * c.flap_hz * t
         roll = np.radians(c.roll_deg) * np.sin(w + self.phase[0])
         pitch = np.radians(c.pitch_deg) * np.sin(w + self.phase[1] + np.pi / 3)
-        alt = c.altitude * (1 + c.bob * np.sin(w + self.phase[2]))
+        alt = c.altitude * (1 + c.climb * t * c.fps / max(1, c.frames)) * (1 + c.bob * np.sin(w + self.phase[2]))
         bank = np.arctan2(c.speed * rate, 9.81 * 400) if rate else 0.0  # a little bank in the turns
-        return np.array([x, y, -alt]), _rotation(roll + bank, pitch, head + np.pi / 2)
+        return np.array([x, y, -alt]), _rotation(roll + bank, pitch + np.radians(c.tilt_deg), head + np.pi / 2)
 
     def world_to_frame(self, t: float) -> np.ndarray:
         """Homography from map pixels (u, v) to frame pixels at time ``t``."""
@@ -223,7 +232,7 @@ class Flight:
                 big = cv2.warpPerspective(self.map, G, (2 * c.width, 2 * c.height), flags=cv2.INTER_LINEAR,
                                           borderMode=cv2.BORDER_REFLECT)
                 acc += cv2.resize(big, (c.width, c.height), interpolation=cv2.INTER_AREA).astype(np.float32)
-            img = acc / n
+            img = self._oblique(acc / n, t_mid)
             gain = 1 + c.flicker * rng.standard_normal()
             img = img * vignette * gain
             if c.noise:
@@ -233,6 +242,34 @@ class Flight:
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(c.jpeg_quality)])
                 img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
             yield SimFrame(seq, int(round(t_mid * 1e9)), img, self.frame_to_map(seq), self.reported(t_mid, gyro))
+
+    def _oblique(self, img: np.ndarray, t: float) -> np.ndarray:
+        """``img`` (the ground as the map shows it) with the lake and its glint, haze and the sky beyond the
+        horizon, for the camera at ``t``; unchanged when the flight has none of them."""
+        c = self.cfg
+        if not (c.tilt_deg or c.water):
+            return img
+        C, R = self.pose(t)
+        yy, xx = np.mgrid[0:c.height, 0:c.width].astype(np.float64)
+        rays = np.stack([xx + 0.5, yy + 0.5, np.ones_like(xx)], -1) @ np.linalg.inv(self.K).T @ R  # world
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        down = rays[..., 2]
+        if c.water:
+            h_map, w_map = self.map.shape[:2]
+            lake = np.zeros((h_map, w_map), np.float32)
+            cv2.circle(lake, (w_map // 2, h_map // 2), int(c.water * min(h_map, w_map)), 1.0, -1)
+            lake = cv2.warpPerspective(lake, self.world_to_frame(t), (c.width, c.height), flags=cv2.INTER_LINEAR)
+            lake *= down > 0.02
+            glint = np.exp(-np.sum((rays - self._glint) ** 2, -1) / (2 * np.radians(5.0) ** 2))
+            water = np.array([120.0, 95.0, 60.0]) + 150 * glint[..., None]
+            img = img * (1 - lake[..., None]) + water * lake[..., None]
+        if c.tilt_deg:
+            dist = -C[2] / np.maximum(down, 1e-6)      # slant range to the ground
+            haze = (1 - np.exp(-np.maximum(dist + C[2], 0) / (12 * -C[2])))[..., None]
+            sky = (np.array([235.0, 215.0, 190.0]) - 40 * np.clip(-down, 0, 1)[..., None] * 3).clip(0, 255)
+            ground = down[..., None] > 0.0
+            img = np.where(ground, img * (1 - haze) + sky * haze, sky)
+        return img.astype(np.float32)
 
     def attitude_log(self) -> Iterator[tuple[int, np.ndarray]]:
         """(t_ns, q) at ``attitude_hz`` over the flight: what the robot's gyro/AHRS would log."""
