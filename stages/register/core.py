@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from stages.register import features, globalmotion
+from stages.register import features, globalmotion, horizon
 from stages.register.blockmatch import block_motion, global_shift
 
 
@@ -201,40 +201,44 @@ def block_predictions(H: np.ndarray, shape: tuple[int, int], block: int) -> np.n
     return np.rint(d[:, ::-1]).reshape(rows, cols, 2)
 
 
-def overlap_fraction(H: np.ndarray, shape: tuple[int, int]) -> float:
-    """Fraction of the current frame's area that lands inside the reference frame under ``H``."""
+def overlap_fraction(H: np.ndarray, shape: tuple[int, int], top: float = 0.0) -> float:
+    """Fraction of the current frame's area (its ground part: rows from ``top`` down) that lands inside the
+    reference frame under ``H``."""
     h, w = shape
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
-    warped = globalmotion.apply(H, corners.astype(float)).astype(np.float32)
-    area, _ = cv2.intersectConvexConvex(warped, corners)
-    return float(area) / float(w * h)
+    frame = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
+    ground = np.array([[0, top], [w, top], [w, h], [0, h]], float)
+    warped = globalmotion.apply(H, ground).astype(np.float32)
+    area, _ = cv2.intersectConvexConvex(warped, frame)
+    return float(area) / float(w * (h - top))
 
 
-def jacobian_dets(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Local area change of ``H`` (det of its Jacobian) at the four corners and the centre of a frame;
+def jacobian_dets(H: np.ndarray, shape: tuple[int, int], top: float = 0.0) -> np.ndarray:
+    """Local area change of ``H`` (det of its Jacobian) at the four corners and the centre of a frame's
+    ground part (rows from ``top`` down: above it an oblique view shows sky, ``horizon.ground_top``);
     negative or infinite where the map folds the frame over or sends part of it beyond the horizon."""
     h, w = shape
-    pts = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, h / 2]], float)
+    pts = np.array([[0, top], [w, top], [w, h], [0, h], [w / 2, (top + h) / 2]], float)
     den = pts @ H[2, :2] + H[2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(den > 0, np.linalg.det(H) / den ** 3, -np.inf)
 
 
-def plausible(H: np.ndarray, shape: tuple[int, int], cfg: RegisterConfig) -> tuple[str, str]:
+def plausible(H: np.ndarray, shape: tuple[int, int], cfg: RegisterConfig, top: float = 0.0) -> tuple[str, str]:
     """("", "") if ``H`` is a plausible frame-to-frame motion of a frame of ``shape``, else (kind, why):
     orientation kept everywhere over the frame (a mirror or a fold is never a camera motion), the area
     change within ``max_area`` either way, the Jacobian at the centre no more anisotropic than
-    ``max_anisotropy`` (shear), and the area change varying over the frame by at most ``max_perspective``."""
+    ``max_anisotropy`` (shear), and the area change varying over the frame by at most ``max_perspective``;
+    all over the frame's ground part (rows from ``top`` down)."""
     if not np.isfinite(H).all():
         return "mirror", "transform is not finite"
-    dets = jacobian_dets(H, shape)
+    dets = jacobian_dets(H, shape, top)
     if not (dets > 0).all():
         return "mirror", "transform mirrors or folds the frame (orientation not preserved)"
     area = float(dets[4])
     if not 1 / cfg.max_area <= area <= cfg.max_area:
         return "scale", f"implausible scale change (area x{area:.2f}, limit x{cfg.max_area:g} either way)"
     h, w = shape
-    c = np.array([w / 2, h / 2])
+    c = np.array([w / 2, (top + h) / 2])
     eps = 1.0
     J = np.column_stack([globalmotion.apply(H, (c + d)[None])[0] - globalmotion.apply(H, (c - d)[None])[0]
                          for d in (np.array([eps, 0]), np.array([0, eps]))]) / (2 * eps)
@@ -248,14 +252,15 @@ def plausible(H: np.ndarray, shape: tuple[int, int], cfg: RegisterConfig) -> tup
     return "", ""
 
 
-def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 8.0) -> str:
+def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 8.0, top: float = 0.0) -> str:
     """Empty if ``H`` (a frame's pixels -> a map's pixels, e.g. a mosaic placement chained from many pairs)
     is a placement a flat map can show, else why not: a map cannot hold a mirrored or folded frame, nor one
     whose area varies more than ``max_perspective`` times across it (a rotating camera looking past the
-    map plane: after a wide pan the chained perspective grows without bound)."""
+    map plane: after a wide pan the chained perspective grows without bound); over the frame's ground part
+    (rows from ``top`` down)."""
     if not np.isfinite(H).all():
         return "placement is not finite"
-    dets = jacobian_dets(H, shape)
+    dets = jacobian_dets(H, shape, top)
     if not (dets > 0).all():
         return "placement mirrors or folds the frame (it looks beyond the map's plane)"
     spread = float(dets.max() / dets.min())
@@ -528,7 +533,16 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
         if ref_valid is not None:
             ref_valid = cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    top_r, top_c = horizon.ground_top(ref), horizon.ground_top(cur)  # oblique views: only the ground counts
+    if top_r:
+        ref_valid = (np.ones(ref.shape, bool) if ref_valid is None else ref_valid.copy())
+        ref_valid[:top_r] = False
     usable = None if ref_valid is None else valid_blocks(ref_valid, cfg.block, cfg.range + 16)
+    if top_c:
+        usable = (np.ones((cur.shape[0] // cfg.block, cur.shape[1] // cfg.block), bool) if usable is None
+                  else usable.copy())
+        usable[: -(-top_c // cfg.block)] = False
+    top = top_c / s  # full-resolution rows
     raw = (ref, cur)
     banded = normalise_pair(ref, cur)
     if cfg.normalise:
@@ -543,7 +557,7 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         return _judge(res, banded, s, cfg, ref_valid)
 
     prior_s = None if prior is None else np.asarray(prior, float) * s
-    res = judged(_register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify))
+    res = judged(_register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify, top))
     if res.status == "ok" and res.ncc >= cfg.min_ncc:
         return res
     candidates = [res]
@@ -554,11 +568,13 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
             wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
             candidates.append(judged(_register_prepared(ref, cur, wide_cfg, seed, s,
                                                         block_predictions(G, cur.shape, cfg.block), usable,
-                                                        rectify)))
+                                                        rectify, top)))
     if cfg.features and not any(c.status == "ok" and c.ncc >= cfg.min_ncc for c in candidates):
         candidates += [judged(c) for c in _feature_pair(raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
-                                                         usable)]
+                                                         usable, top)]
     good = [c for c in candidates if c.status == "ok"]
+    if not good:  # an oblique view's turn or climb changes scale and perspective beyond the bounds: measure
+        good = [c for c in map(lambda c: _beyond_bounds(c, banded, s, cfg, ref_valid), candidates) if c.status == "ok"]
     if good:
         return max(good, key=lambda c: c.ncc)
     keypoints = [c.reason for c in candidates if c.method == "features"]
@@ -586,20 +602,40 @@ def _judge(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: float, cfg
     return replace(res, ncc=round(ncc, 4))
 
 
+def _beyond_bounds(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: float, cfg: RegisterConfig,
+                   ref_valid: np.ndarray | None) -> PairResult:
+    """A candidate that failed only the scale, shear or perspective bound, kept when its overlap agrees
+    clearly (NCC at least ``cfg.min_ncc``, where wrong placements stay below 0.16): near an oblique view's
+    horizon the area change between two views varies a hundredfold in a turn, and a take-off climbs by tens
+    of percent between photos, so the bounds alone do not make a pair fail. Anything else: unchanged."""
+    if res.status == "ok" or res.kind not in ("scale", "shear", "perspective") or not np.isfinite(res.H).all():
+        return res
+    S = np.diag([s, s, 1.0])
+    ncc, _ = overlap_ncc(banded[0], banded[1], S @ res.H @ np.linalg.inv(S), ref_valid)
+    if ncc < cfg.min_ncc:
+        return res
+    return replace(res, status="ok", ncc=round(ncc, 4), reason=f"{res.reason}: kept, the overlap agrees (NCC "
+                                                               f"{ncc:.2f})")
+
+
 def _feature_pair(raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
                   cfg: RegisterConfig, seed: int, s: float, rectify: tuple[np.ndarray, np.ndarray] | None,
-                  ref_valid: np.ndarray | None, usable: np.ndarray | None) -> list[PairResult]:
-    """Candidates from SIFT keypoints (working scale ``s``): the blocks matched around the keypoint fit,
+                  ref_valid: np.ndarray | None, usable: np.ndarray | None, top: float = 0.0) -> list[PairResult]:
+    """Candidates from SIFT keypoints, else ORB's (working scale ``s``): the blocks matched around the keypoint fit,
     and the keypoint fit itself; empty if the keypoints give no consistent motion."""
-    src, dst = features.matches(raw[0], raw[1], ref_valid)
-    if len(src) < 2 * cfg.min_blocks:
-        return []
-    fit = _feature_fit(cfg, src, dst, seed, s, rectify)
-    if fit is None or fit.inliers.sum() < 2 * cfg.min_blocks or fit.inliers.mean() < cfg.min_inlier_ratio / 2:
+    fit = None
+    for find in (features.matches, features.orb_matches):  # ORB only where SIFT gives no consistent motion
+        src, dst = find(raw[0], raw[1], ref_valid)
+        fit = _feature_fit(cfg, src, dst, seed, s, rectify) if len(src) >= 2 * cfg.min_blocks else None
+        if fit is not None and fit.inliers.sum() >= 2 * cfg.min_blocks and \
+                fit.inliers.mean() >= cfg.min_inlier_ratio / 2:
+            break
+        fit = None
+    if fit is None:
         return []
     wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
     wide = _register_prepared(*prepared, wide_cfg, seed, s, block_predictions(fit.H, raw[1].shape, cfg.block),
-                              usable, rectify)
+                              usable, rectify, top)
     S = np.diag([s, s, 1.0])
     H = np.linalg.inv(S) @ fit.H @ S
     H = H / H[2, 2]
@@ -607,8 +643,8 @@ def _feature_pair(raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray
     common = dict(inliers=n_in, blocks=len(src), residual=round(fit.residual / s, 4), method="features",
                   confidence=round(float(fit.inliers.mean() * np.exp(-fit.residual / (2 * cfg.threshold))), 4))
     shape = (raw[0].shape[0] / s, raw[0].shape[1] / s)
-    kind, why = plausible(H, shape, cfg)
-    ov = overlap_fraction(H, shape)
+    kind, why = plausible(H, shape, cfg, top)
+    ov = overlap_fraction(H, shape, top)
     if not why and ov < cfg.min_overlap:
         kind, why = "overlap", f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}"
     return [wide, PairResult(H, "failed" if why else "ok", why, kind=kind, **common)]
@@ -651,8 +687,9 @@ def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: fl
 
 def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int, s: float,
                        prior_s: np.ndarray | None, usable: np.ndarray | None,
-                       rectify: tuple[np.ndarray, np.ndarray] | None = None) -> PairResult:
-    """register_pair on frames already at working scale ``s`` and normalised."""
+                       rectify: tuple[np.ndarray, np.ndarray] | None = None, top: float = 0.0) -> PairResult:
+    """register_pair on frames already at working scale ``s`` and normalised; ``top``: the first row of
+    ``cur``'s ground (full resolution), where the checks start."""
     if cfg.coarse_range > 0:
         guess = block_predictions(coarse_motion(ref, cur, cfg.coarse_range, cfg.texture, seed, prior_s),
                                   cur.shape, cfg.block)
@@ -696,10 +733,10 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
                                        f"({ratio:.0%}, need {cfg.min_inlier_ratio:.0%})", kind="ambiguous",
                           **common)
     shape = (ref.shape[0] / s, ref.shape[1] / s)
-    kind, why = plausible(H, shape, cfg)
+    kind, why = plausible(H, shape, cfg, top)
     if why:
         return PairResult(H, "failed", why, kind=kind, **common)
-    ov = overlap_fraction(H, shape)
+    ov = overlap_fraction(H, shape, top)
     if ov < cfg.min_overlap:
         return PairResult(H, "failed", f"overlap {ov:.0%} is below {cfg.min_overlap:.0%}", kind="overlap",
                           **common)
