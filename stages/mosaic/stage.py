@@ -39,6 +39,7 @@ from stages.mosaic import blend, compare, loops
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph
+from stages.register import horizon
 from stages.register.core import (RegisterConfig, motion_problem, overlap_fraction, placement_problem,
                                   register_pair, source_seed, warm_up)
 
@@ -98,7 +99,8 @@ class MosaicStage(Stage):
         self.S: np.ndarray | None = None              # first-frame pixels -> canvas pixels
         self.scale = 1.0                              # canvas pixels per frame pixel
         self.shape: tuple[int, int] | None = None     # the frames' size (the first placed one's)
-        self.weights: dict[tuple[int, int], np.ndarray] = {}
+        self.weights: dict[tuple[tuple[int, int], int], np.ndarray] = {}
+        self.top = 0.0                                # the pasted frame's sky: that fraction of its rows
         self.since_refine = 0
         self.key: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # grey, placement, rectifier
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
@@ -183,7 +185,9 @@ class MosaicStage(Stage):
                 yield "update", self._failed(seq, f.stamp_ns, f.source,
                                              f"registration failed ({why}) and the frame does not match the canvas")
                 return
-        problem = placement_problem(H, img.shape[:2])  # in frame 0's pixels: the gyro's level view may be wrong
+        top = horizon.ground_top(grey(img))  # an oblique view is placed by its ground part, sky never pasted
+        self.top = top / img.shape[0]
+        problem = placement_problem(H, img.shape[:2], top=top)  # in frame 0's pixels: the gyro's level view may be wrong
         if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds
             self.count("rejected_placement")
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
@@ -310,9 +314,16 @@ class MosaicStage(Stage):
         return img, pre
 
     def _weight(self, shape: tuple[int, int]) -> np.ndarray:
-        if shape not in self.weights:
-            self.weights[shape] = blend.weight_map(shape, self.params.blend)
-        return self.weights[shape]
+        """The blend's weight map for the frame being pasted (canvas-ready ``shape``): zero above its ground
+        (``self.top`` of its height, ``horizon.ground_top``), so the sky is never painted on the map."""
+        top = int(np.ceil(self.top * shape[0]))
+        if (shape, top) not in self.weights:
+            w = blend.weight_map(shape, self.params.blend)
+            if top:
+                w = w.copy()
+                w[:top] = 0
+            self.weights[(shape, top)] = w
+        return self.weights[(shape, top)]
 
     def _paste_local(self, node: int, ready: np.ndarray, M: np.ndarray) -> None:
         """Accumulate canvas-ready ``ready`` into keyframe ``node``'s submap through ``M`` (its pixels -> the
