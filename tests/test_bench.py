@@ -23,6 +23,7 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "fusion.py": ["--smoke"],
     "graph_solve.py": ["--nodes", "8"],
     "handeye.py": ["--smoke"],
+    "oblique.py": ["--smoke"],
     "profile_stages.py": ["--clip", "recordings/airplane01-120.mjpeg", "--set", "capture.max_frames=12"],
 }
 

@@ -191,3 +191,31 @@ def test_a_frame_that_jumps_is_failed_counted_and_the_flight_goes_on(tmp_path):
             assert abs(np.reshape(rec["H"], (3, 3))[0, 2] - x[k]) < 1.0, (k, rec["H"])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rejected_implausible"].get("motion") == 1, summary["rejected_implausible"]
+
+
+OBLIQUE = ("synthetic:frames=10,fps=1,altitude=240,speed=100,legs=1000,fov_deg=70,roll_deg=2,pitch_deg=2,"
+           "exposure_s=0.002,tilt_deg=70,climb=1,water=0.1,map_size=1200,seed=3")
+
+
+def test_an_oblique_flight_with_a_horizon_is_placed_by_its_ground(tmp_path):
+    """Survey photos pitched 70 deg off nadir (the top sixth of each is sky), climbing to twice the altitude:
+    every frame is placed, and nothing is painted where frame 0 (the map's plane) sees sky: all ground lies
+    below frame 0's horizon in its plane, so paint above it is sky pasted on the map."""
+    from stages.capture.simulate import Flight
+    from stages.capture.sources import synthetic
+    r = run_cli("stitch", OBLIQUE, "-o", str(tmp_path), "--record", "off", "--force")
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [json.loads(line) for line in (tmp_path / "transforms.jsonl").read_text().splitlines()]
+    assert [x["status"] for x in recs] == ["ok"] * 10, [x.get("reason") for x in recs]
+    flight = Flight(*synthetic(OBLIQUE))
+    C, R = flight.pose(0.0)
+    h, w = SHAPE
+    rows = np.arange(h) + 0.5
+    down = (np.column_stack([np.full(h, w / 2), rows, np.ones(h)]) @ np.linalg.inv(flight.K).T @ R)[:, 2]
+    horizon = int(np.argmax(down > 0))  # first row of frame 0 that sees the ground
+    assert horizon > 20
+    H0 = np.reshape(recs[0]["H"], (3, 3))
+    mosaic = cv2.imread(str(tmp_path / "mosaic.png"), cv2.IMREAD_COLOR)
+    x0, y0 = int(round(H0[0, 2])), int(round(H0[1, 2]))
+    above = mosaic[max(0, y0): y0 + horizon, max(0, x0): x0 + w]
+    assert above.size and int(above.max()) == 0, f"{int((above.max(axis=2) > 0).sum())} sky pixels on the map"
