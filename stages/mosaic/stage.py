@@ -40,7 +40,7 @@ from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph
 from stages.register import horizon
-from stages.register.core import (RegisterConfig, motion_problem, overlap_fraction, placement_problem,
+from stages.register.core import (RegisterConfig, held_top, motion_problem, overlap_fraction, placement_problem,
                                   register_pair, source_seed, warm_up)
 
 
@@ -186,8 +186,9 @@ class MosaicStage(Stage):
                                              f"registration failed ({why}) and the frame does not match the canvas")
                 return
         top = horizon.ground_top(grey(img))  # an oblique view is placed by its ground part, sky never pasted
-        self.top = top / img.shape[0]
-        problem = placement_problem(H, img.shape[:2], top=top)  # in frame 0's pixels: the gyro's level view may be wrong
+        held = held_top(H, img.shape[:2], top=top)  # an oblique view's far ground may stretch without bound
+        problem = placement_problem(H, img.shape[:2], top=top if held < 0 else held)  # in frame 0's pixels: the gyro's level view may be wrong
+        self.top = max(held, 0.0) / img.shape[0]
         if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds
             self.count("rejected_placement")
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
@@ -315,7 +316,8 @@ class MosaicStage(Stage):
 
     def _weight(self, shape: tuple[int, int]) -> np.ndarray:
         """The blend's weight map for the frame being pasted (canvas-ready ``shape``): zero above its ground
-        (``self.top`` of its height, ``horizon.ground_top``), so the sky is never painted on the map."""
+        (``self.top`` of its height: ``horizon.ground_top``, and far ground the map cannot hold,
+        ``held_top``), so the sky is never painted on the map."""
         top = int(np.ceil(self.top * shape[0]))
         if (shape, top) not in self.weights:
             w = blend.weight_map(shape, self.params.blend)

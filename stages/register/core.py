@@ -270,6 +270,25 @@ def placement_problem(H: np.ndarray, shape: tuple[int, int], max_perspective: fl
     return ""
 
 
+def held_top(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 8.0, top: float = 0.0,
+             min_rows: float = 0.25) -> float:
+    """The first row from which a map can hold placement ``H`` of a frame (rows from ``top`` down, its
+    ground): an oblique view's far ground is stretched without bound as it nears the horizon, so the rows
+    where :func:`placement_problem` holds are kept, from the bottom (the nearest ground) up, in steps of
+    1/24 of the frame; ``top`` itself when the whole ground part is held, and -1 when less than
+    ``min_rows`` of the frame would be."""
+    h = shape[0]
+    if not placement_problem(H, shape, max_perspective, top):
+        return top
+    step = h / 24
+    y = top + step
+    while y <= h * (1 - min_rows):
+        if not placement_problem(H, shape, max_perspective, y):
+            return y
+        y += step
+    return -1.0
+
+
 def corner_step(H_from: np.ndarray, H_to: np.ndarray, shape: tuple[int, int]) -> float:
     """How far a frame moved between two placements (its pixels -> a map's): the largest distance of its
     corners under ``H_to`` from where ``H_from`` puts them, in the pixels of the frame placed by ``H_from``
