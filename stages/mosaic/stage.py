@@ -187,7 +187,7 @@ class MosaicStage(Stage):
                 return
         top = horizon.ground_top(grey(img))  # an oblique view is placed by its ground part, sky never pasted
         # an oblique view's far ground, towards its horizon, may stretch without bound: keep the rows that hold
-        held = held_top(H, img.shape[:2], top=top) if top else top
+        held = held_top(H, img.shape[:2], top=top)
         problem = placement_problem(H, img.shape[:2], top=top if held < 0 else held)  # in frame 0's pixels: the gyro's level view may be wrong
         self.top = max(held, 0.0) / img.shape[0]
         if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds

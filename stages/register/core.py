@@ -276,10 +276,12 @@ def held_top(H: np.ndarray, shape: tuple[int, int], max_perspective: float = 8.0
     ground): an oblique view's far ground is stretched without bound as it nears the horizon, so the rows
     where :func:`placement_problem` holds are kept, from the bottom (the nearest ground) up, in steps of
     1/24 of the frame; ``top`` itself when the whole ground part is held, and -1 when less than
-    ``min_rows`` of the frame would be."""
+    ``min_rows`` of the frame would be or when the stretch runs across the frame rather than up it."""
     h = shape[0]
     if not placement_problem(H, shape, max_perspective, top):
         return top
+    if abs(H[2, 0]) * shape[1] >= abs(H[2, 1]) * h:
+        return -1.0  # the stretch runs across the columns (a pan), not up towards a horizon: no rows hold it
     step = h / 24
     y = top + step
     while y <= h * (1 - min_rows):
