@@ -72,25 +72,60 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
 
 
-def decode_image(data: bytes) -> tuple[np.ndarray | None, str]:
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def reduction(width: int, height: int, max_side: int) -> int:
+    """The factor (1, 2, 4 or 8) that halves a ``width`` x ``height`` image until its long side is at most
+    ``max_side`` (1 when ``max_side`` is 0; 8 at most): the factors libjpeg decodes at directly."""
+    r = 1
+    while max_side and r < 8 and max(width, height) > max_side * r:
+        r *= 2
+    return r
+
+
+def shrink(img: np.ndarray, r: int) -> np.ndarray:
+    """``img`` at 1/``r`` of its size by area averaging, sized as libjpeg's scaled decoding sizes it."""
+    if r == 1:
+        return img
+    h, w = img.shape[:2]
+    return cv2.resize(img, (-(-w // r), -(-h // r)), interpolation=cv2.INTER_AREA)
+
+
+def decode_image(data: bytes, *, max_side: int = 0) -> tuple[np.ndarray | None, str]:
+    """The pixels of an image file's bytes, or None and why not (``decode_scaled`` without the size)."""
+    img, reason, _ = decode_scaled(data, max_side=max_side)
+    return img, reason
+
+
+def decode_scaled(data: bytes, *, max_side: int = 0) -> tuple[np.ndarray | None, str, tuple[int, int] | None]:
     """The pixels of an image file's bytes, or None and why not: empty, too small or too large (from the
-    header, before anything is allocated), a damaged JPEG (libjpeg's warning), or no decodable image."""
+    header, before anything is allocated), a damaged JPEG (libjpeg's warning), or no decodable image; and
+    the image's own (width, height). An image whose long side exceeds ``max_side`` (0: no limit) comes
+    halved (``reduction``): a JPEG decoded at that scale by libjpeg itself (its DCT scaling, cheaper than a
+    whole decode), other formats area-averaged after decoding."""
     if not data:
-        return None, "empty file (0 bytes)"
+        return None, "empty file (0 bytes)", None
     is_jpeg = data[:2] == b"\xff\xd8"
     header = jpeg_size(data) if is_jpeg else _png_size(data)
     if header and (problem := size_problem(*header)):
-        return None, problem
+        return None, problem, header
     if is_jpeg and (damage := jpeg_damage(data)):
-        return None, f"damaged JPEG: {damage}"
+        return None, f"damaged JPEG: {damage}", header
+    r = reduction(*header, max_side) if header and is_jpeg else 1
     try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # as imread: EXIF orientation applied
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[r])  # as imread: EXIF orientation applied
     except cv2.error:
         img = None
     if img is None:
-        return None, "not a decodable image (or a damaged one)"
+        return None, "not a decodable image (or a damaged one)", header
+    size = (img.shape[1], img.shape[0]) if not is_jpeg else \
+        header if (img.shape[1] >= img.shape[0]) == (header[0] >= header[1]) else header[::-1]  # EXIF turned it
+    if not is_jpeg:
+        img = shrink(img, reduction(img.shape[1], img.shape[0], max_side))
     problem = size_problem(img.shape[1], img.shape[0])
-    return (None, problem) if problem else (img, "")
+    return (None, problem, size) if problem else (img, "", size)
 
 
 def read_image(path: str) -> np.ndarray:

@@ -120,6 +120,7 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
     (["--set", "register.threshold=nan"], "register.threshold=nan: give a finite number"),
     (["--set", "register.iterations=0"], "register.iterations=0: give a number > 0"),
     (["--instances", "mosaic=2"], "mosaic is sequential"),
+    (["--set", "capture.max_side=100"], "capture.max_side=100: give a long side of at least 256 px"),
     (["--set", "denoise.sigma=0"], "denoise.sigma, denoise.sigma_color, denoise.sigma_space and denoise.h must be > 0"),
     (["--set", "denoise.method=median", "--set", "denoise.ksize=4"], "denoise.ksize must be odd and >= 3"),
 ])

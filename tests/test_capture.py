@@ -211,3 +211,33 @@ def test_a_folders_jpegs_travel_as_the_camera_wrote_them_unless_exif_turns_them(
     assert np.array_equal(to_array(Image(width=320, height=240, encoding="jpeg", data=a.jpeg)), a.image)
     assert b.jpeg is None and b.image.shape == (320, 240, 3)  # upright, as its EXIF says
     assert c.jpeg is None and d.jpeg is None and d.image.shape == (240, 320, 3)
+
+
+def test_frames_larger_than_max_side_are_halved_by_scaled_decoding(tmp_path, sample_frames):
+    """capture.max_side: a 1280x960 JPEG (EXIF-turned or not), a PNG and a video frame come at 1/2 for 800 and
+    1/4 for 320, each with its own size kept; the halved JPEG is libjpeg's scaled decode of the whole one
+    (close to area averaging); frames that fit come as they are, a JPEG still as its own bytes."""
+    from stages.capture import sources
+    from stages.imagemsg import decode_image
+    big = cv2.resize(cv2.cvtColor(sample_frames[0], cv2.COLOR_GRAY2BGR), (1280, 960), interpolation=cv2.INTER_CUBIC)
+    data = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    (tmp_path / "a.jpg").write_bytes(data)
+    (tmp_path / "b.jpg").write_bytes(with_exif_orientation(data, 6))
+    cv2.imwrite(str(tmp_path / "c.png"), big)
+    whole = decode_image(data)[0]
+    for side, shape in ((800, (480, 640, 3)), (320, (240, 320, 3))):
+        a, b, c = sources.read_folder(tmp_path, 25.0, side)
+        assert a.image.shape == c.image.shape == shape and b.image.shape == (shape[1], shape[0], 3)
+        assert a.full_size == c.full_size == (1280, 960) and b.full_size == (960, 1280) and a.jpeg is None
+        area = cv2.resize(whole, shape[1::-1], interpolation=cv2.INTER_AREA)
+        assert np.abs(a.image.astype(int) - area).mean() < 3
+    a, _, _ = sources.read_folder(tmp_path, 25.0, 1280)
+    assert a.image.shape == (960, 1280, 3) and a.full_size is None and a.jpeg == data
+    assert sources.first_size(str(tmp_path), 800) == (640, 480)
+    video = tmp_path / "v.avi"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25, (1280, 960))
+    out.write(big)
+    out.release()
+    (frame,) = sources.frames(str(video), 25.0, max_side=800)
+    assert frame.image.shape == (480, 640, 3) and frame.full_size == (1280, 960)
+    assert sources.first_size(str(video), 800) == (640, 480)

@@ -46,16 +46,19 @@ def test_brighton_beach_survey_gives_one_coherent_mosaic(tmp_path):
     assert len(recs) == 18 and all(rec["status"] == "ok" for rec in recs), [rec["reason"] for rec in recs]
     paths = sorted(IMAGES.glob("*.JPG"))
     images = [cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_4) for p in paths]
-    k = images[0].shape[1] / 4000  # transforms are in full-resolution pixels
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    worked = summary["reports"]["resolution"]  # capture halved the photos to capture.max_side (2048)
+    assert (worked["source_width"], worked["width"], worked["height"]) == (4000, 2000, 1125), worked
+    k = images[0].shape[1] / worked["width"]  # transforms are in the pixels capture worked at
     H = [np.reshape(rec["H"], (3, 3)) @ np.diag([1 / k, 1 / k, 1.0]) for rec in recs]
-    errs = {pair: e / k for pair, e in pair_errors(images, H).items()}  # full-resolution pixels
+    full = images[0].shape[1] / 4000
+    errs = {pair: e / full for pair, e in pair_errors(images, H).items()}  # full-resolution pixels
     along = [e for (a, b), e in errs.items() if b - a == 1]
     across = [e for (a, b), e in errs.items() if b - a > 2]
     # measured with the keyframe graph's loop edges: 4.7 px median along the lines and 4.9 px across them
     # (the end-of-run adjustment it replaced: 4.7 and 4.7); without loop edges 4.2 px and 33 px
     assert len(along) >= 15 and len(across) >= 30
     assert np.median(along) < 8 and np.median(across) < 10, (np.median(along), np.median(across))
-    summary = json.loads((tmp_path / "summary.json").read_text())
     counters = summary["stages"]["mosaic/0"]["counters"]
     assert counters["keyframes"] == 18 and counters["loop_edges"] >= 15, counters
     mosaic = cv2.imread(str(tmp_path / "mosaic.png"))

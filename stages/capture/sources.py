@@ -7,14 +7,14 @@ capture stage, which re-publishes its recorded capture messages)."""
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator
 
 import cv2
 import numpy as np
 
-from stages.imagemsg import decode_image, jpeg_frame, size_problem
+from stages.imagemsg import decode_image, decode_scaled, jpeg_frame, reduction, shrink, size_problem
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 VIDEO_SUFFIXES = {".mjpeg", ".mjpg", ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -32,6 +32,7 @@ class RawFrame:
     reason: str = ""
     attitude: np.ndarray | None = None  # (w, x, y, z), when the source knows it
     jpeg: bytes | None = None           # the file's own JPEG bytes, when they decode to exactly ``image``
+    full_size: tuple[int, int] | None = None  # (width, height) of the source's own image, when ``image`` is smaller
 
 
 def folder_files(path: Path) -> list[Path]:
@@ -41,9 +42,10 @@ def folder_files(path: Path) -> list[Path]:
     return files
 
 
-def read_folder(path: Path, fps: float) -> Iterator[RawFrame]:
-    """Images of a folder sorted by name, stamped at ``fps``; a file that is no usable image keeps its seq
-    as an unreadable frame with the reason."""
+def read_folder(path: Path, fps: float, max_side: int = 0) -> Iterator[RawFrame]:
+    """Images of a folder sorted by name, stamped at ``fps``, halved until their long side is at most
+    ``max_side`` (``decode_scaled``); a file that is no usable image keeps its seq as an unreadable frame
+    with the reason."""
     for i, f in enumerate(folder_files(path)):
         stamp = int(round(i * 1e9 / fps))
         try:
@@ -51,9 +53,11 @@ def read_folder(path: Path, fps: float) -> Iterator[RawFrame]:
         except OSError as exc:
             yield RawFrame(f.name, stamp, None, f"cannot read {f.name}: {exc.strerror}")
             continue
-        img, reason = decode_image(data)
+        img, reason, size = decode_scaled(data, max_side=max_side)
         if img is None:
             yield RawFrame(f.name, stamp, None, f"{f.name}: {reason}")
+        elif size != (img.shape[1], img.shape[0]):
+            yield RawFrame(f.name, stamp, img, full_size=size)
         else:
             yield RawFrame(f.name, stamp, img, jpeg=data if _plain_colour_jpeg(data) else None)
 
@@ -185,36 +189,51 @@ def count(spec: str) -> int | None:
     return n if n > 0 else None
 
 
-def first_size(spec: str) -> tuple[int, int] | None:
-    """(width, height) of a source's first usable frame, where it can be known before the run (not for a
-    camera or a recording)."""
+def first_size(spec: str, max_side: int = 0) -> tuple[int, int] | None:
+    """(width, height) of a source's first usable frame as ``frames`` gives it (halved to ``max_side``),
+    where it can be known before the run (not for a camera or a recording)."""
     kind = check(spec)
+    size = None
     if kind == "synthetic":
         cfg = synthetic(spec)[0]
-        return cfg.width, cfg.height
-    if kind == "folder":
+        size = cfg.width, cfg.height
+    elif kind == "folder":
         for f in folder_files(Path(spec)):
-            img, _ = decode_image(f.read_bytes()) if os.access(f, os.R_OK) else (None, "")
+            img, _ = decode_image(f.read_bytes(), max_side=max_side) if os.access(f, os.R_OK) else (None, "")
             if img is not None:
                 return img.shape[1], img.shape[0]
-        return None
-    if kind == "video":
+    elif kind == "video":
         cap = open_video(spec)
         ok, img = cap.read()
         cap.release()
-        return (img.shape[1], img.shape[0]) if ok else None
-    return None
+        size = (img.shape[1], img.shape[0]) if ok else None
+    if size is None:
+        return None
+    r = reduction(*size, max_side)
+    return -(-size[0] // r), -(-size[1] // r)
 
 
-def frames(spec: str, fps: float, stop=None) -> Iterator[RawFrame]:
-    """All frames of a source spec, in order (a camera until ``stop`` is set)."""
+def frames(spec: str, fps: float, stop=None, *, max_side: int = 0) -> Iterator[RawFrame]:
+    """All frames of a source spec, in order (a camera until ``stop`` is set), halved until their long side
+    is at most ``max_side`` (0: as they come)."""
     kind = check(spec)
+    if kind == "folder":
+        return read_folder(Path(spec), fps, max_side)
     if kind == "synthetic":
-        return read_synthetic(spec)
-    if kind == "camera":
-        return read_camera(spec, stop)
-    path = Path(spec)
-    return read_folder(path, fps) if kind == "folder" else read_video(path, fps)
+        it = read_synthetic(spec)
+    elif kind == "camera":
+        it = read_camera(spec, stop)
+    else:
+        it = read_video(Path(spec), fps)
+    return halved(it, max_side) if max_side else it
+
+
+def halved(it: Iterator[RawFrame], max_side: int) -> Iterator[RawFrame]:
+    """``it``'s frames, each halved (area averaging) until its long side is at most ``max_side``."""
+    for f in it:
+        if f.image is not None and (r := reduction(f.image.shape[1], f.image.shape[0], max_side)) > 1:
+            f = replace(f, image=shrink(f.image, r), full_size=(f.image.shape[1], f.image.shape[0]))
+        yield f
 
 
 def limited(it: Iterator[RawFrame], max_frames: int) -> Iterator[RawFrame]:

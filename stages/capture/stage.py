@@ -24,6 +24,7 @@ class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
     encoding: Literal["source", "bgr8", "mono8", "jpeg"] = "source"  # source: a JPEG file's own bytes, else bgr8
     jpeg_quality: int = 90
     max_frames: int = 0
+    max_side: int = 2048             # px: larger frames are halved until their long side fits; 0: full size
     stream: str = "cam0"
     attitude: str = ""               # CSV: t_ns,qw,qx,qy,qz or Time (ms), q_i, q_j, q_k, q_s
     attitude_offset_ms: float = 0.0  # added to the log's times to put them on the frames' clock
@@ -36,6 +37,9 @@ class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
         if not abs(self.attitude_offset_ms) <= 10_000:
             raise ValueError(f"capture.attitude_offset_ms={self.attitude_offset_ms:g}: give the gyro clock's "
                              "offset in milliseconds, within +-10000")
+        if self.max_side and self.max_side < 256:
+            raise ValueError(f"capture.max_side={self.max_side}: give a long side of at least 256 px, or 0 to keep "
+                             "frames at their full size")
 
 
 class CaptureStage(Stage):
@@ -64,7 +68,7 @@ class CaptureStage(Stage):
     @classmethod
     def frame_size(cls, params: CaptureParams) -> tuple[int, int] | None:
         try:
-            return sources.first_size(params.source)
+            return sources.first_size(params.source, params.max_side)
         except sources.SourceError as exc:
             raise ValueError(str(exc)) from None
 
@@ -87,7 +91,7 @@ class CaptureStage(Stage):
         if sources.check(p.source) == "mcap":
             yield from self._replay_recording(stop)
             return
-        for seq, raw in enumerate(sources.limited(sources.frames(p.source, p.fps, stop), p.max_frames)):
+        for seq, raw in enumerate(sources.limited(sources.frames(p.source, p.fps, stop, max_side=p.max_side), p.max_frames)):
             if stop.is_set():
                 return
             q = self._attitude(raw.stamp_ns, raw.attitude)
@@ -99,6 +103,8 @@ class CaptureStage(Stage):
                 yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source,
                                      status="unreadable", reason=raw.reason, attitude=q)
                 continue
+            if raw.full_size is not None:
+                self._reduced(raw)
             if p.encoding == "source" and raw.jpeg is not None:  # lossless and small: what the camera wrote
                 img = Image(width=raw.image.shape[1], height=raw.image.shape[0], encoding="jpeg", data=raw.jpeg)
             else:
@@ -107,6 +113,16 @@ class CaptureStage(Stage):
             yield "frame", Frame(stream=p.stream, seq=seq, stamp_ns=raw.stamp_ns, source=raw.source, image=img,
                                  attitude=q, attitude_log=msgspec.UNSET if self.log is None else
                                  AttitudeWindow(**attitude.window(*self.log, raw.stamp_ns)))
+
+    def _reduced(self, raw: sources.RawFrame) -> None:
+        """Count a frame halved to ``capture.max_side``; the first one says so in the log and the report."""
+        self.count("reduced")
+        if "resolution" not in self.reports:
+            (w, h), (fw, fh) = (raw.image.shape[1], raw.image.shape[0]), raw.full_size
+            self.reports["resolution"] = {"max_side": self.params.max_side, "source_width": fw,
+                                          "source_height": fh, "width": w, "height": h}
+            self.ctx.log(f"{raw.source}: {fw}x{fh} frames are worked on at {w}x{h} (capture.max_side="
+                         f"{self.params.max_side}; 0 keeps the full size); transforms are in those pixels")
 
     def _replay_recording(self, stop: threading.Event) -> Iterator[Output]:
         """An MCAP source: its recorded capture frames and attitude, in recorded order, as they were."""
