@@ -130,16 +130,17 @@ def real_rows(full: bool) -> list[str]:
         if path.is_dir():
             files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
             grey = [cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_4) for p in files]
-            k = grey[0].shape[1] / cv2.imread(str(files[0]), cv2.IMREAD_GRAYSCALE).shape[1]
-            sets = []
+            sets, width = [], cv2.imread(str(files[0]), cv2.IMREAD_GRAYSCALE).shape[1]
         else:
             grey = video(path, n)
-            k = 1.0
+            width = grey[0].shape[1]
             sets = [f"capture.max_frames={n}"] if n else []
         t = time.perf_counter()
         ours, summary = stitch(str(path), sets)
         wall = time.perf_counter() - t
-        K = np.diag([1 / k, 1 / k, 1.0])  # reduced-image pixels -> the pipeline's full-resolution pixels
+        worked = summary.get("reports", {}).get("resolution")  # photos halved to capture.max_side
+        k = grey[0].shape[1] / (worked["width"] if worked else width)
+        K = np.diag([1 / k, 1 / k, 1.0])  # reduced-image pixels -> the pixels the pipeline worked at
         ours = [None if H is None else H @ K for H in ours]
         methods = [("flapstitch", ours, 1000 * summary.get("wall_s", wall) / len(grey))]
         for label, fn in (("chained ORB + RANSAC", orb), ("chained ECC (euclidean)", ecc)):
