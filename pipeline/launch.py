@@ -19,6 +19,8 @@ A launch file::
 
     [stages.register]              # the stages this launcher starts, of the graph
     instances = 2                  # shardable stages only
+    indexes = [1]                  # optional: only these of the instances run here (the rest elsewhere: another
+                                   # launch file with the same instances, e.g. indexes = [0] on the relay)
     impl = "stages.register.stage:RegisterStage"  # optional: another implementation (A/B)
     set = { search = "diamond", block = 16 }      # "{out}" in a value is the run's output folder
 
@@ -54,12 +56,12 @@ SECTIONS = {"pipeline", "router", "stages", "graph"}
 PIPELINE_KEYS = {"run", "variant", "input_variant", "connect", "zenoh_config", "max_restarts", "log_dir", "out",
                  "record", "stall_s", "graph"}
 ROUTER_KEYS = {"config", "listen"}
-STAGE_KEYS = {"instances", "impl", "set", "wait_for", "connect"}
+STAGE_KEYS = {"instances", "indexes", "impl", "set", "wait_for", "connect"}
 
 
 @dataclass
 class StageSpec:
-    """One stage of a launch file: what to start for a run, ``instances`` times."""
+    """One stage of a launch file: what to start for a run: ``indexes`` of its ``instances``."""
 
     name: str
     node: Node
@@ -68,6 +70,7 @@ class StageSpec:
     wait_for: list[str] | None
     connect: str
     config: str | None
+    indexes: list[int] = field(default_factory=list)  # empty: all of them
 
 
 @dataclass
@@ -102,7 +105,7 @@ class Plan:
         for spec in self.specs:
             values = {k: v.replace("{out}", str(out or ".")) if isinstance(v, str) else v
                       for k, v in spec.values.items()}
-            for i in range(spec.instances):
+            for i in spec.indexes or range(spec.instances):
                 cmd = stage_command(spec.name, node=spec.node, connect=spec.connect, ns=ns,
                                     input_variant=self.input_variant,
                                     instance=str(i), index=i, count=spec.instances, values=values,
@@ -190,7 +193,7 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
         wait_for = spec.get("wait_for", [f"{s}/{i}" for s in names if s != name for i in range(counts[s])]
                             if not cls.inputs else None)  # every instance, so none misses the first frames
         plan.specs.append(StageSpec(name, node, values, n, wait_for,
-                                    str(spec.get("connect", connect)), config))
+                                    str(spec.get("connect", connect)), config, _indexes(name, spec, n)))
     if not plan.specs and not plan.router:
         raise UserError(f"launch file {file} starts nothing: add a [router] or [stages.<name>] table")
     return plan
@@ -201,6 +204,16 @@ def _instances(name: str, spec: dict[str, Any]) -> int:
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise UserError(f"stages.{name}.instances = {n!r}: give a whole number >= 1")
     return n
+
+
+def _indexes(name: str, spec: dict[str, Any], n: int) -> list[int]:
+    """Which of a stage's ``n`` instances this launch file runs (``indexes``; all by default)."""
+    idx = spec.get("indexes", list(range(n)))
+    if not isinstance(idx, list) or not idx or len(set(idx)) != len(idx) or \
+            not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in idx):
+        raise UserError(f"stages.{name}.indexes = {idx!r}: give a list of distinct instance numbers in 0..{n - 1} "
+                        f"(stages.{name}.instances = {n}), those this launch file runs")
+    return idx
 
 
 def _beside(launch_file: Path, name: Any) -> str:

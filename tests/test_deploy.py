@@ -10,9 +10,10 @@ import json5
 import pytest
 import zenoh
 
-from conftest import ROOT, flapstitch
+from conftest import ROOT, flapstitch, run_cli
 from pipeline.launch import load_plan
 from pipeline.session import free_tcp_port
+from test_recovery import assert_same_outputs
 
 DEPLOY = ROOT / "deploy"
 
@@ -82,6 +83,61 @@ def test_a_source_waits_for_every_instance_and_a_bad_instance_count_is_one_clear
                  '[stages.denoise]\n[stages.register]\ninstances = 2\n')
     capture = next(c for c in load_plan(str(f), []).stages if c.name == "capture/0")
     assert capture.cmd[capture.cmd.index("--wait-for") + 1] == "denoise/0,register/0,register/1"
-    f.write_text(f.read_text().replace("instances = 2", 'instances = "two"'))
+    f.write_text(f.read_text().replace("instances = 2", "instances = 2\nindexes = [1]"))
+    assert [c.name for c in load_plan(str(f), []).stages] == ["capture/0", "denoise/0", "register/1"]
+    f.write_text(f.read_text().replace("indexes = [1]", "indexes = [2]"))
+    with pytest.raises(UserError, match=r"stages.register.indexes = \[2\]: give a list of distinct instance "
+                                        r"numbers in 0..1 \(stages.register.instances = 2\)"):
+        load_plan(str(f), [])
+    f.write_text(f.read_text().replace("instances = 2\nindexes = [2]", 'instances = "two"'))
     with pytest.raises(UserError, match="stages.register.instances = 'two': give a whole number >= 1"):
         load_plan(str(f), [])
+
+
+def test_register_instances_split_between_relay_and_ground_give_the_outputs_of_one_process(tmp_path):
+    """Scaling across hosts: the relay runs capture, denoise and register instance 0 of 3, the ground station
+    instances 1 and 2 (``indexes``) with fuse and mosaic, each side on its own router; the flight's outputs are
+    those of a plain stitch of the same source with the same settings in one register process."""
+    ground_port, air_port = free_tcp_port(), free_tcp_port()
+    for p in (p for p in DEPLOY.iterdir() if p.is_file()):
+        text = p.read_text().replace("7447", str(ground_port)).replace("7448", str(air_port))
+        text = text.replace('"out/ground"', json.dumps(str(tmp_path / "ground"))).replace('run = "auto"', 'run = "split"')
+        text = text.replace('"recordings/', '"' + str(ROOT / "recordings") + "/")
+        (tmp_path / p.name).write_text(text)
+    ground, air = (tmp_path / "ground.toml").read_text(), (tmp_path / "airborne.toml").read_text()
+    denoise = '[stages.denoise]\nset = { method = "gaussian", sigma = 1.0 }\n'
+    register = ground[ground.index("[stages.register]"):ground.index("[stages.fuse]")]
+    assert denoise in ground and "instances = 2" in register
+    ground = ground.replace(denoise, "").replace(register, register.replace(
+        "instances = 2", "instances = 3\nindexes = [1, 2]"))
+    air = air.replace('wait_for = ["denoise", "register/0", "register/1", "fuse", "mosaic"]',
+                      'wait_for = ["denoise", "register/0", "register/1", "register/2", "fuse", "mosaic"]')
+    air += "\n" + denoise + "\n" + register.replace("instances = 2", "instances = 3\nindexes = [0]")
+    (tmp_path / "ground.toml").write_text(ground)
+    (tmp_path / "airborne.toml").write_text(air)
+    assert [c.name for c in load_plan(str(tmp_path / "airborne.toml"), []).stages] == \
+        ["capture/0", "denoise/0", "register/0"]
+    g = flapstitch("launch", str(tmp_path / "ground.toml"))
+    try:
+        a = flapstitch("launch", str(tmp_path / "airborne.toml"))
+        _, air_err = a.communicate(timeout=120)
+        assert a.returncode == 0, air_err
+        summary = tmp_path / "ground" / "split" / "summary.json"
+        deadline = time.monotonic() + 60
+        while not summary.is_file() or json.loads(summary.read_text())["ended"] != "eos":
+            assert time.monotonic() < deadline and g.poll() is None, g.stderr.read() if g.poll() is not None else ""
+            time.sleep(0.2)
+    finally:
+        g.send_signal(2)
+        g.communicate(timeout=60)
+    stages = json.loads(summary.read_text())["stages"]
+    assert {k: v["counters"]["processed"] for k, v in stages.items() if k.startswith("register")} == \
+        {"register/0": 40, "register/1": 40, "register/2": 40}
+    ref = tmp_path / "one"
+    sets = ["capture.encoding=jpeg", "capture.jpeg_quality=90", "denoise.method=gaussian", "denoise.sigma=1.0",
+            "register.search=diamond", "register.criterion=sad", "register.block=16", "register.range=7",
+            "register.model=homography", "fuse.method=none", "mosaic.blend=feather"]
+    r = run_cli("stitch", str(ROOT / "recordings" / "airplane01-120.mjpeg"), "-o", str(ref), "--record", "off",
+                *[a for s in sets for a in ("--set", s)])
+    assert r.returncode == 0, r.stderr
+    assert_same_outputs(ref, tmp_path / "ground" / "split")
