@@ -154,6 +154,31 @@ def test_canvas_grows_in_every_direction_without_touching_old_tiles(colour_frame
     assert np.abs(img - colour_frame).max() < 1e-3
 
 
+def test_a_flight_down_the_map_gives_a_preview_bounded_in_height(colour_frame):
+    """A straight flight down the map makes a canvas 30 times higher than wide: the thumbnail bounds its
+    long side (it bounded the width only, so a 10,000-frame flight's preview broke the schema's 8192 px)."""
+    from pipeline.testing import run_stage
+    from schemas import FusedFrame, MosaicPreview, Registration, decode, encode
+    from stages.imagemsg import from_array
+    from stages.mosaic.stage import MosaicStage
+    canvas = TiledCanvas(3, tile=64)
+    ones = np.ones(colour_frame.shape[:2], np.float32)
+    for i in range(60):
+        canvas.add(*canvas.warp(colour_frame, ones, np.array([[1.0, 0, 0], [0, 1.0, 120.0 * i], [0, 0, 1.0]])))
+    thumb, scale = canvas.thumbnail(100)
+    assert max(thumb.shape[:2]) <= 200 and scale <= 1 / 32
+    image = from_array(colour_frame)
+    frames = [("frame", FusedFrame(seq=i, stamp_ns=i, source=f"f{i}", status="ok", image=image, registration=
+               Registration(seq=i, stamp_ns=i, reference_seq=i - 1, model="homography", status="ok",
+                            H=[1.0, 0, 0, 0, 1.0, 0.0 if i == 0 else -120.0, 0, 0, 1.0]))) for i in range(40)]
+    out = run_stage(MosaicStage, {"refine": "none", "frame": "first", "preview_every": 39, "preview_width": 64},
+                    frames)
+    assert out.counters["placed"] == 40
+    preview = out.of("preview")[-1]
+    assert preview.image.width <= 64 and preview.image.height <= 128
+    assert decode(encode(preview), MosaicPreview) == preview
+
+
 def test_frozen_tiles_render_the_same_hold_less_and_thaw_on_a_revisit(colour_frame):
     w = blend.weight_map(colour_frame.shape[:2], "feather")
     path = [np.array([[1.0, 0, 37.0 * i], [0, 1.0, 11.0 * i], [0, 0, 1.0]]) for i in range(30)]

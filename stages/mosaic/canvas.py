@@ -135,12 +135,12 @@ class TiledCanvas:
             out[rs] = self._pixels(key)[ts]
         return out[..., 0] if self.channels == 1 else out
 
-    def thumbnail(self, max_width: int) -> tuple[np.ndarray, float]:
-        """The whole canvas at most about ``2 * max_width`` wide, from per-tile thumbnails cached until the
-        tile changes (a preview then costs the changed tiles, not the whole flight): (image, scale)."""
+    def thumbnail(self, max_side: int) -> tuple[np.ndarray, float]:
+        """The whole canvas with its long side at most about ``2 * max_side``, from per-tile thumbnails cached
+        until the tile changes (a preview then costs the changed tiles, not the whole flight): (image, scale)."""
         x0, y0, x1, y1 = self.box or (0, 0, 1, 1)
         r = 1
-        while (x1 - x0) / r > 2 * max_width and r < self.tile:
+        while max(x1 - x0, y1 - y0) / r > 2 * max_side and r < self.tile:
             r *= 2
         t, n = self.tile, self.tile // r
         tx0, ty0 = math.floor(x0 / t), math.floor(y0 / t)

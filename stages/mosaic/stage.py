@@ -58,7 +58,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     scale: float = 0.0              # output pixels per frame pixel; 0: 1, or less so a frame is <= 1024 wide
     output_dir: str = ""
     preview_every: int = 25
-    preview_width: int = 640
+    preview_width: int = 640        # previews at most this wide and twice this high
     tile: int = default_of(TiledCanvas, "tile")
     freeze_after: int = 100         # pastes after which an untouched tile is frozen (compressed); 0: never
     frame: Literal["level", "first"] = "level"  # the canvas: the gyro's level view of frame 0, or its pixels
@@ -382,7 +382,8 @@ class MosaicStage(Stage):
         assert self.canvas is not None and self.S is not None
         self._gauges()
         img, r = self.canvas.thumbnail(self.params.preview_width)
-        s = min(1.0, self.params.preview_width / img.shape[1])
+        # at most preview_width wide and twice that high: a flight up or down the map makes a tall canvas
+        s = min(1.0, self.params.preview_width / img.shape[1], 2 * self.params.preview_width / img.shape[0])
         if s < 1.0:
             img = cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
                              interpolation=cv2.INTER_AREA)
