@@ -9,8 +9,19 @@ map); an edge asks that both placements put its points at the same canvas positi
 keyframe is a correction of its placement: a homography (8 parameters, in the keyframe's own normalised
 pixels), or with the gyro (``level``) a scale and translation in the level canvas, so the rotation stays
 the gyro's; without it a weak prior (``warp_sigma``) keeps each correction close to a similarity, since
-the chain cannot tell a slow projective bend of the whole map from a small residual. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) with a
-trust-region method and an analytic sparse Jacobian (scipy's ``least_squares``, ``trf`` + ``lsmr``: no
+the chain cannot tell a slow projective bend of the whole map from a small residual.
+
+That bend is what a flapping flight without the gyro drifts by: each keyframe edge's perspective terms are
+off by ~1e-5 per pixel (0.1-0.4 px at the corners; frames blurred differently by the wing beat), the error
+integrates twice along the flight (scale, then position), and 300 frames end 8-16 px off while the edges
+and the frames placed on their keyframes stay within 0.1-0.5 px. When the camera's intrinsics ``K`` are
+known, the placements must also be calibrated views of one plane: for frame-0 placement T and the plane's
+tilt R0 in frame 0, T^-1 K R0 = K [r1 r2 t] with r1, r2 orthonormal (Zhang 2000, "A flexible new technique
+for camera calibration"; Triggs 1998, "Autocalibration from planar scenes"). Two residuals per frame, over
+every keyframe and every frame placed on one (``add_view``), in units of ``metric_sigma``: the cosine
+between the columns and the relative difference of their lengths; the tilt (2 parameters) is solved with
+the nodes. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) with a
+trust-region method and a sparse Jacobian, analytic but for the metric rows' central differences (scipy's ``least_squares``, ``trf`` + ``lsmr``: no
 threads, no randomness; each evaluation is one pass over the points, where finite differences took one per
 parameter group). Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
 rightly many of its own sigmas off, and a Huber or Cauchy loss would discount exactly the edges that
@@ -57,18 +68,36 @@ def _apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     return r[:, :2] / r[:, 2:]
 
 
+def _rotation(tilt: np.ndarray) -> np.ndarray:
+    """The rotation of rotation vector (tilt x, tilt y, 0) (Rodrigues' formula)."""
+    w = np.array([tilt[0], tilt[1], 0.0])
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    k = w / a
+    X = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * X + (1 - np.cos(a)) * X @ X
+
+
 class PoseGraph:
     """Keyframe placements and the edges between them; ``S`` maps frame-0 pixels to canvas pixels (the
     residuals are measured there), ``shape`` is the frames' size, ``model`` ``homography`` or ``level``."""
 
     def __init__(self, S: np.ndarray, shape: tuple[int, int], model: str, reject: float = 8.0,
-                 warp_sigma: float = 1e-2) -> None:
+                 warp_sigma: float = 1e-2, K: np.ndarray | None = None, metric_sigma: float = 5e-4) -> None:
         self.S = S
         self.Sinv = np.linalg.inv(S)
         self.shape = shape
         self.model = model
         self.reject = reject    # a loop edge whose median residual stays beyond this many sigmas is dropped
         self.warp_sigma = warp_sigma  # homography model: the prior's sigma on a correction's non-similar part
+        # homography model with the camera's intrinsics K: each placement must be a calibrated view of one
+        # plane (``metric``), whose tilt in frame 0 (a rotation vector, x and y) is solved with the nodes
+        self.K = K if model == "homography" else None
+        self.Kinv = None if K is None else np.linalg.inv(K)
+        self.metric_sigma = metric_sigma  # its residuals' unit (shear; relative difference of the axes' scales)
+        self.tilt = np.zeros(2)
+        self.views: dict[int, list[np.ndarray]] = {}  # node -> its frames' placements relative to it (metric rows)
         self.H: list[np.ndarray] = []
         self.edges: list[Edge] = []
         self.by_node: dict[int, list[int]] = {}
@@ -87,6 +116,11 @@ class PoseGraph:
         self.by_node[len(self.H) - 1] = []
         return len(self.H) - 1
 
+    def add_view(self, k: int, M: np.ndarray) -> None:
+        """A frame placed on keyframe ``k`` by ``M`` (its pixels -> k's pixels): with ``K``, its view of the plane
+        must be calibrated too, which measures the plane's tilt from every frame, not only the keyframes."""
+        self.views.setdefault(k, []).append(M / M[2, 2])
+
     def add_edge(self, edge: Edge) -> None:
         self.edges.append(edge)
         self.by_node[edge.i].append(len(self.edges) - 1)
@@ -97,8 +131,8 @@ class PoseGraph:
 
     def _posed(self, active: np.ndarray, x: np.ndarray, H0: np.ndarray, centres: np.ndarray) -> np.ndarray:
         """Placements of the ``active`` nodes (frame-0 pixels) for corrections ``x``."""
-        v = x.reshape(len(active), self.dof)
         n = len(active)
+        v = x[:n * self.dof].reshape(n, self.dof)
         C = np.zeros((n, 3, 3))
         if self.model == "level":  # scale about the keyframe's canvas centre, then shift (canvas pixels)
             s = 1.0 + v[:, 0]
@@ -134,6 +168,8 @@ class PoseGraph:
             rejected += 1
         H0 = np.stack([self.H[k] for k in act])
         new = self._posed(act, x, H0, self._centres(act))
+        if self.K is not None:
+            self.tilt = x[self.dof * len(act):].copy()
         moved = {}
         c = frame_corners(self.shape)
         for k, H in zip(act.tolist(), new):
@@ -141,6 +177,17 @@ class PoseGraph:
             moved[k] = float(np.linalg.norm(_apply(self.S @ H, c) - _apply(self.S @ self.H[k], c), axis=1).max())
             self.H[k] = H
         return SolveReport(moved, rejected, evaluations)
+
+    def _metric(self, T: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """Per placement ``T`` (m x 3 x 3, frame pixels -> frame-0 pixels): how far the view it implies of the
+        plane, tilted by ``tilt`` in frame 0, is from a calibrated camera's (the first two columns of
+        K^-1 T^-1 K R0 orthogonal and of one length), in units of ``metric_sigma`` (m x 2)."""
+        assert self.K is not None and self.Kinv is not None
+        R0 = _rotation(tilt)
+        Q = self.Kinv @ np.linalg.inv(T) @ (self.K @ R0)
+        q1, q2 = Q[:, :, 0], Q[:, :, 1]
+        n1, n2 = np.linalg.norm(q1, axis=1), np.linalg.norm(q2, axis=1)
+        return np.column_stack([np.sum(q1 * q2, axis=1) / (n1 * n2), 2 * (n1 - n2) / (n1 + n2)]) / self.metric_sigma
 
     def _centres(self, act: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -153,7 +200,10 @@ class PoseGraph:
 
     def _solve_once(self, act: np.ndarray, ids: list[int], max_nfev: int) -> tuple[np.ndarray, int, list[float]]:
         residuals, jacobian, owner = self.problem(act, ids)
-        res = least_squares(residuals, np.zeros(self.dof * len(act)), jac=jacobian, method="trf", tr_solver="lsmr",
+        x0 = np.zeros(self.dof * len(act))
+        if self.K is not None:
+            x0 = np.concatenate([x0, self.tilt])
+        res = least_squares(residuals, x0, jac=jacobian, method="trf", tr_solver="lsmr",
                             max_nfev=max_nfev, x_scale=1.0, xtol=1e-10, ftol=1e-10)
         r = np.linalg.norm(res.fun[:2 * len(owner)].reshape(-1, 2), axis=1)
         per_edge = [float(np.median(r[owner == n])) for n in range(len(ids))]
@@ -175,20 +225,34 @@ class PoseGraph:
         nodes = np.array(sorted(set(ei.tolist()) | set(ej.tolist())), int)
         slot = {int(k): n for n, k in enumerate(nodes)}
         si, sj = np.array([slot[k] for k in ei]), np.array([slot[k] for k in ej])
-        base = np.stack([self.S @ self.H[k] for k in nodes])
         moving = np.array([slot[int(k)] for k in act])
         H0, centres = np.stack([self.H[k] for k in act]), self._centres(act)
         d = self.dof
 
+        nv = d * len(act)
+        metric = self.K is not None
+        held = np.stack([self.H[k] for k in nodes])  # frame-0 placements of the nodes the metric rows hold
+        views = [np.stack([np.eye(3)] + self.views.get(int(k), [])) for k in nodes] if metric else []
+        n_metric = sum(len(v) for v in views)
+        view_row = np.cumsum([0] + [len(v) for v in views])  # each node's first metric row pair
+
+        def placements(x: np.ndarray) -> np.ndarray:
+            T = held.copy()
+            T[moving] = self._posed(act, x, H0, centres)
+            return T
+
         def residuals(x: np.ndarray) -> np.ndarray:
-            Hc = base.copy()
-            Hc[moving] = self.S @ self._posed(act, x, H0, centres)
+            T = placements(x)
+            Hc = self.S @ T
             r = ((_apply(Hc[si], pi) - _apply(Hc[sj], pj)) * weight).ravel()
             if self.model == "level":
                 return r
-            v = x.reshape(len(act), d)  # what no similarity does: shear, aspect and perspective, held small
+            v = x[:nv].reshape(len(act), d)  # what no similarity does: shear, aspect and perspective, held small
             prior = np.column_stack([v[:, 0] - v[:, 4], v[:, 1] + v[:, 3], v[:, 6:8] * 10.0]) / self.warp_sigma
-            return np.concatenate([r, prior.ravel()])
+            out = [r, prior.ravel()]
+            if metric:
+                out.append(self._metric(np.concatenate([T[m] @ w for m, w in enumerate(views)]), x[nv:]).ravel())
+            return np.concatenate(out)
 
         # per side of the edges (i: +, j: -), the points whose node moves, and that node's parameter columns
         sides = []
@@ -203,7 +267,8 @@ class PoseGraph:
                 q = q @ self.N.T
             A = self.S @ H0[n] @ self.Ninv
             sides.append((r, n, q, A, sign * weight[r, 0]))
-        n_rows = 2 * len(pi) + (0 if self.model == "level" else 4 * len(act))
+        n_rows = 2 * len(pi) + (0 if self.model == "level" else 4 * len(act)) + 2 * n_metric
+        n_cols = nv + (2 if metric else 0)
         prior_J = None
         if self.model != "level":  # the prior rows: 4 per active node, constant derivatives
             rows_p = 2 * len(pi) + np.arange(4 * len(act))
@@ -213,7 +278,7 @@ class PoseGraph:
             prior_J = (np.repeat(rows_p, 2), cols_p.reshape(-1, 2).ravel(), vals_p.ravel())
 
         def jacobian(x: np.ndarray) -> csr_matrix:
-            v = x.reshape(len(act), d)
+            v = x[:nv].reshape(len(act), d)
             rows, cols, vals = [], [], []
             for r, n, q, A, w in sides:
                 J = np.zeros((len(r), 2, d))
@@ -237,7 +302,26 @@ class PoseGraph:
                 vals.append((J * w[:, None, None]).ravel())
             if prior_J is not None:
                 rows.append(prior_J[0]), cols.append(prior_J[1]), vals.append(prior_J[2])
+            if metric:  # central differences: 2 rows per node, of its own 8 parameters and the shared tilt
+                first = 2 * len(pi) + 4 * len(act)
+                T, tilt, eps = placements(x), x[nv:], 1e-6
+                for n, m in enumerate(moving.tolist()):
+                    r0 = first + 2 * view_row[m] + np.arange(2 * len(views[m]))
+                    for c in range(d):
+                        dx = np.zeros(d)
+                        dx[c] = eps
+                        up = self._posed(act[n:n + 1], v[n] + dx, H0[n:n + 1], centres[n:n + 1])[0]
+                        dn = self._posed(act[n:n + 1], v[n] - dx, H0[n:n + 1], centres[n:n + 1])[0]
+                        g = ((self._metric(up @ views[m], tilt) - self._metric(dn @ views[m], tilt)) / (2 * eps)).ravel()
+                        rows.append(r0), cols.append(np.full(len(r0), n * d + c)), vals.append(g)
+                every = np.concatenate([T[m] @ w for m, w in enumerate(views)])
+                for c in range(2):
+                    dt = np.zeros(2)
+                    dt[c] = eps
+                    g = ((self._metric(every, tilt + dt) - self._metric(every, tilt - dt)) / (2 * eps)).ravel()
+                    rows.append(first + np.arange(2 * n_metric)), cols.append(np.full(2 * n_metric, nv + c))
+                    vals.append(g)
             return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(n_rows, d * len(act))).tocsr()
+                              shape=(n_rows, n_cols)).tocsr()
 
         return residuals, jacobian, owner

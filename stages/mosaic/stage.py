@@ -36,7 +36,7 @@ from pipeline.params import default_of
 from pipeline.stage import Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message, MosaicRevision
-from stages.geometry import grey, matrix_list
+from stages.geometry import grey, intrinsics, matrix_list
 from stages.imagemsg import from_array, image_of
 from stages.mosaic import blend, compare, loops
 from stages.mosaic.blend import multiband
@@ -73,6 +73,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     window: int = 8                 # keyframes re-solved after each new one (plus what a new loop spans)
     loop_span: int = 64             # a loop re-solves at most this many keyframes back (bounds a solve)
     revise_px: float = 1.0          # canvas px; a keyframe moved further has its tiles painted again
+    focal_px: float = 0.0           # > 0 (no gyro): the camera's focal length; keyframes are held to views of a plane
     compare_with: str = ""          # an earlier run's folder: compare.png, A/B with its mosaic
     bands: int = default_of(multiband, "levels")  # multiband levels
 
@@ -81,6 +82,8 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("mosaic.scale must be in [0, 4] (0 = automatic)")
         if self.refine_every < 1 or self.tile < 32:
             raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
+        if not 0 <= self.focal_px < 1e6:
+            raise ValueError("mosaic.focal_px must be >= 0 (0: unknown)")
         if min(self.window, self.loop_span, self.loop_gap) < 1 or self.loop_limit < 0 or self.revise_px < 0 \
                 or not 0 < self.loop_overlap < 1:
             raise ValueError("mosaic.window, mosaic.loop_span and mosaic.loop_gap must be >= 1, mosaic.loop_limit "
@@ -235,6 +238,8 @@ class MosaicStage(Stage):
                 assert self.graph is not None
                 self.members[node].append(seq)
                 self.relative[seq] = (node, np.linalg.inv(self.graph.H[node]) @ H)
+                if self.graph.K is not None:
+                    self.graph.add_view(node, self.relative[seq][1])
                 self._paste_local(node, ready, np.linalg.inv(self.key_pre[node]) @ self.relative[seq][1] @ pre)
             if revision is not None:
                 yield "revision", revision
@@ -427,7 +432,8 @@ class MosaicStage(Stage):
         shape = img.shape[:2]
         if self.graph is None:
             level = self.P0 is not None and p.frame == "level"
-            self.graph = PoseGraph(self.S, shape, "level" if level else "homography")
+            K = intrinsics(p.focal_px, shape) if p.focal_px > 0 else None
+            self.graph = PoseGraph(self.S, shape, "level" if level else "homography", K=K)
         g = self.graph
         prev = self.key_node
         node = g.add_node(H)
