@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from stages.capture.simulate import Flight, FlightConfig
-from stages.geometry import frame_corners
+from stages.geometry import frame_corners, intrinsics
 from stages.mosaic import loops
 from stages.mosaic.graph import Edge, PoseGraph
 
@@ -78,25 +78,51 @@ def test_a_loop_edge_pulls_a_drifted_chain_back_onto_the_truth(model):
     assert report.rejected == 0 and max(report.moved.values()) > 5
 
 
-@pytest.mark.parametrize("model", ["homography", "level"])
+@pytest.mark.parametrize("model", ["homography", "level", "plane"])
 def test_the_analytic_jacobian_is_the_residuals_derivative(model):
     rng = np.random.default_rng(3)
     truth = ring(8)
     S = np.array([[0.9, 0.05, 30.0], [-0.04, 1.1, -12.0], [1e-4, -2e-4, 1.0]])  # a level view's rectifier
-    g = PoseGraph(S, SHAPE, model)
-    for H in truth:
+    plane = model == "plane"  # the homography model held to calibrated views of a plane
+    g = PoseGraph(S, SHAPE, "homography" if plane else model, K=intrinsics(277.0, SHAPE) if plane else None)
+    for k, H in enumerate(truth):
         g.add_node(H)
+        if plane:
+            g.add_view(k, shifted(5.0, -3.0, 1.0))
     for k in range(1, len(truth)):
         g.add_edge(edge(truth, k - 1, k, "next", 0.1, rng))
     g.add_edge(edge(truth, 0, len(truth) - 1, "loop", 0.1, rng))
     act = np.arange(1, len(truth))
     residuals, jacobian, _ = g.problem(act, list(range(len(g.edges))))
-    x = rng.normal(0, 1e-3, g.dof * len(act))
+    x = rng.normal(0, 1e-3, g.dof * len(act) + (2 if plane else 0))
     J = jacobian(x).toarray()
     step = 1e-7
     numeric = np.column_stack([(residuals(x + step * e) - residuals(x - step * e)) / (2 * step)
                                for e in np.eye(len(x))])
     assert np.abs(J - numeric).max() < 1e-4 * max(1.0, np.abs(numeric).max())
+
+
+def test_with_the_intrinsics_the_views_of_a_flight_are_a_fixed_point_and_give_the_ground_plane_tilt():
+    """A simulated flight's exact placements are calibrated views of its ground: held to them (mosaic.focal_px)
+    the graph keeps them where they are and finds frame 0's tilt to the ground from the views alone."""
+    flight = Flight(FlightConfig(frames=120, seed=2))
+    G0 = np.linalg.inv(flight.frame_to_map(0))
+    truth = [G0 @ flight.frame_to_map(s) for s in range(120)]
+    keys = [truth[s] for s in range(0, 120, 20)]
+    g = PoseGraph(np.eye(3), SHAPE, "homography", K=flight.K)
+    for k, s0 in enumerate(range(0, 120, 20)):
+        g.add_node(truth[s0])
+        for s in range(s0 + 5, s0 + 20, 5):
+            g.add_view(k, np.linalg.inv(truth[s0]) @ truth[s])
+        if k:  # exact points: only the plane's residuals could move anything
+            g.add_edge(Edge(k - 1, k, *loops.relation_points(np.linalg.inv(keys[k - 1]) @ keys[k], SHAPE), "next", 0.1))
+    g.solve(list(range(len(g.H))))
+    assert worst_corner_error(g, keys) < 0.05
+    normal = flight.pose(0.0)[1] @ np.array([0, 0, 1.0])  # the ground's normal in frame 0's camera
+    c, s = np.cos(np.linalg.norm(g.tilt)), np.sin(np.linalg.norm(g.tilt))
+    axis = np.array([*g.tilt, 0.0]) / np.linalg.norm(g.tilt)
+    solved = c * np.array([0, 0, 1.0]) + s * np.cross(axis, [0, 0, 1.0])  # R(tilt) e3
+    assert np.degrees(np.arccos(np.clip(solved @ normal, -1, 1))) < 0.05, (solved, normal)
 
 
 def test_one_wrong_loop_edge_is_dropped_not_allowed_to_bend_the_map():

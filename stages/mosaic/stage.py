@@ -19,7 +19,9 @@ registration failed is not pasted; the next good frame is re-anchored against th
 Placements are in frame 0's pixels; the canvas sees them through ``S``. With the gyro (registrations that
 carry a rectifier) and ``frame=level``, ``S`` includes frame 0's rectifier: the mosaic is the ground as a
 level camera with the world's heading sees it, a map rather than frame 0's banked, pitched view; the graph
-then corrects keyframes by a scale and shift in that level map, the rotation staying the gyro's."""
+then corrects keyframes by a scale and shift in that level map, the rotation staying the gyro's. Without the
+gyro and with ``focal_px``, the graph also holds every keyframe and every frame placed on one to a calibrated
+view of one ground plane (``stages.mosaic.graph``), which removes the chain's slow projective bend."""
 from __future__ import annotations
 
 import json
