@@ -305,15 +305,15 @@ class PoseGraph:
             if metric:  # central differences: 2 rows per node, of its own 8 parameters and the shared tilt
                 first = 2 * len(pi) + 4 * len(act)
                 T, tilt, eps = placements(x), x[nv:], 1e-6
+                steps = np.concatenate([np.eye(d), -np.eye(d)]) * eps  # +eps then -eps on each parameter
                 for n, m in enumerate(moving.tolist()):
                     r0 = first + 2 * view_row[m] + np.arange(2 * len(views[m]))
-                    for c in range(d):
-                        dx = np.zeros(d)
-                        dx[c] = eps
-                        up = self._posed(act[n:n + 1], v[n] + dx, H0[n:n + 1], centres[n:n + 1])[0]
-                        dn = self._posed(act[n:n + 1], v[n] - dx, H0[n:n + 1], centres[n:n + 1])[0]
-                        g = ((self._metric(up @ views[m], tilt) - self._metric(dn @ views[m], tilt)) / (2 * eps)).ravel()
-                        rows.append(r0), cols.append(np.full(len(r0), n * d + c)), vals.append(g)
+                    P = self._posed(np.repeat(act[n], 2 * d), (v[n] + steps).ravel(), np.repeat(H0[n:n + 1], 2 * d, 0),
+                                    np.repeat(centres[n:n + 1], 2 * d, 0))
+                    r = self._metric((P[:, None] @ views[m][None]).reshape(-1, 3, 3), tilt).reshape(2, d, -1)
+                    g = (r[0] - r[1]) / (2 * eps)  # d x (2 per view)
+                    rows.append(np.tile(r0, d)), cols.append(np.repeat(n * d + np.arange(d), len(r0)))
+                    vals.append(g.ravel())
                 every = np.concatenate([T[m] @ w for m, w in enumerate(views)])
                 for c in range(2):
                     dt = np.zeros(2)
