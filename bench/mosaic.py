@@ -182,6 +182,8 @@ def drift_rows(n: int, seeds: tuple[int, ...], smoke: bool = False) -> list[str]
         ("gyro rotation + canvas refinement (mosaic.refine=canvas)", gyro, ["--set", "mosaic.refine=canvas"]),
         ("gyro rotation, chained (mosaic.refine=none)", gyro, ["--set", "mosaic.refine=none"]),
         ("homography + keyframe refinement and graph (no gyro; the default)", [], []),
+        ("homography + keyframe graph held to views of a plane (no gyro; mosaic.focal_px)",
+         ["--set", "mosaic.focal_px={focal}"], []),
         ("homography + canvas refinement (no gyro)", [], ["--set", "mosaic.refine=canvas"]),
         ("homography, chained (no gyro)", [], ["--set", "mosaic.refine=none"]),
     ]

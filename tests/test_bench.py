@@ -17,6 +17,7 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "capture_denoise.py": ["--frames", "4"],
     "canvas_memory.py": ["--frames", "30"],
     "mosaic.py": ["--smoke"],
+    "drift.py": ["--smoke"],
     "accuracy.py": ["--smoke"],
     "e2e.py": ["--smoke"],
     "cpu.py": ["--smoke"],

@@ -231,6 +231,7 @@ class PoseGraph:
 
         nv = d * len(act)
         metric = self.K is not None
+        base = np.stack([self.S @ self.H[k] for k in nodes])
         held = np.stack([self.H[k] for k in nodes])  # frame-0 placements of the nodes the metric rows hold
         views = [np.stack([np.eye(3)] + self.views.get(int(k), [])) for k in nodes] if metric else []
         n_metric = sum(len(v) for v in views)
@@ -242,8 +243,9 @@ class PoseGraph:
             return T
 
         def residuals(x: np.ndarray) -> np.ndarray:
-            T = placements(x)
-            Hc = self.S @ T
+            Hc = base.copy()
+            posed = self._posed(act, x, H0, centres)
+            Hc[moving] = self.S @ posed
             r = ((_apply(Hc[si], pi) - _apply(Hc[sj], pj)) * weight).ravel()
             if self.model == "level":
                 return r
@@ -251,6 +253,8 @@ class PoseGraph:
             prior = np.column_stack([v[:, 0] - v[:, 4], v[:, 1] + v[:, 3], v[:, 6:8] * 10.0]) / self.warp_sigma
             out = [r, prior.ravel()]
             if metric:
+                T = held.copy()
+                T[moving] = posed
                 out.append(self._metric(np.concatenate([T[m] @ w for m, w in enumerate(views)]), x[nv:]).ravel())
             return np.concatenate(out)
 
