@@ -406,20 +406,65 @@ def _covered_blocks(H: np.ndarray, shape: tuple[int, int], block: int) -> np.nda
     return cover[: rows * block, : cols * block].reshape(rows, block, cols, block).min(axis=(1, 3)) > 0
 
 
+def _detail(img: np.ndarray, scale: int = 16) -> np.ndarray:
+    """``img`` (float32) less its shading slower than ``scale`` pixels (an area-average pyramid level,
+    upsampled): one frame's half of :func:`normalise_pair`."""
+    f = img.astype(np.float32)
+    low = cv2.resize(cv2.resize(f, (max(1, f.shape[1] // scale), max(1, f.shape[0] // scale)),
+                                interpolation=cv2.INTER_AREA), f.shape[::-1], interpolation=cv2.INTER_LINEAR)
+    return f - low
+
+
+def _banded(ref_detail: np.ndarray, cur_detail: np.ndarray, ref_spread: float | None = None,
+            cur_spread: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The two details (``_detail``; their ``std`` if known) with ``cur``'s contrast scaled to ``ref``'s,
+    as uint8 around 128."""
+    ref_spread = float(ref_detail.std()) if ref_spread is None else ref_spread
+    cur_spread = float(cur_detail.std()) if cur_spread is None else cur_spread
+    gain = ref_spread / max(cur_spread, 1e-6)
+    return (np.clip(ref_detail * 2.0 + 128.0, 0, 255).astype(np.uint8),
+            np.clip((cur_detail * gain) * 2.0 + 128.0, 0, 255).astype(np.uint8))
+
+
 def normalise_pair(ref: np.ndarray, cur: np.ndarray, scale: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Remove what differs photometrically between two frames but is not motion: shading slower than
     ``scale`` pixels (vignetting, uneven light; the low-pass is an area-average pyramid level, upsampled)
     is subtracted, and ``cur``'s contrast is scaled to ``ref``'s (exposure flicker). Both come back as
     uint8 around 128."""
-    out = []
-    for img in (ref, cur):
-        f = img.astype(np.float32)
-        low = cv2.resize(cv2.resize(f, (max(1, f.shape[1] // scale), max(1, f.shape[0] // scale)),
-                                    interpolation=cv2.INTER_AREA), f.shape[::-1], interpolation=cv2.INTER_LINEAR)
-        out.append(f - low)
-    gain = float(out[0].std()) / max(float(out[1].std()), 1e-6)
-    out[1] *= gain
-    return tuple(np.clip(o * 2.0 + 128.0, 0, 255).astype(np.uint8) for o in out)  # type: ignore[return-value]
+    return _banded(_detail(ref, scale), _detail(cur, scale))
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A grey frame's share of :func:`register_pair` that does not depend on the other frame: the frame at
+    the working scale, the first row of its ground (``horizon.ground_top``) and its detail (``_detail``)
+    with its spread. The register stage prepares each frame once, though it is registered twice (as the
+    current frame, then as the reference); the results are those of the unprepared frames, bit for bit."""
+
+    grey: np.ndarray                # as given (full resolution)
+    scale: float                    # working pixels per full-resolution pixel
+    work: np.ndarray | None         # at the working scale; None: too small to register (``min_side``)
+    top: int = 0
+    detail: np.ndarray | None = None
+    spread: float = 0.0
+
+
+def prepare(grey: np.ndarray | Prepared, cfg: RegisterConfig, size: tuple[int, int] | None = None) -> Prepared:
+    """``grey`` made ready for :func:`register_pair` with ``cfg`` (see ``Prepared``); ``size``: the working
+    size (rows, cols) of its partner, when that differs from its own (a reference is resized to the current
+    frame's)."""
+    if isinstance(grey, Prepared):
+        if size is None or grey.work is None or grey.work.shape == size:
+            return grey
+        grey = grey.grey
+    s = min(1.0, cfg.work_width / grey.shape[1]) if cfg.work_width else 1.0
+    if size is None:
+        size = (round(grey.shape[0] * s), round(grey.shape[1] * s))
+        if min(size) < min_side(cfg):
+            return Prepared(grey, s, None)
+    work = cv2.resize(grey, size[::-1], interpolation=cv2.INTER_AREA) if size != grey.shape else grey
+    detail = _detail(work)
+    return Prepared(grey, s, work, horizon.ground_top(work), detail, float(detail.std()))
 
 
 def _loose_model(model: str) -> str:
@@ -532,12 +577,12 @@ def warm_up(cfg: RegisterConfig) -> None:
     register_pair(ref, np.roll(ref, 2, axis=1), cfg, seed=0)
 
 
-def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int,
+def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: RegisterConfig, seed: int,
                   prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None,
                   rectify: tuple[np.ndarray, np.ndarray] | None = None) -> PairResult:
-    """Register grey ``cur`` against grey ``ref`` (same size); ``prior`` is an optional (dy, dx) guess and
-    ``ref_valid`` marks the pixels of ``ref`` that hold image (a view of a partly painted canvas): blocks
-    near anything else are not used.
+    """Register grey ``cur`` against grey ``ref`` (same size; either may come ``prepare``d); ``prior`` is an
+    optional (dy, dx) guess and ``ref_valid`` marks the pixels of ``ref`` that hold image (a view of a partly
+    painted canvas): blocks near anything else are not used.
 
     ``rectify`` = (P_ref, P_cur), homographies (full-resolution pixels) that remove each frame's rotation
     (``rectifier`` of its gyro attitude): the blocks then fit only scale and translation between the
@@ -554,20 +599,18 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
     SIFT keypoints fitted by MAGSAC++ (Barath et al. 2020) give further candidates (larger steps and
     rotations; the blocks are matched around them too). Of the candidates that pass every check the one whose
     overlap agrees best wins; the pair fails only when none passes."""
-    s = min(1.0, cfg.work_width / cur.shape[1]) if cfg.work_width else 1.0
-    work = (round(cur.shape[0] * s), round(cur.shape[1] * s))
-    need = min_side(cfg)
-    if min(work) < need:
-        return PairResult(np.eye(3), "failed", f"frame {cur.shape[1]}x{cur.shape[0]} is too small to register "
-                          f"with register.block={cfg.block}: each side needs at least {need} pixels"
+    cur_p = prepare(cur, cfg)
+    s = cur_p.scale
+    if cur_p.work is None:
+        shape = cur_p.grey.shape
+        return PairResult(np.eye(3), "failed", f"frame {shape[1]}x{shape[0]} is too small to register "
+                          f"with register.block={cfg.block}: each side needs at least {min_side(cfg)} pixels"
                           + (f" at the working width {cfg.work_width}" if s < 1.0 else ""), kind="size")
-    if s < 1.0:
-        size = (work[1], work[0])
-        ref = cv2.resize(ref, size, interpolation=cv2.INTER_AREA)
-        cur = cv2.resize(cur, size, interpolation=cv2.INTER_AREA)
-        if ref_valid is not None:
-            ref_valid = cv2.resize(ref_valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-    top_r, top_c = horizon.ground_top(ref), horizon.ground_top(cur)  # oblique views: only the ground counts
+    ref_p = prepare(ref, cfg, cur_p.work.shape)
+    ref, cur = ref_p.work, cur_p.work
+    if s < 1.0 and ref_valid is not None:
+        ref_valid = cv2.resize(ref_valid.astype(np.uint8), cur.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    top_r, top_c = ref_p.top, cur_p.top  # oblique views: only the ground counts
     if top_r:
         ref_valid = (np.ones(ref.shape, bool) if ref_valid is None else ref_valid.copy())
         ref_valid[:top_r] = False
@@ -578,7 +621,7 @@ def register_pair(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: i
         usable[: -(-top_c // cfg.block)] = False
     top = top_c / s  # full-resolution rows
     raw = (ref, cur)
-    banded = normalise_pair(ref, cur)
+    banded = _banded(ref_p.detail, cur_p.detail, ref_p.spread, cur_p.spread)
     if cfg.normalise:
         ref, cur = banded
     textured = textured_blocks(cur, cfg.block, cfg.texture)

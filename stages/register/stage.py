@@ -25,9 +25,9 @@ from schemas.messages import Message
 from stages.geometry import grey, matrix_list
 from stages.imagemsg import image_of
 from stages.register import handeye
-from stages.register.core import (JUDGE, Model, PairResult, RegisterConfig, attitude_prior, parse_rotation,
-                                  quaternion_matrix, rectifier, register_pair, rotation_quaternion, source_seed,
-                                  warm_up)
+from stages.register.core import (JUDGE, Model, PairResult, Prepared, RegisterConfig, attitude_prior,
+                                  parse_rotation, prepare, quaternion_matrix, rectifier, register_pair,
+                                  rotation_quaternion, source_seed, warm_up)
 
 FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FIT_EVERY pairs
 FIT_EVERY = 4
@@ -115,8 +115,8 @@ class RegisterStage(Stage):
         self.cfg = core_config(params)
         warm_up(self.cfg)
         self.mount = parse_rotation(params.imu_to_camera) if params.imu_to_camera else None
-        # (seq, grey, camera attitude, stamp, attitude log window or None), oldest first
-        self.history: deque[tuple[int, np.ndarray, list[float] | None, int, Window | None]] = \
+        # (seq, grey prepared, camera attitude, stamp, attitude log window or None), oldest first
+        self.history: deque[tuple[int, Prepared, list[float] | None, int, Window | None]] = \
             deque(maxlen=1 + params.fallback)
         self.log: dict[int, list[float]] = {}       # the gyro log's samples seen so far (estimating)
         self.pairs: list[tuple[int, int, np.ndarray]] = []  # consecutive frames' stamps and free registration
@@ -139,11 +139,12 @@ class RegisterStage(Stage):
     def observe(self, seq: int, inputs: dict[str, Message]) -> None:
         self._take(seq, inputs["frame"])
 
-    def _take(self, seq: int, frame: Frame) -> tuple[np.ndarray, list[float] | None, list, PairResult | None]:
-        """The frame's grey pixels and camera attitude, the earlier frames to pair it with (newest first), and,
+    def _take(self, seq: int, frame: Frame) -> tuple[Prepared, list[float] | None, list, PairResult | None]:
+        """The frame's grey pixels (prepared for registration) and camera attitude, the earlier frames to pair
+        it with (newest first), and,
         while the gyro's mounting is being estimated, the pair with the newest one registered without the
         gyro (the estimate's input); the frame joins the history."""
-        cur = grey(image_of(frame))
+        cur = prepare(grey(image_of(frame)), self.cfg)  # once: it is the reference of the next frame too
         window = None
         if estimates(self.params) and frame.attitude_log is not msgspec.UNSET:
             window = (np.asarray(frame.attitude_log.dt_ns, np.int64), np.asarray(frame.attitude_log.q, float))
@@ -170,14 +171,14 @@ class RegisterStage(Stage):
             R = R.T
         return [float(v) for v in rotation_quaternion(self.fit.imu_to_camera @ R)]
 
-    def _learn(self, seq: int, frame: Frame, cur: np.ndarray, window: Window, refs: list) -> PairResult | None:
+    def _learn(self, seq: int, frame: Frame, cur: Prepared, window: Window, refs: list) -> PairResult | None:
         """Register the frame against the previous one without the gyro, keep the pair and the log's samples,
         and fit the mounting when it is time; a confident fit is used from the next seq on (the history's
         attitudes are read by it). Returns the free registration (the pair ``process`` tries first)."""
         stamp = frame.stamp_ns
         for dt, q in zip(window[0].tolist(), window[1].tolist()):
             self.log.setdefault(stamp + dt, q)
-        if not refs or refs[0][1].shape != cur.shape or refs[0][4] is None:
+        if not refs or refs[0][1].grey.shape != cur.grey.shape or refs[0][4] is None:
             return None
         res = register_pair(refs[0][1], cur, self.cfg, seed=seed_of(self.params, frame.source or f"#{seq}"))
         if res.status != "ok":
@@ -187,7 +188,7 @@ class RegisterStage(Stage):
         if n >= FIT_FIRST and (n - FIT_FIRST) % FIT_EVERY == 0:
             t = np.array(sorted(self.log), np.int64)
             fit = handeye.estimate(self.pairs, t, np.array([self.log[k] for k in t.tolist()]), self.params.focal_px,
-                                   cur.shape)
+                                   cur.grey.shape)
             limits = FIT_MAX_RESIDUAL_DEG, FIT_MARGIN
             why = fit.why_not(*limits) if fit else "too few pairs turned the camera"
             seen, self.candidate = self.candidate, None if why else fit
@@ -208,7 +209,8 @@ class RegisterStage(Stage):
     def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
         frame = inputs["frame"]
         stamp = frame.stamp_ns
-        cur, q, refs, learned = self._take(seq, frame)
+        prepared, q, refs, learned = self._take(seq, frame)
+        cur = prepared.grey
         if not refs:
             p = self.params
             rect = rectifier(np.asarray(q), p.focal_px, cur.shape, p.attitude_frame == "world_to_camera") \
@@ -221,7 +223,7 @@ class RegisterStage(Stage):
         if self.params.model == "attitude" and q is None:
             self.count("no_attitude")  # frames registered by a homography for want of their attitude
         for ref_seq, ref, q_ref, _, _ in refs:
-            if ref.shape != cur.shape:
+            if ref.grey.shape != cur.shape:
                 tried.append(f"vs {ref_seq}: frame size changed")
                 continue
             prior = rect = None
@@ -237,15 +239,15 @@ class RegisterStage(Stage):
             if learned is not None and ref_seq == refs[0][0] and prior is None:
                 res = learned  # registered already, for the mounting estimate
             else:
-                res = register_pair(ref, cur, self.cfg, seed=seed, prior=prior, rectify=rect)
+                res = register_pair(ref, prepared, self.cfg, seed=seed, prior=prior, rectify=rect)
             if res.status != "ok" and prior is not None:  # a gyro must never make a pair fail: ask the images
-                free = register_pair(ref, cur, self.cfg, seed=seed)
+                free = register_pair(ref, prepared, self.cfg, seed=seed)
                 if free.status == "ok":
                     self.count("gyro_ignored")
                     res, rect = free, None
             if res.status == "ok" and prior is not None and rect is None and \
                     self._disagreement(res.H, q_ref, q, w2c, cur.shape) > GYRO_DISAGREE_DEG:
-                alone = register_pair(ref, cur, self.cfg, seed=seed)  # the images say otherwise: ask them alone
+                alone = register_pair(ref, prepared, self.cfg, seed=seed)  # the images say otherwise: ask them alone
                 if alone.status == "ok":
                     self.count("gyro_disagreed")
                     res = alone
@@ -260,7 +262,7 @@ class RegisterStage(Stage):
             first = first or res
         self.count("failed")
         self.count(f"rejected_{first.kind or 'unknown'}" if first else "rejected_size_changed")
-        yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].shape == cur.shape else None,
+        yield "registration", self._result(seq, stamp, refs[0][0], res if refs[0][1].grey.shape == cur.shape else None,
                                            "; ".join(tried))
 
     def _disagreement(self, H: np.ndarray, q_ref, q_cur, w2c: bool, shape: tuple[int, int]) -> float:
