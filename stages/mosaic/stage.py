@@ -44,8 +44,8 @@ from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph
 from stages.register import horizon
-from stages.register.core import (RegisterConfig, held_top, motion_problem, overlap_fraction, placement_problem,
-                                  register_pair, source_seed, warm_up)
+from stages.register.core import (Prepared, RegisterConfig, held_top, motion_problem, overlap_fraction,
+                                  placement_problem, prepare, register_pair, source_seed, warm_up)
 
 
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
@@ -124,6 +124,7 @@ class MosaicStage(Stage):
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
+        self.last_view: tuple[np.ndarray, np.ndarray, RegisterConfig, Prepared] | None = None  # see _prepared
         warm_up(self.refine_cfg)
 
     @classmethod
@@ -132,9 +133,11 @@ class MosaicStage(Stage):
         return None
 
     def snapshot(self) -> dict:
-        """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels)."""
+        """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels) and the
+        last canvas view's preparation (a cache too)."""
         state = super().snapshot()
         state["decoded"] = OrderedDict()
+        state["last_view"] = None
         return state
 
     def save(self, ended: str) -> None:
@@ -298,7 +301,8 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        res = register_pair(seen[0], grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
+        ref = self._prepared(*seen, cfg) if on == "canvas" else seen[0]
+        res = register_pair(ref, grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None
         refined = H @ res.H
@@ -306,6 +310,17 @@ class MosaicStage(Stage):
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
             return None
         return refined
+
+    def _prepared(self, view: np.ndarray, valid: np.ndarray, cfg: RegisterConfig) -> Prepared:
+        """Canvas view ``view`` prepared for registration, kept while the same view comes again: a flight
+        lost for a while (frames failed, nothing pasted) is re-anchored frame after frame through the same
+        last placement on the same canvas, and then the view, its horizon, detail and keypoints are the same."""
+        last = self.last_view
+        if last is not None and last[2] == cfg and np.array_equal(last[0], view) and np.array_equal(last[1], valid):
+            return last[3]
+        prepared = prepare(view, cfg)
+        self.last_view = (view, valid, cfg, prepared)
+        return prepared
 
     def _paste(self, img: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Blend frame ``img`` in at placement ``H``: (the canvas-ready image, its pixels -> frame pixels)."""

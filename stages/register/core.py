@@ -7,8 +7,8 @@ global Euclidean transform), extended with the models up to a homography.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, replace
-from typing import Literal
+from dataclasses import dataclass, field, replace
+from typing import Callable, Literal
 
 import cv2
 import numpy as np
@@ -447,6 +447,16 @@ class Prepared:
     top: int = 0
     detail: np.ndarray | None = None
     spread: float = 0.0
+    found: dict = field(default_factory=dict, repr=False)  # (detector, mask bytes) -> keypoints (``keypoints``)
+
+    def keypoints(self, detect: Callable[..., features.Keypoints], valid: np.ndarray | None) -> features.Keypoints:
+        """``detect``'s keypoints of the working-scale frame where ``valid`` (detected once per mask: a
+        frame that fails against the same reference again and again, as a lost flight does against the
+        canvas, finds the same keypoints)."""
+        key = (detect.__name__, None if valid is None else valid.tobytes())
+        if key not in self.found:
+            self.found[key] = detect(self.work, valid)
+        return self.found[key]
 
 
 def prepare(grey: np.ndarray | Prepared, cfg: RegisterConfig, size: tuple[int, int] | None = None) -> Prepared:
@@ -647,7 +657,7 @@ def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: R
                                                         block_predictions(G, cur.shape, cfg.block), usable,
                                                         rectify, top)))
     if cfg.features and not any(c.status == "ok" and c.ncc >= cfg.min_ncc for c in candidates):
-        candidates += [judged(c) for c in _feature_pair(raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
+        candidates += [judged(c) for c in _feature_pair(ref_p, raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
                                                          usable, top)]
     good = [c for c in candidates if c.status == "ok"]
     if not good:  # an oblique view's turn or climb changes scale and perspective beyond the bounds: measure
@@ -695,14 +705,14 @@ def _beyond_bounds(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: fl
                                                                f"{ncc:.2f})")
 
 
-def _feature_pair(raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
+def _feature_pair(ref_p: Prepared, raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
                   cfg: RegisterConfig, seed: int, s: float, rectify: tuple[np.ndarray, np.ndarray] | None,
                   ref_valid: np.ndarray | None, usable: np.ndarray | None, top: float = 0.0) -> list[PairResult]:
     """Candidates from SIFT keypoints, else ORB's (working scale ``s``): the blocks matched around the keypoint fit,
     and the keypoint fit itself; empty if the keypoints give no consistent motion."""
     fit = None
-    for find in (features.matches, features.orb_matches):  # ORB only where SIFT gives no consistent motion
-        src, dst = find(raw[0], raw[1], ref_valid)
+    for detect, match in ((features.detect, features.match), (features.orb_detect, features.orb_match)):
+        src, dst = match(ref_p.keypoints(detect, ref_valid), detect(raw[1], None))  # ORB: where SIFT fails
         fit = _feature_fit(cfg, src, dst, seed, s, rectify) if len(src) >= 2 * cfg.min_blocks else None
         if fit is not None and fit.inliers.sum() >= 2 * cfg.min_blocks and \
                 fit.inliers.mean() >= cfg.min_inlier_ratio / 2:

@@ -53,22 +53,19 @@ def _two_nearest(q: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
             np.sqrt(np.maximum(second + qq, 0.0)).astype(np.float32))
 
 
-def matches(ref: np.ndarray, cur: np.ndarray, ref_valid: np.ndarray | None = None, max_features: int = 2000,
-            ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    """(src, dst): Nx2 positions in grey ``cur`` and the matching positions in grey ``ref``; keypoints of
-    ``ref`` only where ``ref_valid`` is set."""
-    return match(detect(ref, ref_valid, max_features), detect(cur, None, max_features), ratio)
+def orb_detect(grey: np.ndarray, valid: np.ndarray | None = None, max_features: int = 1000) -> Keypoints:
+    """ORB keypoints of ``grey`` (only where ``valid`` is set): positions and binary descriptors."""
+    mask = None if valid is None else valid.astype(np.uint8) * 255
+    kp, desc = cv2.ORB_create(nfeatures=max_features).detectAndCompute(grey, mask)
+    return np.array([k.pt for k in kp], np.float64).reshape(-1, 2), desc
 
 
-def orb_matches(ref: np.ndarray, cur: np.ndarray, ref_valid: np.ndarray | None = None,
-                max_features: int = 1000) -> tuple[np.ndarray, np.ndarray]:
-    """(src, dst) as :func:`matches`, from ORB keypoints matched by cross-checked Hamming distance."""
-    orb = cv2.ORB_create(nfeatures=max_features)
-    kr, dr = orb.detectAndCompute(ref, None if ref_valid is None else ref_valid.astype(np.uint8) * 255)
-    kc, dc = orb.detectAndCompute(cur, None)
+def orb_match(ref: Keypoints, cur: Keypoints) -> tuple[np.ndarray, np.ndarray]:
+    """(src, dst) as :func:`match`, ORB keypoints matched by cross-checked Hamming distance."""
+    (pr, dr), (pc, dc) = ref, cur
     if dr is None or dc is None:
         return np.empty((0, 2)), np.empty((0, 2))
     good = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(dc, dr)
-    src = np.array([kc[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2)
-    dst = np.array([kr[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2)
+    src = np.array([pc[m.queryIdx] for m in good], np.float64).reshape(-1, 2)
+    dst = np.array([pr[m.trainIdx] for m in good], np.float64).reshape(-1, 2)
     return src, dst
