@@ -53,6 +53,7 @@ class TiledCanvas:
         self.touched: dict[Key, int] = {}            # active tile -> paste count when last changed
         self.thumbs: dict[Key, tuple[int, np.ndarray]] = {}  # tile -> (reduction, rendered thumbnail)
         self.pastes = 0
+        self.version = 0                             # changes whenever what ``read`` returns may change
         self.box: tuple[int, int, int, int] | None = None  # x0, y0, x1, y1 (exclusive)
 
     def footprint(self, H: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -165,6 +166,7 @@ class TiledCanvas:
 
     def clear(self, keys: set[Key]) -> None:
         """Forget tiles ``keys`` (to paint them again); the painted box stays as it is."""
+        self.version += 1
         for key in keys:
             for d in (self.acc, self.wsum, self.frozen, self.touched, self.thumbs):
                 d.pop(key, None)
@@ -218,11 +220,13 @@ class TiledCanvas:
 
     def freeze(self) -> None:
         """Freeze every active tile now (a canvas that will not be painted again)."""
+        self.version += 1
         for key in list(self.acc):
             self._freeze(key)
 
     def _pasted(self) -> None:
         self.pastes += 1
+        self.version += 1
         if not self.freeze_after:
             return
         for key in [k for k, at in self.touched.items() if self.pastes - at > self.freeze_after]:

@@ -124,7 +124,7 @@ class MosaicStage(Stage):
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
-        self.last_view: tuple[np.ndarray, np.ndarray, RegisterConfig, Prepared] | None = None  # see _prepared
+        self.last_view: tuple[tuple, tuple[np.ndarray, np.ndarray], dict[RegisterConfig, Prepared]] | None = None
         warm_up(self.refine_cfg)
 
     @classmethod
@@ -251,12 +251,18 @@ class MosaicStage(Stage):
 
     # ---- drift correction -------------------------------------------------------------------------
     def _canvas_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """The canvas seen through placement ``H`` (grey, frame-sized) and where it is painted."""
+        """The canvas seen through placement ``H`` (grey, frame-sized) and where it is painted. The last one
+        is kept while the canvas stays as it is: a flight lost for a while (frames failed, nothing pasted) is
+        re-anchored frame after frame through the same last placement, so the view, its preparation and its
+        keypoints (``_prepared``) are the same each time."""
         if self.canvas is None or self.canvas.box is None:
             return None
         assert self.S is not None
         h, w = shape
         Hc = self.S @ H
+        key = (self.canvas.version, Hc.tobytes(), (h, w))
+        if self.last_view is not None and self.last_view[0] == key:
+            return self.last_view[1]
         x0, y0, x1, y1 = self.canvas.footprint(Hc, (h, w))
         m = 8
         box = (x0 - m, y0 - m, x1 + m, y1 + m)
@@ -268,7 +274,8 @@ class MosaicStage(Stage):
         view = np.clip(np.rint(view), 0, 255).astype(np.uint8)
         if view.ndim == 3 and view.shape[2] == 1:
             view = view[..., 0]
-        return grey(view), valid
+        self.last_view = (key, (grey(view), valid), {})
+        return self.last_view[1]
 
     def _key_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The keyframe seen through placement ``H`` and where it covers the frame."""
@@ -301,7 +308,7 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        ref = self._prepared(*seen, cfg) if on == "canvas" else seen[0]
+        ref = self._prepared(cfg) if on == "canvas" else seen[0]
         res = register_pair(ref, grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None
@@ -311,16 +318,12 @@ class MosaicStage(Stage):
             return None
         return refined
 
-    def _prepared(self, view: np.ndarray, valid: np.ndarray, cfg: RegisterConfig) -> Prepared:
-        """Canvas view ``view`` prepared for registration, kept while the same view comes again: a flight
-        lost for a while (frames failed, nothing pasted) is re-anchored frame after frame through the same
-        last placement on the same canvas, and then the view, its horizon, detail and keypoints are the same."""
-        last = self.last_view
-        if last is not None and last[2] == cfg and np.array_equal(last[0], view) and np.array_equal(last[1], valid):
-            return last[3]
-        prepared = prepare(view, cfg)
-        self.last_view = (view, valid, cfg, prepared)
-        return prepared
+    def _prepared(self, cfg: RegisterConfig) -> Prepared:
+        """The last canvas view (``_canvas_view``) prepared for registration with ``cfg``, once per view."""
+        assert self.last_view is not None
+        if cfg not in self.last_view[2]:
+            self.last_view[2][cfg] = prepare(self.last_view[1][0], cfg)
+        return self.last_view[2][cfg]
 
     def _paste(self, img: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Blend frame ``img`` in at placement ``H``: (the canvas-ready image, its pixels -> frame pixels)."""
