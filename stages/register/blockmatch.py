@@ -371,9 +371,32 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, peak: flo
     return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
 
 
+@njit(cache=True, nogil=True)
+def _integral(img):
+    """Summed-area tables (one row and column of zeros first) of ``img`` and of its square, in int64."""
+    h, w = img.shape
+    s = np.zeros((h + 1, w + 1), np.int64)
+    q = np.zeros((h + 1, w + 1), np.int64)
+    for y in range(h):
+        rs = 0
+        rq = 0
+        for x in range(w):
+            v = np.int64(img[y, x])
+            rs += v
+            rq += v * v
+            s[y + 1, x + 1] = s[y, x + 1] + rs
+            q[y + 1, x + 1] = q[y, x + 1] + rq
+    return s, q
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def _global_ncc(ref, cur, max_dy, max_dx, min_overlap):
+    """Best zero-mean NCC over whole-frame shifts. The sums are of integers (uint8 pixels and their
+    products), exact in int64: the overlap's sums and sums of squares come from summed-area tables, only the
+    cross term is summed pixel by pixel, and the result is that of summing all five pixel by pixel."""
     h, w = cur.shape
+    sc, qc = _integral(cur)
+    sr, qr = _integral(ref)
     best, by, bx = -2.0, 0, 0
     for dy in range(-max_dy, max_dy + 1):
         for dx in range(-max_dx, max_dx + 1):
@@ -382,20 +405,17 @@ def _global_ncc(ref, cur, max_dy, max_dx, min_overlap):
             n = (y1 - y0) * (x1 - x0)
             if n < min_overlap * h * w:
                 continue
-            sa = 0.0
-            sb = 0.0
-            saa = 0.0
-            sbb = 0.0
-            sab = 0.0
+            sa = np.float64(sc[y1, x1] - sc[y0, x1] - sc[y1, x0] + sc[y0, x0])
+            saa = np.float64(qc[y1, x1] - qc[y0, x1] - qc[y1, x0] + qc[y0, x0])
+            sb = np.float64(sr[y1 + dy, x1 + dx] - sr[y0 + dy, x1 + dx] - sr[y1 + dy, x0 + dx] + sr[y0 + dy, x0 + dx])
+            sbb = np.float64(qr[y1 + dy, x1 + dx] - qr[y0 + dy, x1 + dx] - qr[y1 + dy, x0 + dx] + qr[y0 + dy, x0 + dx])
+            cross = np.int64(0)
             for y in range(y0, y1):
+                row = np.int32(0)  # a row's products: below 2^31 for rows up to 33000 pixels
                 for x in range(x0, x1):
-                    a = np.float64(cur[y, x])
-                    b = np.float64(ref[y + dy, x + dx])
-                    sa += a
-                    sb += b
-                    saa += a * a
-                    sbb += b * b
-                    sab += a * b
+                    row += np.int32(cur[y, x]) * np.int32(ref[y + dy, x + dx])
+                cross += row
+            sab = np.float64(cross)
             va = saa - sa * sa / n
             vb = sbb - sb * sb / n
             if va <= 1e-9 or vb <= 1e-9:
