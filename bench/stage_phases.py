@@ -35,11 +35,14 @@ PHASES = {  # stage -> (input topic suffix, [(module, owner or "", function)])
         "_refine", "_paste", "_paste_local", "_add_keyframe", "_solve", "_repaint", "_loop_blocks", "_preview")]
         + [("stages.mosaic.stage", "", "register_pair"), ("stages.mosaic.graph", "PoseGraph", "solve"),
            ("stages.mosaic.canvas", "TiledCanvas", "_freeze"), ("stages.mosaic.loops", "", "describe"),
-           ("stages.mosaic.loops", "", "shared_points")]),
+           ("stages.mosaic.loops", "", "shared_points"), ("stages.register.horizon", "", "ground_top"),
+           ("stages.register.features", "", "detect"), ("stages.mosaic.canvas", "TiledCanvas", "warp"),
+           ("stages.mosaic.canvas", "TiledCanvas", "add")]),
     "register": ("denoise/frame", [("stages.register.stage", "", "register_pair")]
                  + [("stages.register.core", "", f) for f in (
                      "normalise_pair", "coarse_motion", "_block_vectors", "_fit", "_judge", "_feature_pair",
-                     "global_motion_search")]),
+                     "global_motion_search")]
+                 + [("stages.register.horizon", "", "ground_top")]),
 }
 CLASSES = {"mosaic": ("stages.mosaic.stage", "MosaicStage"), "register": ("stages.register.stage", "RegisterStage")}
 
