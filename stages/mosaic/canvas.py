@@ -76,20 +76,19 @@ class TiledCanvas:
         """Accumulate a warped patch at canvas position (x0, y0) (into the tiles ``only``, if given)."""
         if patch.ndim == 2:
             patch = patch[..., None]
-        if patch.dtype not in (np.uint8, np.float32):  # products in float32, as the canvas holds them
-            patch = patch.astype(np.float32)
         ph, pw = wpatch.shape
         for key, ts, rs in self._spans(x0, y0, x0 + pw, y0 + ph, create=True):
             w = wpatch[rs]
             if (only is not None and key not in only) or not (w > 0).any():
                 continue
             acc, ws = self._tile(key)
+            p = patch[rs].astype(np.float32)
             if overwrite:
                 m = w > 0
-                acc[ts][m] = patch[rs][m]
+                acc[ts][m] = p[m]
                 ws[ts][m] = 1.0
-            else:  # uint8 or float32 pixels times float32 weights: float32 without a float copy of the pixels
-                acc[ts] += patch[rs] * w[..., None]
+            else:
+                acc[ts] += p * w[..., None]
                 ws[ts] += w
         self._grow(x0, y0, x0 + pw, y0 + ph)
         self._pasted()
