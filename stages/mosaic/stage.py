@@ -46,8 +46,8 @@ from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph
 from stages.register import horizon
-from stages.register.core import (RegisterConfig, held_top, motion_problem, overlap_fraction, placement_problem,
-                                  register_pair, source_seed, warm_up)
+from stages.register.core import (Prepared, RegisterConfig, held_top, motion_problem, overlap_fraction,
+                                  placement_problem, prepare, register_pair, source_seed, warm_up)
 
 
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
@@ -129,6 +129,7 @@ class MosaicStage(Stage):
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
+        self.last_view: tuple[tuple, tuple[np.ndarray, np.ndarray], dict[RegisterConfig, Prepared]] | None = None
         warm_up(self.refine_cfg)
 
     @classmethod
@@ -137,9 +138,11 @@ class MosaicStage(Stage):
         return None
 
     def snapshot(self) -> dict:
-        """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels)."""
+        """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels) and the
+        last canvas view's preparation (a cache too)."""
         state = super().snapshot()
         state["decoded"] = OrderedDict()
+        state["last_view"] = None
         return state
 
     def save(self, ended: str) -> None:
@@ -255,12 +258,18 @@ class MosaicStage(Stage):
 
     # ---- drift correction -------------------------------------------------------------------------
     def _canvas_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """The canvas seen through placement ``H`` (grey, frame-sized) and where it is painted."""
+        """The canvas seen through placement ``H`` (grey, frame-sized) and where it is painted. The last one
+        is kept while the canvas stays as it is: a flight lost for a while (frames failed, nothing pasted) is
+        re-anchored frame after frame through the same last placement, so the view, its preparation and its
+        keypoints (``_prepared``) are the same each time."""
         if self.canvas is None or self.canvas.box is None:
             return None
         assert self.S is not None
         h, w = shape
         Hc = self.S @ H
+        key = (self.canvas.version, Hc.tobytes(), (h, w))
+        if self.last_view is not None and self.last_view[0] == key:
+            return self.last_view[1]
         x0, y0, x1, y1 = self.canvas.footprint(Hc, (h, w))
         m = 8
         box = (x0 - m, y0 - m, x1 + m, y1 + m)
@@ -272,7 +281,8 @@ class MosaicStage(Stage):
         view = np.clip(np.rint(view), 0, 255).astype(np.uint8)
         if view.ndim == 3 and view.shape[2] == 1:
             view = view[..., 0]
-        return grey(view), valid
+        self.last_view = (key, (grey(view), valid), {})
+        return self.last_view[1]
 
     def _key_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The keyframe seen through placement ``H`` and where it covers the frame."""
@@ -305,7 +315,8 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        res = register_pair(seen[0], grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
+        ref = self._prepared(cfg) if on == "canvas" else seen[0]
+        res = register_pair(ref, grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None
         refined = H @ res.H
@@ -313,6 +324,13 @@ class MosaicStage(Stage):
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
             return None
         return refined
+
+    def _prepared(self, cfg: RegisterConfig) -> Prepared:
+        """The last canvas view (``_canvas_view``) prepared for registration with ``cfg``, once per view."""
+        assert self.last_view is not None
+        if cfg not in self.last_view[2]:
+            self.last_view[2][cfg] = prepare(self.last_view[1][0], cfg)
+        return self.last_view[2][cfg]
 
     def _paste(self, img: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Blend frame ``img`` in at placement ``H``: (the canvas-ready image, its pixels -> frame pixels)."""
