@@ -245,7 +245,11 @@ class Flight:
                                  if plan.record == "lean" else ()) if self.out and plan.record != "off" else None
         if self.recorder:
             self.recorder.add_metadata("graph", {"toml": plan.graph.dump()})
-        self.tap = Tap(session, run_wildcard(run), self._on_message) if session is not None else None
+        # a recording takes the whole run through one ordered tap; a launcher that records nothing (the relay's,
+        # across the radio link) takes only what its watch reads, one tap per key
+        keys = [run_wildcard(run)] if self.recorder else self.watch.key_exprs()
+        self._lock = threading.Lock()  # several taps call _on_message from their own threads
+        self.taps = [Tap(session, key, self._on_message) for key in keys] if session is not None else []
         self.failed = False
         self._shown = -1
         self._progress_at = self._summary_at = self._moved_at = time.monotonic()
@@ -258,9 +262,10 @@ class Flight:
         return f"{self.run}: " if self.out and self.out.name == self.run else ""
 
     def _on_message(self, key: str, payload: bytes) -> None:
-        if self.recorder:
-            self.recorder.write(key, payload)
-        self.watch.on_message(key, payload)
+        with self._lock:
+            if self.recorder:
+                self.recorder.write(key, payload)
+            self.watch.on_message(key, payload)
 
     def poll(self) -> bool:
         """Restart what crashed, show progress, say what is stuck; True once every stage has finished."""
@@ -303,8 +308,8 @@ class Flight:
 
     def close(self, ended: str) -> None:
         self.sup.stop_all()
-        if self.tap:
-            self.tap.close()
+        for tap in self.taps:
+            tap.close()
         if self.recorder:
             self.recorder.close()
         if self.out:

@@ -50,6 +50,16 @@ class Watch:
         self._sinks = {(n.name, n.cls.stream_output) for n in self.graph.sinks}
         self._seen = {n.name: set() for n in self.graph.sinks}
 
+    def key_exprs(self) -> list[str]:
+        """The keys ``on_message`` reads (statuses, error reports, the sources' and sinks' streams, the sinks'
+        ends): what a launcher that records nothing subscribes to. Across a radio link the run's other
+        traffic (the ground's raw frames: 28 MB in a 60-frame flight) would take the link's whole capacity."""
+        prefix = f"fs/{self.ns.run}/{self.ns.variant}/"
+        keys = [f"{prefix}*/*/status", f"{prefix}*/*/error"]
+        keys += [f"{prefix}{name}/{output}" for name, output in sorted(self._firsts | self._sinks)]
+        keys += [f"{prefix}{name}/eos" for name in sorted(self._seen)]
+        return keys
+
     def on_message(self, key: str, payload: bytes) -> None:
         """One message of the pipeline's namespace (the rest of the run is ignored)."""
         prefix = f"fs/{self.ns.run}/{self.ns.variant}/"
