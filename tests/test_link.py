@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,12 @@ class ShapedLink:
     def set_up(self, up: bool) -> None:
         """The radio link comes and goes: the airborne end of the pair, down or up."""
         self.run_in(self.air, "ip", "link", "set", self.air_dev, "up" if up else "down")
+
+    def sent(self, ns: str) -> int:
+        """Bytes one side has sent into the link (its egress qdisc's count)."""
+        dev = self.air_dev if ns == self.air else self.ground_dev
+        out = self.run_in(ns, "tc", "-s", "qdisc", "show", "dev", dev).stdout.split()
+        return int(out[out.index("Sent") + 1])
 
     def dropped(self) -> int:
         """Packets the random-drop rules have dropped, both sides."""
@@ -171,39 +178,41 @@ def link_ok() -> None:
         pytest.skip(f"shaped-link test skipped: {why}")
 
 
-@pytest.fixture(scope="module")
-def loopback(link_ok, tmp_path_factory) -> Path:
+SOURCE = f"synthetic:frames={FRAMES},seed=3"
+
+
+def fly_loopback(folder: Path) -> Path:
     """The flight over loopback: what the flight across the link must reproduce."""
-    folder = tmp_path_factory.mktemp("loopback")
     g, a = launch_files(folder, "127.0.0.1", SOURCE, "link")
     clean = fly(cli("launch", str(g)), cli("launch", str(a)), folder / "ground" / "link")
     assert clean["frames_placed"] + clean["frames_failed"] == FRAMES
     return folder / "ground" / "link"
 
 
-SOURCE = f"synthetic:frames={FRAMES},seed=3"
+# the link goes down once the relay has sent this much (a 320x240 JPEG q90 frame is ~18 kB: about 10 frames of
+# 60), so the dropout cuts the frames' own transfer, not an idle link
+DROPOUT_AFTER_BYTES = 200_000
 
 
-def fly_shaped(folder: Path, dropout_s: float) -> tuple[dict, dict, int]:
+def fly_shaped(folder: Path, dropout_s: float) -> tuple[dict, dict[str, float], int]:
     """The flight across a 2 Mbit/s link with 200 ms of queueing and 5 % packet loss each way, the link down
-    for ``dropout_s`` once 20 frames are placed. Returns the summary, the dropout's times, packets dropped."""
+    for ``dropout_s`` once the relay has sent ``DROPOUT_AFTER_BYTES``. Returns the summary, the dropout (its
+    times, and the relay's bytes sent when it began, ended and at the flight's end), packets dropped."""
     link = ShapedLink(rate="2mbit", latency_ms=200, loss=0.05)
     try:
         g, a = launch_files(folder, GROUND_IP, SOURCE, "link")
-        placed = folder / "ground" / "link" / "summary.json"
         dropout: dict[str, float] = {}
 
         def during(elapsed: float) -> None:
-            if not dropout_s:
-                return
-            if "down" not in dropout and placed.is_file() and json.loads(placed.read_text())["frames_placed"] > 20:
+            if "down" not in dropout and link.sent(link.air) >= DROPOUT_AFTER_BYTES:
                 link.set_up(False)
-                dropout["down"] = time.monotonic()
+                dropout.update(down=time.monotonic(), sent_down=link.sent(link.air))
             elif "down" in dropout and "up" not in dropout and time.monotonic() - dropout["down"] >= dropout_s:
                 link.set_up(True)
-                dropout["up"] = time.monotonic()
+                dropout.update(up=time.monotonic(), sent_up=link.sent(link.air))
         shaped = fly(link.command(link.ground, cli("launch", str(g))), link.command(link.air, cli("launch", str(a))),
                      folder / "ground" / "link", during, timeout=600)
+        dropout["sent_end"] = link.sent(link.air)
         return shaped, dropout, link.dropped()
     finally:
         link.close()
@@ -218,19 +227,17 @@ def assert_no_loss(shaped: dict, loopback: Path, folder: Path, dropped: int) -> 
 
 
 @pytest.mark.timeout(900)
-def test_a_flight_over_a_lossy_shaped_link_gives_the_loopback_outputs(loopback, tmp_path):
-    """FRAMES simulated frames (JPEG) across 2 Mbit/s with 200 ms of queueing and 5 % packet loss each way:
-    every frame arrives, nothing is declared lost, the outputs equal the loopback flight's."""
-    shaped, _, dropped = fly_shaped(tmp_path, 0.0)
-    assert_no_loss(shaped, loopback, tmp_path, dropped)
-    print(f"link: {dropped} packets dropped, {shaped['wall_s']:.1f} s")
-
-
-@pytest.mark.timeout(900)
-def test_a_flight_over_a_lossy_shaped_link_with_a_dropout_gives_the_loopback_outputs(loopback, tmp_path):
-    """The same flight with the link down for 5 s mid-flight (shorter than the routers' lease: the link
-    stalls and resumes): nothing is lost, the outputs equal the loopback flight's."""
-    shaped, dropout, dropped = fly_shaped(tmp_path, 5.0)
+def test_a_flight_over_a_lossy_shaped_link_with_a_dropout_gives_the_loopback_outputs(link_ok, tmp_path):
+    """FRAMES simulated frames (JPEG) across 2 Mbit/s with 200 ms of queueing and 5 % packet loss each way, the
+    link down for 5 s while the frames cross it (shorter than the routers' lease: the link stalls and resumes):
+    every frame arrives, nothing is declared lost, the outputs equal the same flight's over loopback (flown at
+    the same time: both mostly wait, one on the link)."""
+    with ThreadPoolExecutor(1) as pool:
+        reference = pool.submit(fly_loopback, tmp_path / "loopback")
+        shaped, dropout, dropped = fly_shaped(tmp_path / "shaped", 5.0)
+        loopback = reference.result()
     assert dropout.get("up"), "the flight ended before the dropout"
-    assert_no_loss(shaped, loopback, tmp_path, dropped)
-    print(f"link: down {dropout['up'] - dropout['down']:.1f} s, {dropped} packets dropped, {shaped['wall_s']:.1f} s")
+    assert dropout["sent_end"] - dropout["sent_up"] > 100_000, f"the frames had crossed before the dropout: {dropout}"
+    assert_no_loss(shaped, loopback, tmp_path / "shaped", dropped)
+    print(f"link: down {dropout['up'] - dropout['down']:.1f} s after {dropout['sent_down']} bytes of "
+          f"{dropout['sent_end']}, {dropped} packets dropped, {shaped['wall_s']:.1f} s")
