@@ -681,6 +681,7 @@ class StageRunner:
                 if why:
                     self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, why)
                     next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
+                    tries = 0
                 elif now - refetched > min(3.0 * 2 ** tries, 24.0) and (hole == "lost" or now - stalled_since > 3.0):
                     # a reported miss, or a history fetch come back short: ask again what is missing, ever
                     # less often (a thin link needs the time to carry the replies)
@@ -701,6 +702,9 @@ class StageRunner:
                 continue
             pending.setdefault(seq, {})[inp.name] = msg
             next_seq = self._deliver_ready(next_seq, pending, names, observe_until)
+            if tries and next_seq > stalled_at:  # the seq it stood at came after its caches were fetched again
+                self.counters["recovered"] = self.counters.get("recovered", 0) + 1
+                tries = 0
         return False
 
     def _take_eos(self, key: str, payload: bytes, totals: dict[str, int]) -> None:

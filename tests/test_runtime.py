@@ -13,11 +13,12 @@ import cv2
 import msgspec
 import pytest
 import zenoh
+from zenoh.ext import CacheConfig, MissDetectionConfig, declare_advanced_publisher
 
 from conftest import ROOT, SAMPLE, flapstitch, run_cli, wait_port
 from pipeline.keys import Namespace
 from pipeline.session import free_tcp_port, open_session
-from schemas import EndOfStream, ErrorReport, Frame, Registration, decode, encode
+from schemas import EndOfStream, ErrorReport, Frame, Registration, StageStatus, decode, encode
 from stages.imagemsg import from_array
 
 
@@ -283,6 +284,36 @@ def test_a_frame_lost_upstream_is_reported_and_the_stream_still_ends(router, bus
         assert code == 0, err
         # seq 2 was complete: it is not reported lost after seq 1 (it once was, with an empty list of inputs)
         assert len(bus.messages(ns.instance_key("register", "0", "error"))) == 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_a_seq_missed_live_is_fetched_from_its_producers_cache_and_counted_recovered(router, bus, sample_frames):
+    """Seq 1 reaches only a publication cache (its live sample stays in the publishing session, as one a lost
+    link took): the stage, standing at seq 1 with seq 2 there, fetches the caches again and gets it."""
+    ns = Namespace("t-recovered", "main")
+    bus.listen(ns.key("register", "registration"))
+    bus.listen(ns.instance_key("register", "0", "status"))
+    proc = start_stage(router, "register", ns.run)
+    try:
+        bus.wait_alive(ns, "register")
+        # no publisher detection: the stage's history query on joining was before this cache, only a refetch finds it
+        cached = declare_advanced_publisher(bus.session, ns.key("denoise", "frame"),
+                                            allowed_destination=zenoh.Locality.SESSION_LOCAL,
+                                            cache=CacheConfig(max_samples=4),  # sequenced, no heartbeat in time
+                                            sample_miss_detection=MissDetectionConfig(heartbeat=3600))
+        cached.put(frame_msg(sample_frames[1], 1))
+        for seq in (0, 2):
+            bus.put(ns.key("denoise", "frame"), frame_msg(sample_frames[seq], seq))
+        bus.put(ns.key("denoise", "eos"), encode(EndOfStream(stage="denoise", instance="0", count=3)))
+        regs = [decode(p, Registration) for p in bus.wait(ns.key("register", "registration"), 3)]
+        assert [(r.seq, r.status) for r in regs] == [(0, "ok"), (1, "ok"), (2, "ok")]
+        code, _, err = finish(proc)
+        assert code == 0, err
+        counters = decode(bus.messages(ns.instance_key("register", "0", "status"))[-1], StageStatus).counters
+        assert counters["recovered"] == 1 and counters["refetches"] >= 1 and counters["missing"] == 0, counters
+        cached.undeclare()
     finally:
         if proc.poll() is None:
             proc.kill()
