@@ -170,9 +170,8 @@ def cli(*args: str) -> list[str]:
 @pytest.fixture(scope="module")
 def link_ok() -> None:
     if os.environ.get("FLAPSTITCH_LINK_TEST") != "1":
-        # the merged runtime's end of a flight across the link is not settled yet (the ground can miss the
-        # capture's end of stream after the relay stops it); run it on purpose until it is
-        pytest.skip("shaped-link test skipped: set FLAPSTITCH_LINK_TEST=1 to run it (several minutes)")
+        # on request until the lead puts it into CI (about 35 s of mostly waiting on the link, see the README)
+        pytest.skip("shaped-link test skipped: set FLAPSTITCH_LINK_TEST=1 to run it (about 35 s, root)")
     why = can_make_namespaces()
     if why:
         pytest.skip(f"shaped-link test skipped: {why}")
@@ -222,7 +221,8 @@ def assert_no_loss(shaped: dict, loopback: Path, folder: Path, dropped: int) -> 
     assert dropped > 0, "the loss rules dropped nothing"
     assert shaped["frames_in"] == FRAMES and shaped["frames_dropped"] == 0
     assert not shaped["lost"], shaped["lost"]
-    assert all(s["counters"].get("unrecoverable", 0) == 0 for s in shaped["stages"].values())
+    # a seq is counted recovered only when it came after a fetch of its caches
+    assert shaped["recovery"]["recovered"] <= shaped["recovery"]["refetches"], shaped["recovery"]
     assert_same_outputs(loopback, folder / "ground" / "link")
 
 
@@ -240,4 +240,4 @@ def test_a_flight_over_a_lossy_shaped_link_with_a_dropout_gives_the_loopback_out
     assert dropout["sent_end"] - dropout["sent_up"] > 100_000, f"the frames had crossed before the dropout: {dropout}"
     assert_no_loss(shaped, loopback, tmp_path / "shaped", dropped)
     print(f"link: down {dropout['up'] - dropout['down']:.1f} s after {dropout['sent_down']} bytes of "
-          f"{dropout['sent_end']}, {dropped} packets dropped, {shaped['wall_s']:.1f} s")
+          f"{dropout['sent_end']}, {dropped} packets dropped, recovery {shaped['recovery']}, {shaped['wall_s']:.1f} s")
