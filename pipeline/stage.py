@@ -294,11 +294,17 @@ class StageRunner:
         self.restart_grace_s = 30.0
         self.ended_grace_s = 8.0  # and producers that are gone after their end of stream: they finished
         self.max_refetches = 10  # cache fetches (3 s apart, doubling to 24 s: ~165 s) for a seq that does not come
+        # how long one fetch of the caches may take: across a thin link a cache of frames takes minutes (zenoh-ext's
+        # own recovery queries give up after 10 s, and their late replies are discarded)
+        self.refetch_timeout_s = 120.0
+        self._fetching = 0  # cache fetches whose replies are still coming (their final reply ends them)
+        self._fetch_lock = threading.Lock()
         self._sink_seq = -1
         self._sink_ended = False  # the last stage has ended its stream (a source then knows it may go)
         self._sink: StreamSubscriber | None = None
         self._sink_cv = threading.Condition()
-        self._missed = 0
+        self._missed = 0  # samples the transport reported missed, all told
+        self._missed_used = 0  # and up to which count a stall has taken them as its hint (see _hole)
         self.stop = threading.Event()
         self.queue: queue.Queue[tuple[str, Input | None, str, bytes]] = queue.Queue(maxsize=queue_size)
         self.hash = config_hash(self.name, impl, params)
@@ -681,10 +687,11 @@ class StageRunner:
                 if why:
                     self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, why)
                     next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
-                    tries = 0
-                elif now - refetched > min(3.0 * 2 ** tries, 24.0) and (hole == "lost" or now - stalled_since > 3.0):
-                    # a reported miss, or a history fetch come back short: ask again what is missing, ever
-                    # less often (a thin link needs the time to carry the replies)
+                    tries, self._missed_used = 0, self._missed
+                elif not self._fetching and now - refetched > min(3.0 * 2 ** tries, 24.0) and \
+                        (hole == "lost" or now - stalled_since > 3.0):
+                    # a reported miss, or a history fetch come back short: once the last fetch has ended, ask
+                    # again for what is missing, ever less often (a thin link needs the time to carry the replies)
                     got = pending.get(next_seq, {})
                     self._refetch(next_seq, {inp.stage for inp in self.inputs if inp.name not in got})
                     refetched, tries = now, tries + 1
@@ -704,7 +711,7 @@ class StageRunner:
             next_seq = self._deliver_ready(next_seq, pending, names, observe_until)
             if tries and next_seq > stalled_at:  # the seq it stood at came after its caches were fetched again
                 self.counters["recovered"] = self.counters.get("recovered", 0) + 1
-                tries = 0
+                tries, self._missed_used = 0, self._missed
         return False
 
     def _take_eos(self, key: str, payload: bytes, totals: dict[str, int]) -> None:
@@ -735,7 +742,7 @@ class StageRunner:
         ahead = any(s > next_seq for s in pending)
         if len(totals) < len(by_stage) and not ahead:
             return None
-        if self._missed and ahead:
+        if self._missed > self._missed_used and ahead:  # a miss no earlier stall has taken as its own
             return "lost"
         got = pending.get(next_seq, {})
         missing = {inp.stage for inp in self.inputs if inp.name not in got}
@@ -745,27 +752,42 @@ class StageRunner:
 
     def _verdict(self, hole: str, stalled_s: float, tries: int, *, ended: bool) -> str | None:
         """Why the seq the stream stands at is to be given up, or None to keep waiting (bounded). A reported
-        miss is only a hint: after a router restart the recovery query can time out while the caches still
-        hold the samples, so a seq is lost only once fetching the caches again has not brought it. Producers
-        gone after their end of stream (``ended``) finished: they get the short grace, not a restart's."""
+        miss is only a hint: zenoh-ext reports one when its recovery query ends short, and that query gives up
+        after 10 s (a router restart, a thin link) while the caches still hold the samples; so a seq is lost
+        only once two fetches of the caches have ended (every reply in) without it. Producers gone after their
+        end of stream (``ended``) finished: they get the short grace, not a restart's."""
         if hole == "gone" and stalled_s > (self.ended_grace_s if ended else self.restart_grace_s):
             return "its producers are gone"
-        if hole == "lost" and tries >= 2:
+        if hole == "lost" and tries >= 2 and not self._fetching:
             return "the transport lost it and no cache holds it any more"
         if tries >= self.max_refetches:
             return f"it did not come in {stalled_s:.0f} s although its producers are alive"
         return None
 
     def _refetch(self, seq: int, stages: set[str] | None = None) -> None:
-        """Subscribe again to ``stages`` (default: every upstream stage), so their caches come again as
-        history (consumers drop duplicates). Only those: across a thin link a cache is megabytes."""
+        """Query the publication caches of ``stages`` (default: every upstream stage) for everything they hold,
+        into the input queue (consumers drop duplicates); the fetch ends with its final reply or after
+        ``refetch_timeout_s``. Only those stages: across a thin link a cache is megabytes."""
         stages = set(self._subs) if stages is None else stages & set(self._subs)
         self.ctx.log(f"the inputs before seq {seq} have not come; fetching the caches of "
                      f"{', '.join(sorted(stages))} again")
         self.counters["refetches"] = self.counters.get("refetches", 0) + 1
+
+        def ended() -> None:
+            with self._fetch_lock:
+                self._fetching -= 1
         for stage in stages:
-            self._subs.pop(stage).undeclare()
-        self._subs.update(self._subscribe(stages))
+            enqueue = self._enqueue({inp.output: inp for inp in self.inputs if inp.stage == stage})
+
+            def on_reply(reply: zenoh.Reply, enqueue=enqueue) -> None:
+                if reply.ok is not None:
+                    enqueue(reply.ok)
+            with self._fetch_lock:
+                self._fetching += 1
+            self.session.get(f"{self.ctx.input_ns.key(stage, '*')}/@adv/pub/**",
+                             zenoh.handlers.Callback(on_reply, ended), target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY,
+                             timeout=self.refetch_timeout_s)
 
     def _resume(self, pending: dict[int, dict[str, Message]], totals: dict[str, int], names: set[str]) -> int:
         """A restart: restore the checkpoint (a stage with whole-stream memory) or collect the upstream
