@@ -169,9 +169,6 @@ def cli(*args: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def link_ok() -> None:
-    if os.environ.get("FLAPSTITCH_LINK_TEST") != "1":
-        # on request until the lead puts it into CI (about 35 s of mostly waiting on the link, see the README)
-        pytest.skip("shaped-link test skipped: set FLAPSTITCH_LINK_TEST=1 to run it (about 35 s, root)")
     why = can_make_namespaces()
     if why:
         pytest.skip(f"shaped-link test skipped: {why}")
