@@ -237,6 +237,7 @@ def cmd_stage(a: argparse.Namespace) -> int:
     from pipeline.graph import node_of
     from pipeline.keys import Namespace
     from pipeline.params import parse_sets, resolve
+    from pipeline.processes import stop_on_signals
     from pipeline.session import open_when_up
     from pipeline.stage import StageContext, StageRunner
 
@@ -255,8 +256,7 @@ def cmd_stage(a: argparse.Namespace) -> int:
     ctx = StageContext(ns=ns, input_ns=ns.with_variant(a.input_variant or a.variant), instance=instance,
                        index=a.index, count=a.instances, log_prefix=f"{name}[{instance}]: ")
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     session = open_when_up("client", [a.connect], ctx.log, stop, config_file=a.zenoh_config)
     if session is None:
         return 0

@@ -30,7 +30,6 @@ A launch file::
 """
 from __future__ import annotations
 
-import signal
 import socket
 import subprocess
 import sys
@@ -45,7 +44,7 @@ from typing import Any, Callable
 from pipeline.errors import UserError
 from pipeline.keys import Namespace, check_chunk, run_wildcard
 from pipeline.params import parse_sets, resolve
-from pipeline.processes import Child, Supervisor, stage_command
+from pipeline.processes import Child, Supervisor, stage_command, stop_on_signals
 from pipeline.recorder import Recorder
 from pipeline.session import open_when_up
 from pipeline.tap import Tap
@@ -415,6 +414,5 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr, view: str | Non
 def launch(file: str, sets: list[str] | None, view: str | None = None) -> int:
     plan = load_plan(file, sets)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     return supervise(plan, stop, view=view)

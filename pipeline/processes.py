@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, IO
@@ -24,6 +25,29 @@ def child_env() -> dict[str, str]:
     env.update(PINNED_THREADS)
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
+
+
+def stop_on_signals(stop: threading.Event, signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)) -> None:
+    """Set ``stop`` on any of ``signals``. The handler only writes a byte to a pipe and a thread sets the
+    event: a handler that called ``stop.set()`` itself deadlocked a stage whose parent died, because the
+    second signal (SIGTERM from the parent's death, after SIGINT) came while the first handler held the
+    event's lock, and ``threading.Event`` is not reentrant."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def handler(signum: int, frame: object) -> None:
+        try:
+            os.write(w, b"!")
+        except BlockingIOError:  # a byte is already waiting: the event is about to be set
+            pass
+
+    def relay() -> None:
+        os.read(r, 1)
+        stop.set()
+
+    threading.Thread(target=relay, name="signals", daemon=True).start()
+    for sig in signals:
+        signal.signal(sig, handler)
 
 
 def set_items(stage: str, values: dict[str, Any]) -> list[str]:

@@ -151,10 +151,10 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
     """``flapstitch record``: record ``key`` from a running router until Ctrl-C/SIGTERM, optionally
     splitting into numbered files by size or duration."""
     import math
-    import signal
 
     from pipeline.errors import UserError
     from pipeline.outputs import prepare_file
+    from pipeline.processes import stop_on_signals
     from pipeline.session import declare_barrier, open_session
     from pipeline.tap import Tap
 
@@ -162,8 +162,7 @@ def record(out: str, connect: str, key: str, *, split_mb: float = 0, split_s: fl
         if not 0 <= v < math.inf:
             raise UserError(f"{name} {v}: give a finite number >= 0 (0: no splitting)")
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     base = Path(out)
     part = 0
 

@@ -1,13 +1,13 @@
 """``flapstitch router``: a Zenoh session in router mode is a full router (what zenohd runs)."""
 from __future__ import annotations
 
-import signal
 import threading
 from pathlib import Path
 
 import json5
 import zenoh
 
+from pipeline.processes import stop_on_signals
 from pipeline.session import DEFAULT_PORT, open_session
 
 
@@ -36,8 +36,7 @@ def serve(listen: list[str] | None, config: str | None) -> int:
         # every message the access-control list denies (Zenoh says so at trace level), on stdout
         zenoh.init_log_from_env_or("warn,zenoh::net::routing::interceptor::access_control=trace")
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     with open_session("router", listen=listen, config_file=config) as session:
         shown = ", ".join(listen or config_endpoints(config) or [f"the endpoints of {config}"])
         print(f"flapstitch router {session.zid()} listening on {shown}", flush=True)

@@ -264,6 +264,23 @@ def test_an_interrupted_paced_run_leaves_the_map_of_every_frame_placed(tmp_path,
     if how == "ctrl-c":
         summary = json.loads((out / "summary.json").read_text())
         assert summary["ended"] == "interrupted"
+    deadline = time.monotonic() + 30  # and no stage outlives the run (one hung in its signal handler)
+    while left := processes_of(out):
+        assert time.monotonic() < deadline, f"stage processes outlived the run: {left}"
+        time.sleep(0.5)
+
+
+def processes_of(out: Path) -> list[str]:
+    """The command lines of running processes that name ``out`` (a run's stages name its state folder)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if str(out) in cmd and "pytest" not in cmd:
+            found.append(cmd[:120])
+    return found
 
 
 def test_a_file_paced_as_a_live_camera_drops_what_the_pipeline_cannot_take_and_replays_exactly(tmp_path):
