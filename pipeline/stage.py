@@ -826,7 +826,8 @@ class StageRunner:
                     if settled and (base is None and now - quiet_since > 3 or
                                     base is not None and (done is None or base <= done)) or now - t_start > 45:
                         break
-                    if settled and base is not None and done is not None and now - refetched > 3:
+                    if settled and base is not None and done is not None and now - refetched > 3 and \
+                            not self._fetching:  # over a thin link a query can outlast 3 s: never two at once
                         self._refetch(base)  # the history came back short of what a consumer lacks: ask again
                         refetched = now
                     continue
