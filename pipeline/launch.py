@@ -69,7 +69,7 @@ class StageSpec:
     wait_for: list[str] | None
     connect: str
     config: str | None
-    indexes: list[int] = field(default_factory=list)  # empty: all of them
+    indexes: list[int]  # which of the instances this launch file runs
 
 
 @dataclass
@@ -104,7 +104,7 @@ class Plan:
         for spec in self.specs:
             values = {k: v.replace("{out}", str(out or ".")) if isinstance(v, str) else v
                       for k, v in spec.values.items()}
-            for i in spec.indexes or range(spec.instances):
+            for i in spec.indexes:
                 cmd = stage_command(spec.name, node=spec.node, connect=spec.connect, ns=ns,
                                     input_variant=self.input_variant,
                                     instance=str(i), index=i, count=spec.instances, values=values,
