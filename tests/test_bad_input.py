@@ -161,6 +161,18 @@ def test_fuse_method_none_fuses_nothing(tmp_path, sample_frames):
     assert np.array_equal(cv2.imread(str(tmp_path / "f.png")), cv2.imread(str(a)))
 
 
+def test_a_folder_without_images_names_the_folder_inside_that_has_them(tmp_path, sample_frames):
+    """A survey is often shipped as ``flight/images/*.JPG``: pointing at ``flight`` says where the photos are."""
+    (tmp_path / "flight" / "notes").mkdir(parents=True)
+    (tmp_path / "flight" / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "flight" / "images" / "a.jpg"), sample_frames[0])
+    one_line_error(run_cli("stitch", str(tmp_path / "flight"), "-o", str(tmp_path / "out"), timeout=60),
+                   f"holds no images (.bmp, .jpeg, .jpg, .pgm, .png, .ppm, .tif, .tiff, .webp); its folder images/ "
+                   f"does: pass {tmp_path / 'flight' / 'images'}")
+    one_line_error(run_cli("stitch", str(tmp_path / "flight" / "notes"), "-o", str(tmp_path / "out"), timeout=60),
+                   "notes holds no images (.bmp, .jpeg, .jpg, .pgm, .png, .ppm, .tif, .tiff, .webp)")
+
+
 def read_only_folder(tmp_path: Path) -> Path:
     """A folder no file can be created in: root writes through permission bits, not into /sys."""
     if os.geteuid() == 0:

@@ -38,8 +38,21 @@ class RawFrame:
 def folder_files(path: Path) -> list[Path]:
     files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
-        raise SourceError(f"{path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+        inner = _image_folder_inside(path)
+        hint = f"; its folder {inner.name}/ does: pass {inner}" if inner else ""
+        raise SourceError(f"{path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))}){hint}")
     return files
+
+
+def _image_folder_inside(path: Path) -> Path | None:
+    """The first folder directly inside ``path`` that holds images (a survey's ``images/``), if any."""
+    for d in sorted(p for p in path.iterdir() if p.is_dir()):
+        try:
+            if any(p.suffix.lower() in IMAGE_SUFFIXES for p in d.iterdir()):
+                return d
+        except OSError:
+            continue
+    return None
 
 
 def read_folder(path: Path, fps: float, max_side: int = 0) -> Iterator[RawFrame]:
