@@ -514,18 +514,19 @@ class StageRunner:
             followed = {t for t in self._tokens if stage == "*" or t.split("/")[0] == stage}
         return found | followed
 
-    def _wait_for_peers(self) -> None:
+    def _wait_for_peers(self, quiet_s: float = 3.0) -> None:
         """Sources wait until the named stages ("stage": any instance, "stage/i": that one) are alive (their
         subscribers are declared by then, and fetch from the cache whatever reached the router before them);
-        what is missing is said once, and the wait goes on."""
+        what is missing is said once it has been missing for ``quiet_s`` (peers started at the same time take a
+        moment), and the wait goes on."""
         missing = set(self.wait_for)
-        said = ""
+        said, since = "", time.monotonic()
         while missing and not self.stop.is_set():
             alive = self._alive()
             missing -= alive | {a.split("/")[0] for a in alive}
             if missing:
                 now = ", ".join(sorted(missing))
-                if now != said:
+                if now != said and time.monotonic() - since > quiet_s:
                     self.ctx.log(f"waiting for {now} to come up (is the other side started?)")
                     said = now
                 time.sleep(0.05)

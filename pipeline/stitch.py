@@ -196,13 +196,13 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                     cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, instance=str(i), index=i,
                                         count=n, values=values.get(node.name, {}), state_dir=state)
                     sup.start(Child(f"{node.name}/{i}", cmd, logs / f"{node.name}-{i}.log"))
-            _wait_alive(router, ns, [c.name for c in sup.children], sup, time.monotonic() + 120)
             feeder_error: list[BaseException] = []
             waiting = [c.name for c in sup.children]  # in topological order: the last is a sink, for the credit
-            for node in sources:
+            for node in sources:  # started with the others: a source sends nothing until they are alive
                 cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, values=values.get(node.name, {}),
                                     wait_for=waiting, state_dir=state, rate=rate, live=live)
                 sup.start(Child(f"{node.name}/0", cmd, logs / f"{node.name}-0.log"))
+            _wait_alive(router, ns, waiting, sup, time.monotonic() + 120)
             if feed is not None:
                 def run_feed() -> None:
                     try:
