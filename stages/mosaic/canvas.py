@@ -23,7 +23,7 @@ def pack_pixels(a: np.ndarray) -> bytes:
     4.1 ms to encode and 1.8 to decode for 3.1x; each new keyframe freezes a submap and a repaint reads them."""
     d = a.copy()
     d[:, 1:] -= a[:, :-1]
-    return zstandard.ZstdCompressor(level=1).compress(d.tobytes())
+    return _compressed(d.tobytes())
 
 
 def unpack_pixels(b: bytes, shape: tuple[int, ...]) -> np.ndarray:
@@ -33,7 +33,15 @@ def unpack_pixels(b: bytes, shape: tuple[int, ...]) -> np.ndarray:
 
 def pack_weights(w: np.ndarray) -> bytes:
     """float16 weights, losslessly (zstd level 1: smooth ramps, ~130x)."""
-    return zstandard.ZstdCompressor(level=1).compress(w.astype(np.float16).tobytes())
+    return _compressed(w.astype(np.float16).tobytes())
+
+
+def _compressed(data: bytes) -> bytes:
+    """zstd at level 1, in a bytes object of its own length. python-zstandard (0.26, C backend) returns the
+    compressed frame in a buffer sized for the worst case (``ZSTD_compressBound``: the input's size) and only
+    shortens its length: a frozen 256 x 256 tile kept about 320 KB whatever it compressed to, so freezing
+    saved no memory (measured: 197 KB traced per 30-byte result; a copy holds 71 bytes)."""
+    return memoryview(zstandard.ZstdCompressor(level=1).compress(data)).tobytes()
 
 
 def unpack_weights(b: bytes, shape: tuple[int, ...]) -> np.ndarray:
