@@ -33,18 +33,22 @@ class Mounting:
     offset_ms: float
     residual_deg: float             # RMS angle between the visual rotations and the mounted gyro's
     pairs: int
-    runner_up_deg: float = float("inf")  # the least residual of any other convention or axis-aligned mounting
+    median_deg: float = 0.0         # their median angle
+    scale_deg: float = 0.0          # the noise scale the likelihoods were taken in (per axis)
+    evidence: float = 0.0           # log-likelihood ratio (nats) over the next best hypothesis or no gyro
 
-    def why_not(self, max_residual_deg: float, margin: float) -> str:
-        """Empty if the fit can be used, else why not: axis-aligned, RMS residual within ``max_residual_deg``,
-        and no other mounting or convention within ``margin`` times it (on a straight flight a wing beat's
-        rotation fits a mounting turned 180 deg half a beat later, or the other convention, almost as well)."""
+    def why_not(self, min_evidence: float, max_median_deg: float) -> str:
+        """Empty if the fit can be used, else why not: axis-aligned, its median angle within
+        ``max_median_deg`` (the gyro explains the images' rotations), and ``evidence`` of at least
+        ``min_evidence`` nats over every other mounting and convention (on a straight flight a wing beat's
+        rotation fits the mounting turned 180 deg about the optical axis half a beat later as well: only a turn
+        tells them apart)."""
         if not self.axis_map:
             return "the fitted mounting is not axis-aligned"
-        if self.residual_deg > max_residual_deg:
-            return f"residual {self.residual_deg:.2f} deg is over {max_residual_deg:g}"
-        if self.runner_up_deg < margin * self.residual_deg:
-            return f"ambiguous: another mounting or convention fits within {self.runner_up_deg:.2f} deg"
+        if self.median_deg > max_median_deg:
+            return f"median residual {self.median_deg:.2f} deg is over {max_median_deg:g}"
+        if self.evidence < min_evidence:
+            return f"ambiguous: evidence {self.evidence:.1f} nats over the next hypothesis, under {min_evidence:g}"
         return ""
 
     def agrees(self, other: "Mounting", offset_ms: float = 2.0) -> bool:
@@ -57,7 +61,8 @@ class Mounting:
         q = rotation_quaternion(self.imu_to_camera)
         return {"attitude_frame": self.convention, "imu_to_camera": self.axis_map,
                 "imu_to_camera_quaternion": ",".join(f"{v:.6f}" for v in q), "attitude_offset_ms": self.offset_ms,
-                "residual_deg": self.residual_deg, "runner_up_deg": self.runner_up_deg, "pairs": self.pairs,
+                "residual_deg": self.residual_deg, "median_deg": self.median_deg, "scale_deg": self.scale_deg,
+                "evidence_nats": self.evidence, "pairs": self.pairs,
                 "adopted_seq": seq}
 
 
@@ -143,24 +148,45 @@ def slerp_at(t: np.ndarray, q: np.ndarray, stamps: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
+MAXWELL_MEDIAN = 1.5382  # the median of |e| for e ~ N(0, s^2 I_3), in units of s
+HUBER_K = 2.8            # Huber's corner, in units of s: 95 % of such |e| fall below it
+
+
+def huber(r: np.ndarray) -> np.ndarray:
+    """Huber's (1964) loss of residuals ``r`` in units of the noise scale: the Gaussian's negative log-likelihood
+    ``r^2 / 2`` up to ``HUBER_K``, linear beyond (a visual rotation gone wrong costs in proportion, not squared)."""
+    return np.where(r <= HUBER_K, 0.5 * r * r, HUBER_K * r - 0.5 * HUBER_K ** 2)
+
+
 def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q: np.ndarray, focal_px: float,
              shape: tuple[int, int], *, max_offset_ms: float = 50.0, snap_deg: float = 10.0,
              min_angle_deg: float = 0.2) -> Mounting | None:
     """The mounting that best explains registrations ``pairs`` = (stamp_ref_ns, stamp_cur_ns, H cur -> ref)
-    by the gyro log (``log_t`` ns, ``log_q`` w,x,y,z as logged): each convention and each offset within
-    ``max_offset_ms`` (then 0.25 ms steps and a parabola through the best three), the mounting by ``kabsch``.
-    Pairs whose camera turned less than ``min_angle_deg`` carry no axis and are left out. None when fewer
-    than 8 pairs remain. Vectorised over the pairs (quaternions throughout): milliseconds per fit."""
+    by the gyro log (``log_t`` ns, ``log_q`` w,x,y,z as logged). Every one of the 48 hypotheses (each
+    convention, each axis-aligned mounting) at every offset within ``max_offset_ms`` (1 ms steps) is scored
+    by its robust negative log-likelihood: the angle between each visual rotation and the mounted gyro's, in
+    units of a noise scale estimated from the data (the best hypothesis's median angle, as the median of a
+    Maxwell distribution), through ``huber``. ``evidence`` is the log-likelihood ratio of the best hypothesis
+    over the next best one (or over a gyro that says nothing, whichever is less): a decision by it is a
+    sequential probability ratio test (Wald 1945) whose chance of ever favouring a given wrong hypothesis by
+    ``e^evidence`` is at most ``e^-evidence`` (Ville's inequality), at any number of looks. The free mounting
+    (a Huber-weighted ``kabsch`` fit at the best offset) must lie within ``snap_deg`` of the best axis-aligned
+    one, else ``axis_map`` is empty. The offset is refined at 0.25 ms and a parabola through the best three.
+    Pairs whose camera turned less than ``min_angle_deg`` carry no axis and are left out. None when fewer than
+    8 pairs remain. Vectorised over pairs and mountings (quaternions throughout): milliseconds per fit."""
     A = [visual_rotation(H, focal_px, shape) for _, _, H in pairs]
     keep = [i for i, a in enumerate(A) if np.degrees(np.linalg.norm(rotvec(a))) >= min_angle_deg]
     if len(keep) < 8:
         return None
     a_q = np.array([rotation_quaternion(A[i]) for i in keep])
+    a_q = np.where(a_q[:, :1] < 0, -a_q, a_q)
     a_vec = _qrotvec(a_q)
     ref_t = np.array([pairs[i][0] for i in keep], np.int64)
     cur_t = np.array([pairs[i][1] for i in keep], np.int64)
     log_t = np.asarray(log_t, np.int64)
     log_q = np.asarray(log_q, float)
+    mounts = np.array(axis_aligned())                          # (24, 3, 3)
+    conventions: tuple[Convention, ...] = ("world_to_body", "body_to_world")
 
     def gyro(offset_ms: float, convention: Convention) -> np.ndarray:
         """The gyro's rotations ``A_ref A_cur^T`` (world -> IMU) as quaternions, the log read at stamp - offset."""
@@ -171,47 +197,40 @@ def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q:
             qr, qc = qr * conj, qc * conj
         return _qmul(qr, qc * conj)
 
-    def fit(offset_ms: float, convention: Convention, M: np.ndarray | None = None) -> tuple[float, np.ndarray]:
-        b = gyro(offset_ms, convention)
-        if M is None:
-            M = kabsch(a_vec, _qrotvec(b))
-        mb = np.column_stack([b[:, 0], b[:, 1:] @ M.T])  # M B M^T: the same angle about M's image of the axis
-        e = 2 * np.arccos(np.clip(np.abs(np.sum(a_q * mb, axis=1)), 0.0, 1.0))
-        return float(np.degrees(np.sqrt(np.mean(e ** 2)))), M
-    rivals: dict[tuple[str, str], float] = {}  # (convention, nearest axis map) -> the least residual seen
+    def angles(b: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Degrees between the visual rotations and ``M B M^T`` for mountings ``M`` (..., 3, 3): (..., pairs)."""
+        v = np.einsum("...ij,nj->...ni", M, b[:, 1:])          # M B M^T: the same angle about M's image of the axis
+        dot = np.abs(a_q[:, 0] * b[:, 0] + np.sum(a_q[:, 1:] * v, axis=-1))
+        return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
 
-    def nearest(M: np.ndarray) -> np.ndarray:
-        return min(axis_aligned(), key=lambda R: np.linalg.norm(rotvec(R @ M.T)))
+    offsets = np.arange(-max_offset_ms, max_offset_ms + 0.5, 1.0)
+    err = np.stack([np.stack([angles(gyro(float(o), c), mounts) for o in offsets]) for c in conventions])
+    # err: (convention, offset, mounting, pair) degrees
+    med = np.median(err, axis=-1)
+    scale = max(float(med.min()) / MAXWELL_MEDIAN, 0.01)      # the noise of a visual rotation, degrees per axis
+    cost = huber(err / scale).sum(axis=-1)                     # (convention, offset, mounting)
+    per = cost.min(axis=1)                                     # each hypothesis at its own best offset
+    ci, mi = np.unravel_index(int(np.argmin(per)), per.shape)
+    convention, M = conventions[ci], mounts[mi]
+    rival = float(np.partition(per.ravel(), 1)[1])
+    null = float(huber(np.degrees(np.linalg.norm(a_vec, axis=1)) / scale).sum())  # a gyro that says nothing
+    off = float(offsets[int(np.argmin(cost[ci, :, mi]))])
 
-    def search(convention: Convention) -> tuple[float, float, np.ndarray]:
-        """(residual, offset, mounting) at the best offset: 4 ms steps over the range (the basin of a wing
-        beat's rotation is tens of ms wide), then 1 ms steps around the best."""
-        best = (float("inf"), 0.0, np.eye(3))
-        for grid in (np.arange(-max_offset_ms, max_offset_ms + 2.0, 4.0), None):
-            if grid is None:
-                grid = best[1] + np.arange(-3.0, 3.5, 1.0)
-            for off in grid:
-                r, M = fit(float(off), convention)
-                key = (convention, axis_map(nearest(M)))
-                rivals[key] = min(r, rivals.get(key, np.inf))
-                if r < best[0]:
-                    best = (r, float(off), M)
-        return best
-
-    found = {c: search(c) for c in ("world_to_body", "body_to_world")}
-    convention: Convention = min(found, key=lambda c: found[c][0])  # type: ignore[arg-type, assignment]
-    _, off, M = found[convention]
-    near = nearest(M)
-    snapped = np.degrees(np.linalg.norm(rotvec(near @ M.T))) <= snap_deg
-    runner_up = min((r for k, r in rivals.items() if k != (convention, axis_map(near))), default=np.inf)
-    if snapped:
-        M = near
-    fine = np.arange(off - 1.5, off + 1.55, 0.25)  # the offset again at 0.25 ms with the mounting fixed
-    res = np.array([fit(float(o), convention, M)[0] for o in fine])
+    def robust(offset_ms: float) -> float:
+        return float(huber(angles(gyro(offset_ms, convention), M) / scale).sum())
+    fine = np.arange(off - 1.5, off + 1.55, 0.25)
+    res = np.array([robust(float(o)) for o in fine])
     i = int(np.clip(np.argmin(res), 1, len(fine) - 2))
     y0, y1, y2 = res[i - 1: i + 2]
     den = y0 - 2 * y1 + y2
     off = float(fine[i] + (0.25 * 0.5 * (y0 - y2) / den if den > 0 else 0.0))
-    return Mounting(convention=convention, imu_to_camera=M, axis_map=axis_map(M) if snapped else "",
-                    offset_ms=round(off, 2), residual_deg=round(fit(off, convention, M)[0], 4), pairs=len(keep),
-                    runner_up_deg=round(float(runner_up), 4))
+    e = angles(gyro(off, convention), M)
+    w = np.where(e / scale <= HUBER_K, 1.0, HUBER_K * scale / np.maximum(e, 1e-12))  # Huber's IRLS weights
+    free = kabsch(a_vec * w[:, None], _qrotvec(gyro(off, convention)))
+    snapped = np.degrees(np.linalg.norm(rotvec(M @ free.T))) <= snap_deg
+    best = robust(off)
+    return Mounting(convention=convention, imu_to_camera=M if snapped else free,
+                    axis_map=axis_map(M) if snapped else "", offset_ms=round(off, 2),
+                    residual_deg=round(float(np.sqrt(np.mean(e ** 2))), 4), pairs=len(keep),
+                    median_deg=round(float(np.median(e)), 4), scale_deg=round(scale, 4),
+                    evidence=round(min(rival, null) - best, 2))

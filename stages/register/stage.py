@@ -32,10 +32,9 @@ from stages.register.core import (JUDGE, Model, PairResult, Prepared, RegisterCo
 FIT_FIRST = 16      # pairs before the first mounting fit; then one fit every FIT_EVERY pairs
 FIT_EVERY = 4
 GYRO_DISAGREE_DEG = 1.0  # a registration whose rotation is this far from the gyro's is redone without it
-FIT_MAX_RESIDUAL_DEG = 0.6  # a fit is used once its RMS residual is below this (0.1-0.3 deg on simulated flights)
-FIT_MARGIN = 1.6    # and every other mounting or convention fits this many times worse, in two fits running
-# (simulated flights: straight ones, where the wing beat cannot tell two mountings apart, up to 1.49x; after
-# a turn 1.6-2.5x with block-matching registrations, 5x with exact ones)
+FIT_EVIDENCE = 18.0  # a fit is used once its likelihood ratio over every other mounting and convention is
+# e^18 (Ville: a wrong one gets there with chance under 47 e^-18 = 7e-7 per flight) in two fits running
+FIT_MAX_MEDIAN_DEG = 1.0  # and the gyro explains the visual rotations to 1 deg (median; 0.1-0.4 simulated)
 FIT_PAIRS = 150     # no confident fit from this many pairs: the gyro stays unused (counted gyro_unconfirmed)
 
 
@@ -189,7 +188,7 @@ class RegisterStage(Stage):
             t = np.array(sorted(self.log), np.int64)
             fit = handeye.estimate(self.pairs, t, np.array([self.log[k] for k in t.tolist()]), self.params.focal_px,
                                    cur.grey.shape)
-            limits = FIT_MAX_RESIDUAL_DEG, FIT_MARGIN
+            limits = FIT_EVIDENCE, FIT_MAX_MEDIAN_DEG
             why = fit.why_not(*limits) if fit else "too few pairs turned the camera"
             seen, self.candidate = self.candidate, None if why else fit
             if not why and not (seen and seen.agrees(fit)):
