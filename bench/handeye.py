@@ -1,7 +1,8 @@
 """Gyro mounting, convention and clock offset: estimated offline from real registrations, and through the
 register stage.
 
-Flies the simulator (flapping, over every map in ../shared/data/maps, a turn early in the flight) and, for
+Flies the simulator (flapping, over every map in ../shared/data/maps and the simulator's procedural map, never
+tuned on, and with ``--panorama`` a panorama photo as a map; a turn early in the flight) and, for
 every one of the 24 axis-aligned IMU mountings, in both conventions, with the IMU's clock off by -40 .. +40 ms
 (in turn, or every offset for every mounting with ``--all-offsets``):
 
@@ -11,16 +12,23 @@ every one of the 24 axis-aligned IMU mountings, in both conventions, with the IM
   in process (``pipeline.testing.run_stage``) with ``register.focal_px`` and ``register.model=attitude`` and
   no mounting given: the stage's own estimate, the frame it adopts it at, and how many pairs it registered
   against the same frames without a gyro; and the same with the three given (``capture.attitude_frame`` and
-  ``capture.attitude_offset_ms`` as capture applies them, ``register.imu_to_camera``).
+  ``capture.attitude_offset_ms`` as capture applies them, ``register.imu_to_camera``); a fit adopted with a
+  wrong mounting, convention or offset is counted;
+- with ``--flights``: whole ``flapstitch stitch`` runs of bench/accuracy.py's flapping flight over each map with
+  the IMU's log as ``capture.attitude`` (a few mountings), estimated and given, against the same flight
+  without the gyro: global corner error median / end.
 
 Prints the tables and writes bench/results/handeye.md.
 
-Usage: .venv/bin/python bench/handeye.py [--frames N] [--map NAME] [--all-offsets] [--smoke] [--out FILE]
+Usage: .venv/bin/python bench/handeye.py [--frames N] [--map NAME] [--seed N] [--panorama] [--all-offsets]
+       [--flights] [--smoke] [--out FILE]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,8 +55,10 @@ CLOCKS_MS = (-40.0, -13.0, 0.0, 23.0, 40.0)
 CONVENTIONS = ("world_to_body", "body_to_world")
 
 
-def spec(map_path: Path, frames: int) -> str:
-    return f"synthetic:frames={frames},roll_deg=3,exposure_s=0.008,legs=100/90/300/90,map={map_path}"
+def spec(map_path: Path | None, frames: int, seed: int = 1) -> str:
+    """The flight over ``map_path`` (None: the procedural map)."""
+    return f"synthetic:frames={frames},seed={seed},roll_deg=3,exposure_s=0.008,legs=100/90/300/90" + \
+        (f",map={map_path}" if map_path else "")
 
 
 def cases(mountings: list[np.ndarray], all_offsets: bool) -> list[tuple[int, np.ndarray, float]]:
@@ -92,7 +102,7 @@ def stage_rows(f: Flight, source: str, name: str, todo: list) -> list[str]:
     params = {"focal_px": float(f.K[0, 0]), "model": "attitude"}
     rows = []
     for convention in CONVENTIONS:
-        exact, offs, adopted, worse, worse_given, ms = 0, [], [], 0, 0, []
+        exact, offs, adopted, worse, worse_given, ms, false = 0, [], [], 0, 0, [], 0
         for _, M, clock in todo:
             t, q = imu_log(f, M, convention, clock)
             inputs = [("frame", msgspec.structs.replace(x, attitude=[float(v) for v in at(t, q, x.stamp_ns)[0]],
@@ -109,55 +119,126 @@ def stage_rows(f: Flight, source: str, name: str, todo: list) -> list[str]:
             worse_given += sum(r.status == "ok" for r in out.of("registration")) < alone
             if got.get("adopted_seq", -1) < 0:
                 continue
-            exact += got["attitude_frame"] == convention and got["imu_to_camera"] == axis_map(M)
+            right = got["attitude_frame"] == convention and got["imu_to_camera"] == axis_map(M)
+            exact += right
             offs.append(abs(got["attitude_offset_ms"] + clock))
+            false += not right or offs[-1] > 2.0
             adopted.append(got["adopted_seq"])
         span = f"{min(adopted)} / {int(np.median(adopted))} / {max(adopted)}" if adopted else "never"
         err = f"{np.median(offs):.2f} / {max(offs):.2f}" if offs else "-"
-        rows.append(f"| {name} | {convention} | {len(adopted)}/{len(todo)} | {exact}/{len(todo)} | {err} | {span} | "
+        rows.append(f"| {name} | {convention} | {len(adopted)}/{len(todo)} | {exact}/{len(todo)} | {false} | {err} | {span} | "
                     f"{alone}/{len(frames)} | {worse} | {worse_given} | {np.median(ms):.0f} / "
                     f"{np.percentile(ms, 95):.0f} |")
     return rows
+
+
+def flight_rows(map_path: Path | None, name: str, mountings: list[np.ndarray], frames: int, seed: int,
+                tmp: Path) -> list[str]:
+    """bench/accuracy.py's flapping flight over the map, stitched without the gyro and with the IMU's log
+    (each mounting, both conventions, clock offsets in turn), estimated and given: corner error median / end."""
+    from accuracy import corner_errors, flight_spec, stitch
+    source = flight_spec(str(map_path) if map_path else "", frames, seed, calm=False)
+    cfg, img = synthetic(source)
+    f = Flight(cfg, img)
+    truth = [np.linalg.inv(f.frame_to_map(0)) @ f.frame_to_map(i) for i in range(frames)]
+
+    def cell(sets: list[str]) -> tuple[str, dict]:
+        placed, summary = stitch(source, sets)
+        e = corner_errors(placed, truth, (cfg.height, cfg.width))
+        end = f"{e[-1]:.2f}" if np.isfinite(e[-1]) else "lost"
+        lost = int(np.isnan(e).sum())
+        return f"{np.nanmedian(e):.2f} / {end}" + (f" ({lost} unplaced)" if lost else ""), summary
+    alone, _ = cell([])
+    rows = []
+    for i, M in enumerate(mountings):
+        for convention in CONVENTIONS:
+            clock = CLOCKS_MS[(2 * i + (convention == "body_to_world")) % len(CLOCKS_MS)]
+            t, q = imu_log(f, M, convention, clock)
+            log = tmp / f"imu_{i}_{convention}.csv"
+            np.savetxt(log, np.column_stack([t, q]), fmt=["%d"] + ["%.9f"] * 4, delimiter=",")
+            sets = [f"capture.attitude={log}", "register.model=attitude", f"register.focal_px={f.K[0, 0]:.4f}"]
+            est, summary = cell(sets)
+            gyro = _find(summary, "adopted_seq")
+            fit = "never adopted" if not gyro or gyro.get("adopted_seq", -1) < 0 else \
+                (f"{gyro['imu_to_camera']} {gyro['attitude_frame']} {gyro['attitude_offset_ms'] + clock:+.2f} ms, "
+                 f"from frame {gyro['adopted_seq']}")
+            given, _ = cell(sets + [f"capture.attitude_frame={convention}", f"capture.attitude_offset_ms={-clock:g}",
+                                    f"register.imu_to_camera={axis_map(M)}"])
+            rows.append(f"| {name} | {axis_map(M)} {convention} {clock:+g} ms | {alone} | {est} | {fit} | {given} |")
+            print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
+def _find(tree, key: str) -> dict | None:
+    """The first dict in a summary.json tree holding ``key``."""
+    if isinstance(tree, dict):
+        if key in tree:
+            return tree
+        tree = list(tree.values())
+    if isinstance(tree, list):
+        for v in tree:
+            if (hit := _find(v, key)) is not None:
+                return hit
+    return None
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "handeye.md"))
-    ap.add_argument("--map", default="", help="only the maps whose file name contains this")
+    ap.add_argument("--map", default="", help="only the maps whose file name contains this ('procedural': that one)")
+    ap.add_argument("--seed", type=int, default=1, help="the simulator's seed (noise, wing beat phases, map)")
+    ap.add_argument("--panorama", action="store_true", help="also a panorama photo (boat1.jpg) as a map")
     ap.add_argument("--all-offsets", action="store_true", help="every clock offset for every mounting")
+    ap.add_argument("--flights", action="store_true", help="also whole stitch runs of a 120-frame flapping flight")
     ap.add_argument("--smoke", action="store_true", help="one map, 40 frames, 3 mountings, through the stage only")
     args = ap.parse_args()
-    maps = [m for m in sorted((DATA / "maps").glob("*.png")) + sorted((DATA / "maps").glob("*.tif"))
-            if (args.map or ("aukerman" if args.smoke else "")) in m.name]
-    if not maps:
+    found = sorted((DATA / "maps").glob("*.png")) + sorted((DATA / "maps").glob("*.tif"))
+    if not found:
         sys.exit(f"no maps under {DATA / 'maps'}")
+    everything: list[tuple[str, Path | None]] = [(m.name, m) for m in found] + [("procedural", None)] + \
+        ([("panorama boat1.jpg", DATA / "panorama" / "boat1.jpg")] if args.panorama else [])
+    maps = [(n, m) for n, m in everything if (args.map or ("aukerman" if args.smoke else "")) in n]
+    if not maps:
+        sys.exit(f"no map matches --map {args.map}")
     frames = 40 if args.smoke else args.frames
     mountings = axis_aligned()[::8] if args.smoke else axis_aligned()
     todo = cases(mountings, args.all_offsets)
     clocks = ", ".join(f"{c:+g}" for c in CLOCKS_MS)
-    lines = ["# Gyro mounting from the images", "", f"Machine: {machine()}", "",
-             f"Run: `bench/handeye.py --frames {frames}{' --all-offsets' if args.all_offsets else ''}"
-             f"{' --smoke' if args.smoke else ''}`: a flapping flight (roll 3 deg, 8 ms exposure, a 90 deg turn from "
-             f"frame 17 on) over each map; for each convention {len(mountings)} axis-aligned IMU mountings, the IMU "
-             f"clock off by {clocks} ms {'each' if args.all_offsets else 'in turn'} ({len(todo)} cases).", ""]
+    run = " ".join(a for a in sys.argv[1:] if not a.startswith("--out"))
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    lines = ["# Gyro mounting from the images", "", f"Machine: {machine()}; load average at the start {load}", "",
+             f"Run: `bench/handeye.py {run}`: a flapping flight (roll 3 deg, 8 ms exposure, seed {args.seed}, a 90 deg "
+             f"turn from frame 17 on) over each map; for each convention {len(mountings)} axis-aligned IMU mountings, "
+             f"the IMU clock off by {clocks} ms {'each' if args.all_offsets else 'in turn'} ({len(todo)} cases).", ""]
     if not args.smoke:
         lines += ["## Offline: every pair of the flight registered by `register_pair` (no gyro), one estimate", "",
                   "| map | convention | pairs registered (time) | mounting and convention exact | offset error "
                   "median / max ms | residual deg (median) | s per estimate |", "|---|---|---|---|---|---|---|"]
-        for m in maps:
-            cfg, img = synthetic(spec(m, frames))
-            lines += offline_rows(Flight(cfg, img), m.name, todo)
+        for name, m in maps:
+            cfg, img = synthetic(spec(m, frames, args.seed))
+            lines += offline_rows(Flight(cfg, img), name, todo)
+            print(*lines[-2:], sep="\n", file=sys.stderr, flush=True)
         lines.append("")
     lines += ["## Through the register stage (`register.model=attitude`): mounting estimated, and given", "",
-              "| map | convention | fit adopted | mounting and convention exact | offset error median / max ms | "
+              "| map | convention | fit adopted | mounting and convention exact | adopted wrong (mounting, convention or "
+              "offset over 2 ms) | offset error median / max ms | "
               "adopted at frame min / median / max | pairs registered without gyro | cases with fewer pairs "
               "registered than without, estimated | the same, all given | ms per frame p50 / p95 (estimated) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for m in maps:
-        source = spec(m, frames)
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, m in maps:
+        source = spec(m, frames, args.seed)
         cfg, img = synthetic(source)
-        lines += stage_rows(Flight(cfg, img), source, m.name, todo)
+        lines += stage_rows(Flight(cfg, img), source, name, todo)
+        print(*lines[-2:], sep="\n", file=sys.stderr, flush=True)
+    if args.flights:
+        lines += ["", "## Whole flights (`flapstitch stitch`, bench/accuracy.py's flapping flight, 120 frames): global "
+                  "corner error median / end px", "",
+                  "| map | IMU mounting, convention, clock | without the gyro | gyro estimated | the fit (offset error) "
+                  "| all given |", "|---|---|---|---|---|---|"]
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, m in maps:
+                lines += flight_rows(m, name, axis_aligned()[::12], 120, args.seed, Path(tmp))
     text = "\n".join(lines) + "\n"
     print(text)
     Path(args.out).write_text(text)

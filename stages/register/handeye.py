@@ -15,6 +15,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from stages.geometry import intrinsics
 from stages.register.core import rotation_quaternion
@@ -150,6 +151,7 @@ def slerp_at(t: np.ndarray, q: np.ndarray, stamps: np.ndarray) -> np.ndarray:
 
 MAXWELL_MEDIAN = 1.5382  # the median of |e| for e ~ N(0, s^2 I_3), in units of s
 HUBER_K = 2.8            # Huber's corner, in units of s: 95 % of such |e| fall below it
+REFINE_NATS = 100.0      # hypotheses within this of the best on the grid get their offset refined
 
 
 def huber(r: np.ndarray) -> np.ndarray:
@@ -171,7 +173,8 @@ def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q:
     sequential probability ratio test (Wald 1945) whose chance of ever favouring a given wrong hypothesis by
     ``e^evidence`` is at most ``e^-evidence`` (Ville's inequality), at any number of looks. The free mounting
     (a Huber-weighted ``kabsch`` fit at the best offset) must lie within ``snap_deg`` of the best axis-aligned
-    one, else ``axis_map`` is empty. The offset is refined at 0.25 ms and a parabola through the best three.
+    one, else ``axis_map`` is empty. Each hypothesis within ``REFINE_NATS`` of the best has its offset refined off
+    the grid (Brent's bounded search, 0.01 ms).
     Pairs whose camera turned less than ``min_angle_deg`` carry no axis and are left out. None when fewer than
     8 pairs remain. Vectorised over pairs and mountings (quaternions throughout): milliseconds per fit."""
     A = [visual_rotation(H, focal_px, shape) for _, _, H in pairs]
@@ -188,47 +191,56 @@ def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q:
     mounts = np.array(axis_aligned())                          # (24, 3, 3)
     conventions: tuple[Convention, ...] = ("world_to_body", "body_to_world")
 
-    def gyro(offset_ms: float, convention: Convention) -> np.ndarray:
-        """The gyro's rotations ``A_ref A_cur^T`` (world -> IMU) as quaternions, the log read at stamp - offset."""
-        d = int(round(offset_ms * 1e6))  # log time + offset = frame time: look the log up at stamp - offset
-        qr, qc = slerp_at(log_t, log_q, ref_t - d), slerp_at(log_t, log_q, cur_t - d)
+    def gyro(offset_ms: float | np.ndarray, convention: Convention) -> np.ndarray:
+        """The gyro's rotations ``A_ref A_cur^T`` (world -> IMU) as quaternions, the log read at stamp - offset:
+        (pairs, 4), or (offsets, pairs, 4) for an array of offsets."""
+        d = np.rint(np.asarray(offset_ms, float) * 1e6).astype(np.int64)[..., None]  # log time + offset = frame time
+        shape = np.broadcast_shapes(d.shape, ref_t.shape)
+        qr = slerp_at(log_t, log_q, np.broadcast_to(ref_t - d, shape).ravel())
+        qc = slerp_at(log_t, log_q, np.broadcast_to(cur_t - d, shape).ravel())
         conj = np.array([1.0, -1.0, -1.0, -1.0])
         if convention == "body_to_world":
             qr, qc = qr * conj, qc * conj
-        return _qmul(qr, qc * conj)
+        return _qmul(qr, qc * conj).reshape(shape + (4,))
 
     def angles(b: np.ndarray, M: np.ndarray) -> np.ndarray:
-        """Degrees between the visual rotations and ``M B M^T`` for mountings ``M`` (..., 3, 3): (..., pairs)."""
-        v = np.einsum("...ij,nj->...ni", M, b[:, 1:])          # M B M^T: the same angle about M's image of the axis
-        dot = np.abs(a_q[:, 0] * b[:, 0] + np.sum(a_q[:, 1:] * v, axis=-1))
+        """Degrees between the visual rotations and ``M B M^T`` for gyro rotations ``b`` (..., pairs, 4) and
+        mountings ``M`` (3, 3) or (m, 3, 3): (..., pairs) or (..., m, pairs)."""
+        if M.ndim == 3:
+            b = b[..., None, :, :]
+        v = b[..., 1:] @ np.swapaxes(M, -1, -2)                # M B M^T: the same angle about M's image of the axis
+        dot = np.abs(a_q[:, 0] * b[..., 0] + np.sum(a_q[:, 1:] * v, axis=-1))
         return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
 
     offsets = np.arange(-max_offset_ms, max_offset_ms + 0.5, 1.0)
-    err = np.stack([np.stack([angles(gyro(float(o), c), mounts) for o in offsets]) for c in conventions])
+    err = np.stack([angles(gyro(offsets, c), mounts) for c in conventions])
     # err: (convention, offset, mounting, pair) degrees
     med = np.median(err, axis=-1)
     scale = max(float(med.min()) / MAXWELL_MEDIAN, 0.01)      # the noise of a visual rotation, degrees per axis
     cost = huber(err / scale).sum(axis=-1)                     # (convention, offset, mounting)
-    per = cost.min(axis=1)                                     # each hypothesis at its own best offset
-    ci, mi = np.unravel_index(int(np.argmin(per)), per.shape)
-    convention, M = conventions[ci], mounts[mi]
-    rival = float(np.partition(per.ravel(), 1)[1])
+    k = np.clip(np.argmin(cost, axis=1), 1, len(offsets) - 2)  # each hypothesis's best grid offset, then the
+    y0, y1, y2 = (np.take_along_axis(cost, (k + d)[:, None], axis=1)[:, 0] for d in (-1, 0, 1))  # parabola's
+    den = np.maximum(y0 - 2 * y1 + y2, 1e-12)
+    per = np.minimum(y1 - (y0 - y2) ** 2 / (8 * den), y1)      # vertex: (convention, mounting)
+    order = np.argsort(per, axis=None)
+    found: dict[tuple[int, int], tuple[float, float]] = {}     # (convention, mounting) -> (cost, offset)
+    for flat in order:  # refined (the grid misses a minimum by up to 0.5 ms: many nats when the noise is small)
+        c, m = np.unravel_index(int(flat), per.shape)
+        if len(found) >= 2 and per[c, m] > min(v[0] for v in found.values()) + REFINE_NATS:
+            break
+        o = float(offsets[k[c, m]])
+        r = minimize_scalar(lambda x: float(huber(angles(gyro(x, conventions[c]), mounts[m]) / scale).sum()),
+                            bounds=(o - 1.0, o + 1.0), method="bounded", options={"xatol": 0.01})
+        found[(int(c), int(m))] = (float(r.fun), float(r.x))
+    ranked = sorted(found, key=lambda h: found[h][0])
+    (ci, mi), best = ranked[0], found[ranked[0]][0]
+    rival = found[ranked[1]][0]
+    convention, M, off = conventions[ci], mounts[mi], found[ranked[0]][1]
     null = float(huber(np.degrees(np.linalg.norm(a_vec, axis=1)) / scale).sum())  # a gyro that says nothing
-    off = float(offsets[int(np.argmin(cost[ci, :, mi]))])
-
-    def robust(offset_ms: float) -> float:
-        return float(huber(angles(gyro(offset_ms, convention), M) / scale).sum())
-    fine = np.arange(off - 1.5, off + 1.55, 0.25)
-    res = np.array([robust(float(o)) for o in fine])
-    i = int(np.clip(np.argmin(res), 1, len(fine) - 2))
-    y0, y1, y2 = res[i - 1: i + 2]
-    den = y0 - 2 * y1 + y2
-    off = float(fine[i] + (0.25 * 0.5 * (y0 - y2) / den if den > 0 else 0.0))
     e = angles(gyro(off, convention), M)
     w = np.where(e / scale <= HUBER_K, 1.0, HUBER_K * scale / np.maximum(e, 1e-12))  # Huber's IRLS weights
     free = kabsch(a_vec * w[:, None], _qrotvec(gyro(off, convention)))
     snapped = np.degrees(np.linalg.norm(rotvec(M @ free.T))) <= snap_deg
-    best = robust(off)
     return Mounting(convention=convention, imu_to_camera=M if snapped else free,
                     axis_map=axis_map(M) if snapped else "", offset_ms=round(off, 2),
                     residual_deg=round(float(np.sqrt(np.mean(e ** 2))), 4), pairs=len(keep),
