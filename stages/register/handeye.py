@@ -37,15 +37,20 @@ class Mounting:
     median_deg: float = 0.0         # their median angle
     scale_deg: float = 0.0          # the noise scale the likelihoods were taken in (per axis)
     evidence: float = 0.0           # log-likelihood ratio (nats) over the next best hypothesis or no gyro
+    offset_limit_ms: float = float("inf")  # the largest |offset_ms| the fit may be used at
 
     def why_not(self, min_evidence: float, max_median_deg: float) -> str:
-        """Empty if the fit can be used, else why not: axis-aligned, its median angle within
+        """Empty if the fit can be used, else why not: axis-aligned, the offset within its limit, its median
+        angle within
         ``max_median_deg`` (the gyro explains the images' rotations), and ``evidence`` of at least
         ``min_evidence`` nats over every other mounting and convention (on a straight flight a wing beat's
         rotation fits the mounting turned 180 deg about the optical axis half a beat later as well: only a turn
         tells them apart)."""
         if not self.axis_map:
             return "the fitted mounting is not axis-aligned"
+        if abs(self.offset_ms) > self.offset_limit_ms:
+            return (f"the gyro's clock is {self.offset_ms:+.1f} ms off the frames', beyond +-{self.offset_limit_ms:g}: "
+                    "give capture.attitude_offset_ms roughly")
         if self.median_deg > max_median_deg:
             return f"median residual {self.median_deg:.2f} deg is over {max_median_deg:g}"
         if self.evidence < min_evidence:
@@ -151,7 +156,6 @@ def slerp_at(t: np.ndarray, q: np.ndarray, stamps: np.ndarray) -> np.ndarray:
 
 MAXWELL_MEDIAN = 1.5382  # the median of |e| for e ~ N(0, s^2 I_3), in units of s
 HUBER_K = 2.8            # Huber's corner, in units of s: 95 % of such |e| fall below it
-REFINE_NATS = 100.0      # hypotheses within this of the best on the grid get their offset refined
 
 
 def huber(r: np.ndarray) -> np.ndarray:
@@ -161,24 +165,31 @@ def huber(r: np.ndarray) -> np.ndarray:
 
 
 def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q: np.ndarray, focal_px: float,
-             shape: tuple[int, int], *, max_offset_ms: float = 50.0, snap_deg: float = 10.0,
-             min_angle_deg: float = 0.2) -> Mounting | None:
+             shape: tuple[int, int], *, max_offset_ms: float = 50.0, beyond_ms: float = 100.0,
+             snap_deg: float = 10.0, min_angle_deg: float = 0.2) -> Mounting | None:
     """The mounting that best explains registrations ``pairs`` = (stamp_ref_ns, stamp_cur_ns, H cur -> ref)
     by the gyro log (``log_t`` ns, ``log_q`` w,x,y,z as logged). Every one of the 48 hypotheses (each
-    convention, each axis-aligned mounting) at every offset within ``max_offset_ms`` (1 ms steps) is scored
+    convention, each axis-aligned mounting) at every offset within ``max_offset_ms`` + ``beyond_ms`` (2 ms steps) is
+    scored
     by its robust negative log-likelihood: the angle between each visual rotation and the mounted gyro's, in
     units of a noise scale estimated from the data (the best hypothesis's median angle, as the median of a
     Maxwell distribution), through ``huber``. ``evidence`` is the log-likelihood ratio of the best hypothesis
-    over the next best one (or over a gyro that says nothing, whichever is less): a decision by it is a
+    over the next best one, the same mounting at another offset basin included (or over a gyro that says
+    nothing, whichever is less): a decision by it is a
     sequential probability ratio test (Wald 1945) whose chance of ever favouring a given wrong hypothesis by
     ``e^evidence`` is at most ``e^-evidence`` (Ville's inequality), at any number of looks. The free mounting
     (a Huber-weighted ``kabsch`` fit at the best offset) must lie within ``snap_deg`` of the best axis-aligned
-    one, else ``axis_map`` is empty. Each hypothesis within ``REFINE_NATS`` of the best has its offset refined off
-    the grid (Brent's bounded search, 0.01 ms).
-    Pairs whose camera turned less than ``min_angle_deg`` carry no axis and are left out. None when fewer than
+    one, else ``axis_map`` is empty. Offsets are refined off the grid (Brent's bounded search, 0.01 ms) by branch
+    and bound.
+    The search reaches ``beyond_ms`` past the offsets a fit may be used at (``offset_limit_ms``): a wing beat
+    repeats, so a clock beyond the range would otherwise be taken for a mounting and offset that fits the
+    beat half or a whole period later. Pairs whose camera turned less than ``min_angle_deg`` carry no axis,
+    and pairs whose log lookups leave the log at some offset searched, are left out. None when fewer than
     8 pairs remain. Vectorised over pairs and mountings (quaternions throughout): milliseconds per fit."""
     A = [visual_rotation(H, focal_px, shape) for _, _, H in pairs]
-    keep = [i for i, a in enumerate(A) if np.degrees(np.linalg.norm(rotvec(a))) >= min_angle_deg]
+    reach = int(round((max_offset_ms + beyond_ms) * 1e6))
+    keep = [i for i, a in enumerate(A) if np.degrees(np.linalg.norm(rotvec(a))) >= min_angle_deg and
+            len(log_t) and pairs[i][0] - reach >= log_t[0] and pairs[i][1] + reach <= log_t[-1]]
     if len(keep) < 8:
         return None
     a_q = np.array([rotation_quaternion(A[i]) for i in keep])
@@ -212,30 +223,35 @@ def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q:
         dot = np.abs(a_q[:, 0] * b[..., 0] + np.sum(a_q[:, 1:] * v, axis=-1))
         return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
 
-    offsets = np.arange(-max_offset_ms, max_offset_ms + 0.5, 1.0)
+    span = max_offset_ms + beyond_ms
+    offsets = np.arange(-span, span + 1.0, 2.0)
     err = np.stack([angles(gyro(offsets, c), mounts) for c in conventions])
     # err: (convention, offset, mounting, pair) degrees
     med = np.median(err, axis=-1)
     scale = max(float(med.min()) / MAXWELL_MEDIAN, 0.01)      # the noise of a visual rotation, degrees per axis
     cost = huber(err / scale).sum(axis=-1)                     # (convention, offset, mounting)
-    k = np.clip(np.argmin(cost, axis=1), 1, len(offsets) - 2)  # each hypothesis's best grid offset, then the
-    y0, y1, y2 = (np.take_along_axis(cost, (k + d)[:, None], axis=1)[:, 0] for d in (-1, 0, 1))  # parabola's
-    den = np.maximum(y0 - 2 * y1 + y2, 1e-12)
-    per = np.minimum(y1 - (y0 - y2) ** 2 / (8 * den), y1)      # vertex: (convention, mounting)
-    order = np.argsort(per, axis=None)
-    found: dict[tuple[int, int], tuple[float, float]] = {}     # (convention, mounting) -> (cost, offset)
-    for flat in order:  # refined (the grid misses a minimum by up to 0.5 ms: many nats when the noise is small)
-        c, m = np.unravel_index(int(flat), per.shape)
-        if len(found) >= 2 and per[c, m] > min(v[0] for v in found.values()) + REFINE_NATS:
+    # Every local minimum of each hypothesis's cost over the grid is a candidate (a hypothesis is a convention,
+    # a mounting and a basin of the offset: the same mounting a whole wing beat later is a rival too). The cost
+    # is convex within a basin, so the secants through a minimum and its neighbours bound what lies between:
+    # branch and bound refines (Brent) candidates in the order of that bound until no other can beat the
+    # runner-up.
+    pad = np.pad(cost, ((0, 0), (1, 1), (0, 0)), constant_values=np.inf)
+    y0, y1, y2 = pad[:, :-2], pad[:, 1:-1], pad[:, 2:]
+    c_, o_, m_ = np.nonzero((y1 <= y0) & (y1 < y2))
+    rise = np.maximum(np.where(np.isfinite(y0), y0, -np.inf), np.where(np.isfinite(y2), y2, -np.inf))[c_, o_, m_]
+    bound = y1[c_, o_, m_] - np.maximum(rise - y1[c_, o_, m_], 0.0)
+    found: list[tuple[float, float, int, int]] = []            # refined (cost, offset, convention, mounting)
+    for j in np.argsort(bound):
+        if len(found) >= 2 and bound[j] > found[1][0]:
             break
-        o = float(offsets[k[c, m]])
+        c, o, m = int(c_[j]), float(offsets[o_[j]]), int(m_[j])
         r = minimize_scalar(lambda x: float(huber(angles(gyro(x, conventions[c]), mounts[m]) / scale).sum()),
-                            bounds=(o - 1.0, o + 1.0), method="bounded", options={"xatol": 0.01})
-        found[(int(c), int(m))] = (float(r.fun), float(r.x))
-    ranked = sorted(found, key=lambda h: found[h][0])
-    (ci, mi), best = ranked[0], found[ranked[0]][0]
-    rival = found[ranked[1]][0]
-    convention, M, off = conventions[ci], mounts[mi], found[ranked[0]][1]
+                            bounds=(max(o - 2.0, -span), min(o + 2.0, span)), method="bounded",
+                            options={"xatol": 0.01})
+        found = sorted(found + [(float(r.fun), float(r.x), c, m)])
+    best, off, ci, mi = found[0]
+    rival = found[1][0] if len(found) > 1 else np.inf
+    convention, M = conventions[ci], mounts[mi]
     null = float(huber(np.degrees(np.linalg.norm(a_vec, axis=1)) / scale).sum())  # a gyro that says nothing
     e = angles(gyro(off, convention), M)
     w = np.where(e / scale <= HUBER_K, 1.0, HUBER_K * scale / np.maximum(e, 1e-12))  # Huber's IRLS weights
@@ -245,4 +261,4 @@ def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q:
                     axis_map=axis_map(M) if snapped else "", offset_ms=round(off, 2),
                     residual_deg=round(float(np.sqrt(np.mean(e ** 2))), 4), pairs=len(keep),
                     median_deg=round(float(np.median(e)), 4), scale_deg=round(scale, 4),
-                    evidence=round(min(rival, null) - best, 2))
+                    evidence=round(min(rival, null) - best, 2), offset_limit_ms=max_offset_ms)
