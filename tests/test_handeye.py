@@ -4,6 +4,8 @@ measures them, plus measurement noise) against its attitude log as an IMU with i
 clock would write it."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -109,3 +111,56 @@ def test_the_register_stage_estimates_the_mounting_and_never_registers_fewer_fra
     assert all(s.reports == out.reports for s in shards)
     merged = sorted((r for s in shards for r in s.of("registration")), key=lambda r: r.seq)
     assert [r.H for r in merged] == [r.H for r in regs]
+
+
+def _decision(fit) -> str:
+    from stages.register.stage import FIT_EVIDENCE, FIT_MAX_MEDIAN_DEG
+    return "no fit" if fit is None else fit.why_not(FIT_EVIDENCE, FIT_MAX_MEDIAN_DEG)
+
+
+def test_a_straight_flight_adopts_no_mounting(flight):
+    """Before the first turn a wing beat's rotation fits the mounting turned 180 deg about the optical axis half
+    a beat later exactly as well: no mounting may be adopted, whatever the clock (off the 1 ms grid too)."""
+    f, pairs = flight
+    for i, (convention, clock) in enumerate([("world_to_body", 22.6), ("body_to_world", -13.3),
+                                             ("body_to_world", 38.9)]):
+        M = axis_aligned()[7 * i + 3]
+        got = estimate(pairs[:44], *imu_log(f, M, convention, clock), f.K[0, 0], (240, 320))
+        assert _decision(got), got
+
+
+def test_a_clock_beyond_the_range_is_never_taken_for_another_mounting(flight):
+    """An IMU clock 55-90 ms off (beyond the +-50 ms a fit is used at) fits the mounting turned 180 deg half a
+    wing beat (42 ms) later on every straight stretch: it must be found where it is and refused, not adopted
+    as that twin."""
+    f, pairs = flight
+    for convention, clock, i in [("body_to_world", -60.0, 4), ("world_to_body", 90.0, 11), ("world_to_body", -55.0, 20)]:
+        M = axis_aligned()[i]
+        got = estimate(pairs, *imu_log(f, M, convention, clock), f.K[0, 0], (240, 320))
+        assert got.axis_map == axis_map(M) and abs(got.offset_ms + clock) <= 2.0, (clock, got)
+        assert "beyond" in _decision(got), got
+
+
+VIENNA = Path("/work/shared/data/maps/vienna_schoenbrunn_ortho_30cm_1667px.tif")
+
+
+@pytest.mark.skipif(not VIENNA.is_file(), reason="needs the shared Vienna orthophoto")
+def test_a_few_bad_visual_rotations_do_not_keep_the_gyro_unused():
+    """Over the Vienna orthophoto a few pairs' visual rotations are 1.5-2.2 deg off (median 0.4): the RMS
+    residual of the right mounting is then near any fixed bound, but the robust likelihood ratio after the
+    turns still decides, and the stage adopts the right mounting within the flight."""
+    from pipeline.testing import run_stage
+    from stages.capture.sources import synthetic
+    from stages.capture.stage import CaptureStage
+    from stages.register.stage import RegisterStage
+    spec = f"synthetic:frames=40,roll_deg=3,exposure_s=0.008,legs=60/30/300/30,map={VIENNA}"  # two turns
+    cfg, img = synthetic(spec)
+    f = Flight(cfg, img)
+    frames = run_stage(CaptureStage, {"source": spec}).of("frame")
+    mount, convention, clock = "x=y,y=-x,z=z", "body_to_world", 23.0
+    out = run_stage(RegisterStage, {"focal_px": float(f.K[0, 0]), "model": "attitude"},
+                    _with_log(frames, *imu_log(f, parse_rotation(mount), convention, clock)))
+    got = out.reports["gyro"]
+    assert (got["imu_to_camera"], got["attitude_frame"]) == (mount, convention), got
+    assert abs(got["attitude_offset_ms"] + clock) <= 2.0 and 0 < got["adopted_seq"] < 40, got
+    assert any(r.model == "attitude" for r in out.of("registration"))

@@ -40,21 +40,20 @@ class Mounting:
     offset_limit_ms: float = float("inf")  # the largest |offset_ms| the fit may be used at
 
     def why_not(self, min_evidence: float, max_median_deg: float) -> str:
-        """Empty if the fit can be used, else why not: axis-aligned, the offset within its limit, its median
-        angle within
-        ``max_median_deg`` (the gyro explains the images' rotations), and ``evidence`` of at least
-        ``min_evidence`` nats over every other mounting and convention (on a straight flight a wing beat's
+        """Empty if the fit can be used, else why not: axis-aligned, its median angle within ``max_median_deg``
+        (the gyro explains the images' rotations), ``evidence`` of at least ``min_evidence`` nats over every
+        other mounting, convention and offset basin, and the offset within its limit (on a straight flight a wing beat's
         rotation fits the mounting turned 180 deg about the optical axis half a beat later as well: only a turn
         tells them apart)."""
         if not self.axis_map:
             return "the fitted mounting is not axis-aligned"
-        if abs(self.offset_ms) > self.offset_limit_ms:
-            return (f"the gyro's clock is {self.offset_ms:+.1f} ms off the frames', beyond +-{self.offset_limit_ms:g}: "
-                    "give capture.attitude_offset_ms roughly")
         if self.median_deg > max_median_deg:
             return f"median residual {self.median_deg:.2f} deg is over {max_median_deg:g}"
         if self.evidence < min_evidence:
             return f"ambiguous: evidence {self.evidence:.1f} nats over the next hypothesis, under {min_evidence:g}"
+        if abs(self.offset_ms) > self.offset_limit_ms:
+            return (f"the gyro's clock is {self.offset_ms:+.1f} ms off the frames', beyond +-{self.offset_limit_ms:g}: "
+                    "give capture.attitude_offset_ms roughly")
         return ""
 
     def agrees(self, other: "Mounting", offset_ms: float = 2.0) -> bool:
