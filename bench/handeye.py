@@ -191,6 +191,7 @@ def main() -> None:
     ap.add_argument("--panorama", action="store_true", help="also a panorama photo (boat1.jpg) as a map")
     ap.add_argument("--all-offsets", action="store_true", help="every clock offset for every mounting")
     ap.add_argument("--flights", action="store_true", help="also whole stitch runs of a 120-frame flapping flight")
+    ap.add_argument("--flights-only", action="store_true", help="only those")
     ap.add_argument("--smoke", action="store_true", help="one map, 40 frames, 3 mountings, through the stage only")
     args = ap.parse_args()
     found = sorted((DATA / "maps").glob("*.png")) + sorted((DATA / "maps").glob("*.tif"))
@@ -211,7 +212,7 @@ def main() -> None:
              f"Run: `bench/handeye.py {run}`: a flapping flight (roll 3 deg, 8 ms exposure, seed {args.seed}, a 90 deg "
              f"turn from frame 17 on) over each map; for each convention {len(mountings)} axis-aligned IMU mountings, "
              f"the IMU clock off by {clocks} ms {'each' if args.all_offsets else 'in turn'} ({len(todo)} cases).", ""]
-    if not args.smoke:
+    if not args.smoke and not args.flights_only:
         lines += ["## Offline: every pair of the flight registered by `register_pair` (no gyro), one estimate", "",
                   "| map | convention | pairs registered (time) | mounting and convention exact | offset error "
                   "median / max ms | residual deg (median) | s per estimate |", "|---|---|---|---|---|---|---|"]
@@ -220,25 +221,26 @@ def main() -> None:
             lines += offline_rows(Flight(cfg, img), name, todo)
             print(*lines[-2:], sep="\n", file=sys.stderr, flush=True)
         lines.append("")
-    lines += ["## Through the register stage (`register.model=attitude`): mounting estimated, and given", "",
+    stage = ["## Through the register stage (`register.model=attitude`): mounting estimated, and given", "",
               "| map | convention | fit adopted | mounting and convention exact | adopted wrong (mounting, convention or "
               "offset over 2 ms) | offset error median / max ms | "
               "adopted at frame min / median / max | pairs registered without gyro | cases with fewer pairs "
               "registered than without, estimated | the same, all given | ms per frame p50 / p95 (estimated) |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, m in maps:
+    lines += [] if args.flights_only else stage
+    for name, m in ([] if args.flights_only else maps):
         source = spec(m, frames, args.seed)
         cfg, img = synthetic(source)
         lines += stage_rows(Flight(cfg, img), source, name, todo)
         print(*lines[-2:], sep="\n", file=sys.stderr, flush=True)
-    if args.flights:
+    if args.flights or args.flights_only:
         lines += ["", "## Whole flights (`flapstitch stitch`, bench/accuracy.py's flapping flight, 120 frames): global "
                   "corner error median / end px", "",
                   "| map | IMU mounting, convention, clock | without the gyro | gyro estimated | the fit (offset error) "
                   "| all given |", "|---|---|---|---|---|---|"]
         with tempfile.TemporaryDirectory() as tmp:
             for name, m in maps:
-                lines += flight_rows(m, name, axis_aligned()[::12], 120, args.seed, Path(tmp))
+                lines += flight_rows(m, name, axis_aligned()[5::12], 120, args.seed, Path(tmp))
     text = "\n".join(lines) + "\n"
     print(text)
     Path(args.out).write_text(text)
