@@ -206,7 +206,7 @@ def main() -> None:
     mountings = axis_aligned()[::8] if args.smoke else axis_aligned()
     todo = cases(mountings, args.all_offsets)
     clocks = ", ".join(f"{c:+g}" for c in CLOCKS_MS)
-    run = " ".join(a for a in sys.argv[1:] if not a.startswith("--out"))
+    run = " ".join(a for i, a in enumerate(sys.argv[1:]) if not a.startswith("--out") and sys.argv[i] != "--out")
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     lines = ["# Gyro mounting from the images", "", f"Machine: {machine()}; load average at the start {load}", "",
              f"Run: `bench/handeye.py {run}`: a flapping flight (roll 3 deg, 8 ms exposure, seed {args.seed}, a 90 deg "
@@ -215,7 +215,7 @@ def main() -> None:
     if not args.smoke and not args.flights_only:
         lines += ["## Offline: every pair of the flight registered by `register_pair` (no gyro), one estimate", "",
                   "| map | convention | pairs registered (time) | mounting and convention exact | offset error "
-                  "median / max ms | residual deg (median) | s per estimate |", "|---|---|---|---|---|---|---|"]
+                  "median / max ms | RMS residual deg (median of the cases) | s per estimate |", "|---|---|---|---|---|---|---|"]
         for name, m in maps:
             cfg, img = synthetic(spec(m, frames, args.seed))
             lines += offline_rows(Flight(cfg, img), name, todo)
