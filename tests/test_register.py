@@ -54,6 +54,50 @@ def test_ransac_is_a_pure_function_of_its_seed():
     assert np.array_equal(a.H, b.H) and np.array_equal(a.inliers, b.inliers)
 
 
+def _similarity_pair(seed: int, G: np.ndarray, noise: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    src = rng.uniform(0, 320, (100, 2)) * [1, 0.75]
+    return src, globalmotion.apply(G, src) + rng.normal(0, noise, src.shape)
+
+
+def test_model_selection_keeps_perspective_noise_out_of_a_similar_pair():
+    """A near-nadir pair (a similarity) whose blocks cannot resolve perspective terms: GRIC takes the
+    similarity, which is closer to the truth than the homography fitted to the same blocks."""
+    G = about_centre((240, 320), 2.0, 1.01, 6, -3)
+    worse = 0
+    for seed in range(8):
+        src, dst = _similarity_pair(seed, G)
+        fit = globalmotion.ransac("homography", src, dst, threshold=1.0, seed=seed)
+        chosen = globalmotion.select(fit, src, dst, threshold=1.0)
+        assert np.all(chosen.H[2, :2] == 0) and abs(chosen.H[0, 0] - chosen.H[1, 1]) < 1e-12
+        worse += corner_error(chosen.H, G, (240, 320)) > corner_error(fit.H, G, (240, 320))
+    assert worse <= 1
+
+
+def test_model_selection_keeps_a_perspective_the_blocks_measure():
+    G = np.array([[1.01, 0.02, 3], [-0.01, 0.99, 1], [1e-4, -6e-5, 1]])
+    src, dst = _similarity_pair(1, G)
+    fit = globalmotion.ransac("homography", src, dst, threshold=1.0, seed=1)
+    assert globalmotion.select(fit, src, dst, threshold=1.0).H is fit.H
+
+
+def test_model_selection_judges_a_correction_by_the_whole_relation():
+    """A correction of a prediction ``base`` that lacks a small perspective: on its own it is too small to
+    tell from a similarity, but what it and the prediction imply together is a similarity, and so the
+    selected correction makes it one exactly."""
+    base = np.array([[1.0, 0, 0], [0, 1.0, 0], [2e-5, 1e-5, 1]])
+    T = about_centre((240, 320), 1.0, 1.0, 2, 1)  # the true relation: cur -> base's far frame
+    C = np.linalg.inv(base) @ T
+    src, dst = _similarity_pair(2, C / C[2, 2], noise=0.05)
+    fit = globalmotion.ransac("homography", src, dst, threshold=1.0, seed=2)
+    alone = globalmotion.select(fit, src, dst, threshold=1.0)
+    whole = globalmotion.select(fit, src, dst, threshold=1.0, base=base)
+    total = base @ whole.H
+    assert abs(total[2, 0]) < 1e-12 and abs(total[2, 1]) < 1e-12
+    assert corner_error(total / total[2, 2], T, (240, 320)) < 0.1
+    assert corner_error(base @ alone.H, T, (240, 320)) > corner_error(total / total[2, 2], T, (240, 320))
+
+
 CASES = {
     "subpixel shift": dict(tx=2.6, ty=-1.3),
     "large shift": dict(tx=-27.4, ty=18.2),

@@ -59,6 +59,10 @@ class RegisterConfig:
 JUDGE = ("min_ncc", "min_ncc_peak", "max_area", "max_anisotropy", "max_perspective")
 
 
+# a homography's fit is replaced by the simplest model its blocks cannot tell from it (``globalmotion.select``)
+SELECT = "gric"
+
+
 # why a pair failed, in words a counter can carry (``rejected_<kind>``)
 KINDS = ("size", "texture", "ambiguous", "mirror", "scale", "shear", "perspective", "overlap", "photometric")
 
@@ -589,7 +593,7 @@ def warm_up(cfg: RegisterConfig) -> None:
 
 def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: RegisterConfig, seed: int,
                   prior: np.ndarray | None = None, ref_valid: np.ndarray | None = None,
-                  rectify: tuple[np.ndarray, np.ndarray] | None = None) -> PairResult:
+                  rectify: tuple[np.ndarray, np.ndarray] | None = None, base: np.ndarray | None = None) -> PairResult:
     """Register grey ``cur`` against grey ``ref`` (same size; either may come ``prepare``d); ``prior`` is an
     optional (dy, dx) guess and ``ref_valid`` marks the pixels of ``ref`` that hold image (a view of a partly
     painted canvas): blocks near anything else are not used.
@@ -598,6 +602,11 @@ def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: R
     (``rectifier`` of its gyro attitude): the blocks then fit only scale and translation between the
     rectified views, ``H = P_ref^-1 A P_cur``, so the rotation, tilt and perspective come from the gyro and
     cannot drift.
+
+    ``base``: when ``ref`` is a view warped by it (``ref`` pixels -> another frame's pixels), the fitted
+    homography is judged as part of ``base @ H``: it is replaced by the correction that makes that whole relation
+    a similarity or affine map wherever the blocks cannot tell it from a homography (``globalmotion.select``).
+    Without it, the pair's own relation is judged so.
 
     When the blocks disagree at ``threshold`` but agree at three times it (a zoom or rotation that one
     block translation per block cannot follow), ``cur`` is warped by that loose estimate and matched again:
@@ -644,7 +653,7 @@ def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: R
         return _judge(res, banded, s, cfg, ref_valid)
 
     prior_s = None if prior is None else np.asarray(prior, float) * s
-    res = judged(_register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify, top))
+    res = judged(_register_prepared(ref, cur, cfg, seed, s, prior_s, usable, rectify, top, base))
     if res.status == "ok" and res.ncc >= cfg.min_ncc:
         return res
     candidates = [res]
@@ -655,7 +664,7 @@ def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: R
             wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
             candidates.append(judged(_register_prepared(ref, cur, wide_cfg, seed, s,
                                                         block_predictions(G, cur.shape, cfg.block), usable,
-                                                        rectify, top)))
+                                                        rectify, top, base)))
     if cfg.features and not any(c.status == "ok" and c.ncc >= cfg.min_ncc for c in candidates):
         candidates += [judged(c) for c in _feature_pair(ref_p, raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
                                                          usable, top)]
@@ -722,7 +731,7 @@ def _feature_pair(ref_p: Prepared, raw: tuple[np.ndarray, np.ndarray], prepared:
         return []
     wide_cfg = replace(cfg, range=max(cfg.range, 12), coarse_range=0)
     wide = _register_prepared(*prepared, wide_cfg, seed, s, block_predictions(fit.H, raw[1].shape, cfg.block),
-                              usable, rectify, top)
+                              usable, rectify, top, base)
     S = np.diag([s, s, 1.0])
     H = np.linalg.inv(S) @ fit.H @ S
     H = H / H[2, 2]
@@ -756,12 +765,17 @@ def _feature_fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: in
 
 
 def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: float,
-         rectify: tuple[np.ndarray, np.ndarray] | None) -> globalmotion.Fit | None:
+         rectify: tuple[np.ndarray, np.ndarray] | None, base: np.ndarray | None = None) -> globalmotion.Fit | None:
     """RANSAC fit of the global model to block vectors at working scale ``s``: ``cfg.model``, or with
     ``rectify`` scale and translation between the rectified views (threshold in full-resolution pixels)."""
     if rectify is None:
-        return globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
-                                   seed=seed)
+        fit = globalmotion.ransac(cfg.model, src, dst, threshold=cfg.threshold, iterations=cfg.iterations,
+                                  seed=seed)
+        if fit is None or cfg.model != "homography" or SELECT == "off":
+            return fit
+        S = np.diag([s, s, 1.0])
+        return globalmotion.select(fit, src, dst, threshold=cfg.threshold,
+                                   base=None if base is None else S @ base @ np.linalg.inv(S))
     unscale = np.diag([1 / s, 1 / s, 1.0])
     Wr, Wc = rectify[0] @ unscale, rectify[1] @ unscale
     fit = globalmotion.ransac("scale_translation", globalmotion.apply(Wc, src), globalmotion.apply(Wr, dst),
@@ -774,7 +788,8 @@ def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: fl
 
 def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, seed: int, s: float,
                        prior_s: np.ndarray | None, usable: np.ndarray | None,
-                       rectify: tuple[np.ndarray, np.ndarray] | None = None, top: float = 0.0) -> PairResult:
+                       rectify: tuple[np.ndarray, np.ndarray] | None = None, top: float = 0.0,
+                       base: np.ndarray | None = None) -> PairResult:
     """register_pair on frames already at working scale ``s`` and normalised; ``top``: the first row of
     ``cur``'s ground (full resolution), where the checks start."""
     if cfg.coarse_range > 0:
@@ -786,7 +801,7 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
     if len(src) < cfg.min_blocks:
         return PairResult(np.eye(3), "failed", f"only {len(src)} blocks matched distinctly", blocks=len(src),
                           search_points=points, kind="ambiguous")
-    fit = _fit(cfg, src, dst, seed, s, rectify)
+    fit = _fit(cfg, src, dst, seed, s, rectify, base)
     pre = np.eye(3)
     if fit is None or fit.inliers.sum() < cfg.min_inlier_ratio * len(src):
         loose = globalmotion.ransac(_loose_model(cfg.model), src, dst, threshold=3 * cfg.threshold,
@@ -799,7 +814,7 @@ def _register_prepared(ref: np.ndarray, cur: np.ndarray, cfg: RegisterConfig, se
                                                     covered if usable is None else covered & usable)
             if rectify is not None:  # the constrained fit needs the blocks where they are in ``cur``
                 src2 = globalmotion.apply(np.linalg.inv(pre), src2)
-            fit2 = _fit(cfg, src2, dst2, seed, s, rectify) if len(src2) >= cfg.min_blocks else None
+            fit2 = _fit(cfg, src2, dst2, seed, s, rectify, base) if len(src2) >= cfg.min_blocks else None
             if fit2 is not None:
                 fit, src, points = fit2, src2, points + points2
             if fit2 is None or rectify is not None:

@@ -192,3 +192,45 @@ def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float = 1
     best = e < threshold
     res = float(np.sqrt(np.mean(e[best] ** 2))) if best.any() else float("inf")
     return Fit(H, best, res)
+
+
+def gric(e2: np.ndarray, sigma2: float, k: int) -> float:
+    """Torr's geometric robust information criterion of a 2D-2D mapping (Torr 1998, "Geometric motion
+    segmentation and model selection"): squared residuals ``e2`` in units of ``sigma2``, each capped at
+    lambda3 (r - d) = 4, plus lambda2 k = log(r n) per parameter (r = 4 data dimensions, d = 2 for every
+    model compared here, so its lambda1 d n term is common and left out)."""
+    n = len(e2)
+    return float(np.minimum(e2 / sigma2, 4.0).sum() + np.log(4 * n) * k)
+
+
+SIMPLER = (("similarity", 4), ("affine", 6))
+
+
+def select(fit: Fit, src: np.ndarray, dst: np.ndarray, *, threshold: float, base: np.ndarray | None = None) -> Fit:
+    """The homography ``fit`` (``src`` -> ``dst``) or a simpler model refitted on its inliers, whichever has the
+    lowest GRIC over all correspondences, with sigma from the homography's inliers. With ``base`` (``dst``
+    points -> another frame's), the simpler models are of the whole relation ``base @ H`` (a correction of a
+    prediction is judged by what the prediction and it imply together, so a perspective the prediction lacks
+    cannot hide in many small corrections). A near-nadir pair's perspective terms are often below what its
+    blocks resolve; fitted anyway, their noise (~1e-5 per px) integrates along a chain into a growing scale
+    error and, twice integrated, position drift, so they enter only when the data asks for them."""
+    inl = fit.inliers
+    n_in = int(inl.sum())
+    if n_in < 10:
+        return fit
+    e_h = np.sum((apply(fit.H, src) - dst) ** 2, axis=1)
+    sigma2 = max(float(e_h[inl].sum()) / max(2 * n_in - 8, 1), 1e-6)  # per coordinate
+    far = dst if base is None else apply(base, dst)
+    best, best_score = fit, gric(e_h, sigma2, 8)
+    for model, k in SIMPLER:
+        H = fit_least_squares(model, src[inl], far[inl])
+        if base is not None:
+            H = np.linalg.inv(base) @ H
+            H = H / H[2, 2]
+        e2 = np.sum((apply(H, src) - dst) ** 2, axis=1)
+        score = gric(e2, sigma2, k)
+        if score < best_score:
+            ok = e2 < threshold ** 2
+            res = float(np.sqrt(np.mean(e2[ok]))) if ok.any() else float("inf")
+            best, best_score = Fit(H, ok, res), score
+    return best
