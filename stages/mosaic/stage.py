@@ -316,7 +316,8 @@ class MosaicStage(Stage):
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
         ref = self._prepared(cfg) if on == "canvas" else seen[0]
-        res = register_pair(ref, grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
+        base = np.linalg.inv(self.key[1]) @ H if on == "keyframe" and self.key is not None else None
+        res = register_pair(ref, grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed, base=base)
         if res.status != "ok":
             return None
         refined = H @ res.H
