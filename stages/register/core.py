@@ -667,7 +667,7 @@ def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: R
                                                         rectify, top, base)))
     if cfg.features and not any(c.status == "ok" and c.ncc >= cfg.min_ncc for c in candidates):
         candidates += [judged(c) for c in _feature_pair(ref_p, raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
-                                                         usable, top)]
+                                                         usable, top, base)]
     good = [c for c in candidates if c.status == "ok"]
     if not good:  # an oblique view's turn or climb changes scale and perspective beyond the bounds: measure
         good = [c for c in map(lambda c: _beyond_bounds(c, banded, s, cfg, ref_valid), candidates) if c.status == "ok"]
@@ -716,7 +716,8 @@ def _beyond_bounds(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: fl
 
 def _feature_pair(ref_p: Prepared, raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
                   cfg: RegisterConfig, seed: int, s: float, rectify: tuple[np.ndarray, np.ndarray] | None,
-                  ref_valid: np.ndarray | None, usable: np.ndarray | None, top: float = 0.0) -> list[PairResult]:
+                  ref_valid: np.ndarray | None, usable: np.ndarray | None, top: float = 0.0,
+                  base: np.ndarray | None = None) -> list[PairResult]:
     """Candidates from SIFT keypoints, else ORB's (working scale ``s``): the blocks matched around the keypoint fit,
     and the keypoint fit itself; empty if the keypoints give no consistent motion."""
     fit = None
