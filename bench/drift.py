@@ -1,12 +1,19 @@
-"""Drift of simulated flights without the gyro: where it enters and what mosaic.focal_px takes out.
+"""Drift of simulated flights without the gyro: where it enters, what the registration's model selection
+(``stages.register.core.SELECT``, GRIC) and mosaic.focal_px take out.
 
 Runs capture -> denoise -> register -> fuse in process once per flight (cached under --cache), then the
 mosaic stage in process (``pipeline.testing.run_stage``) with and without ``mosaic.focal_px`` (the keyframe
 graph held to calibrated views of one plane), and prints markdown:
-1. largest corner error against the simulator's truth (median over the flight / at its last frame) on the
-   300-frame flapping flights, seeds 1-4, without and with the gyro (register.model=attitude);
-2. the same on bench/accuracy.py's calm and flapping flights over the procedural and shared maps;
-3. where the error enters (seed 1): keyframe edges, frames placed on their keyframe, keyframe placements,
+1. largest corner error against the simulator's truth (median over the flight / at its last frame) on
+   300-frame calm flights (roll, pitch and bob 0, 1 ms exposure), seeds 1-4, with the model selection off
+   (every pair a homography, as before it) and on (the default); also with the path's turns half a frame
+   later: the simulator banks instantly at a turn, and the default path's turns start exactly at frames
+   150 and 250, whose 1 ms exposures then straddle a 1.7 deg step (a double image);
+2. the same on the 300-frame flapping flights (roll 3 deg, 4 ms exposure), seeds 1-4, without and with the
+   gyro (register.model=attitude), and with mosaic.focal_px;
+3. bench/accuracy.py's calm and flapping flights over the procedural and shared maps and (unseen, never
+   tuned on) two panorama photos as maps, beside chained ECC (Euclidean) on the calm ones;
+4. where the error enters (seed 1): keyframe edges, frames placed on their keyframe, keyframe placements,
    by degree of freedom, and what is left up to one homography.
 
 Usage: .venv/bin/python bench/drift.py [--smoke] [--cache DIR] [--out FILE]
@@ -28,9 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from accuracy import flight_spec  # noqa: E402
+from accuracy import chain, corner_errors, flight_spec  # noqa: E402
 from pipeline.testing import run_stage  # noqa: E402
-from register import DATA, machine  # noqa: E402
+from register import DATA, ecc, machine  # noqa: E402
+from stages.register import core  # noqa: E402
 from schemas import FusedFrame  # noqa: E402
 from stages.capture.simulate import Flight  # noqa: E402
 from stages.capture.sources import synthetic  # noqa: E402
@@ -52,7 +60,8 @@ class Kept(MosaicStage):
 
 def fused(spec: str, register: dict, cache: Path) -> list[FusedFrame]:
     """The mosaic stage's input for a simulated flight (cached by spec and register parameters)."""
-    path = cache / (hashlib.sha1(f"{spec}|{sorted(register.items())}".encode()).hexdigest()[:16] + ".msgpack")
+    key = f"{spec}|{sorted(register.items())}|{core.SELECT}"
+    path = cache / (hashlib.sha1(key.encode()).hexdigest()[:16] + ".msgpack")
     if path.exists():
         return msgspec.msgpack.decode(path.read_bytes(), type=list[FusedFrame])
     frames = run_stage(CaptureStage, {"source": spec}).of("frame")
@@ -93,34 +102,73 @@ def flight(spec: str) -> tuple[Flight, list[np.ndarray], tuple[int, int]]:
     return fl, [G0 @ fl.frame_to_map(i) for i in range(cfg.frames)], (cfg.height, cfg.width)
 
 
+CALM = ",roll_deg=0,pitch_deg=0,bob=0,exposure_s=0.001"
+LATE_TURNS = ",legs=903/90/300/90/900"  # the default path's turns half a frame later (150 px/s at 25 fps)
+
+
+def selected(select: str) -> None:
+    core.SELECT = select
+
+
+def calm_rows(frames: int, seeds: tuple[int, ...], cache: Path, smoke: bool) -> list[str]:
+    rows = ["| path | register model selection | " + " | ".join(f"seed {s}: median / end px" for s in seeds)
+            + " |", "|---" * (len(seeds) + 2) + "|"]
+    paths = [("default (turns start at frames 150, 250)", ""), ("turns half a frame later", LATE_TURNS)]
+    for path, extra in paths[:1] if smoke else paths:
+        for label, select in (("off (every pair a homography)", "off"), ("GRIC (the default)", "gric")):
+            selected(select)
+            cells = []
+            for s in seeds:
+                spec = f"synthetic:frames={frames},seed={s}" + CALM + extra
+                fl, truth, shape = flight(spec)
+                cells.append(cell(errors(mosaic(fused(spec, {}, cache), {})[0], truth, shape)))
+                print(f"  calm {path} {label} seed {s}: {cells[-1]}", file=sys.stderr, flush=True)
+            rows.append(f"| {path} | {label} | " + " | ".join(cells) + " |")
+    selected("gric")
+    return rows
+
+
 def seed_rows(frames: int, seeds: tuple[int, ...], cache: Path) -> list[str]:
     rows = ["| registration | mosaic | " + " | ".join(f"seed {s}: median / end px" for s in seeds)
             + " | mosaic CPU s (seed 1) |", "|---" * (len(seeds) + 3) + "|"]
-    for label, gyro in (("homography (no gyro)", False), ("gyro rotation (register.model=attitude)", True)):
-        for name, plane in (("keyframe graph (the default)", False), ("+ mosaic.focal_px", True)):
-            cells, cpu = [], None
-            for s in seeds:
-                fl, truth, shape = flight(f"synthetic:frames={frames},seed={s}")
-                f = round(float(fl.K[0, 0]), 4)
-                reg = {"model": "attitude", "focal_px": f} if gyro else {}
-                st, t = mosaic(fused(f"synthetic:frames={frames},seed={s}", reg, cache), {"focal_px": f} if plane else {})
-                cpu = t if cpu is None else cpu
-                cells.append(cell(errors(st, truth, shape)))
-                print(f"  {label} {name} seed {s}: {cells[-1]}", file=sys.stderr, flush=True)
-            rows.append(f"| {label} | {name} | " + " | ".join(cells) + f" | {cpu:.1f} |")
+    variants = [("homography (no gyro)", False, "off", "model selection off (before)", False),
+                ("homography (no gyro)", False, "gric", "keyframe graph (the default)", False),
+                ("homography (no gyro)", False, "gric", "+ mosaic.focal_px", True),
+                ("gyro rotation (register.model=attitude)", True, "off", "model selection off (before)", False),
+                ("gyro rotation (register.model=attitude)", True, "gric", "keyframe graph (the default)", False)]
+    for label, gyro, select, name, plane in variants:
+        selected(select)
+        cells, cpu = [], None
+        for s in seeds:
+            fl, truth, shape = flight(f"synthetic:frames={frames},seed={s}")
+            f = round(float(fl.K[0, 0]), 4)
+            reg = {"model": "attitude", "focal_px": f} if gyro else {}
+            st, t = mosaic(fused(f"synthetic:frames={frames},seed={s}", reg, cache), {"focal_px": f} if plane else {})
+            cpu = t if cpu is None else cpu
+            cells.append(cell(errors(st, truth, shape)))
+            print(f"  {label} {name} seed {s}: {cells[-1]}", file=sys.stderr, flush=True)
+        rows.append(f"| {label} | {name} | " + " | ".join(cells) + f" | {cpu:.1f} |")
+    selected("gric")
     return rows
 
 
 def map_rows(frames: int, cache: Path, smoke: bool) -> list[str]:
     maps = [("procedural", "")] + [(p.name, str(p)) for p in sorted((DATA / "maps").glob("*"))
                                    if p.suffix.lower() in (".png", ".tif", ".jpg")]
-    rows = ["| map | flight | default: median / end px | + mosaic.focal_px |", "|---|---|---|---|"]
+    maps += [(f"{name} (unseen)", str(DATA / "panorama" / name)) for name in ("boat1.jpg", "newspaper1.jpg")
+             if (DATA / "panorama" / name).exists()]
+    rows = ["| map | flight | model selection off (before): median / end px | default | + mosaic.focal_px "
+            "| chained ECC |", "|---|---|---|---|---|---|"]
     for name, path in maps[:1] if smoke else maps:
         for kind in ("calm",) if smoke else ("calm", "flapping"):
             spec = flight_spec(path, frames, 1, kind == "calm")
             fl, truth, shape = flight(spec)
-            fu = fused(spec, {}, cache)
-            cells = [cell(errors(mosaic(fu, p)[0], truth, shape)) for p in ({}, {"focal_px": float(fl.K[0, 0])})]
+            cells = []
+            for select, p in (("off", {}), ("gric", {}), ("gric", {"focal_px": float(fl.K[0, 0])})):
+                selected(select)
+                cells.append(cell(errors(mosaic(fused(spec, {}, cache), p)[0], truth, shape)))
+            grey = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in fl.frames()] if kind == "calm" else []
+            cells.append(cell(corner_errors(chain(ecc, grey), truth, shape)) if grey else "")
             rows.append(f"| {name} | {kind} | " + " | ".join(cells) + " |")
             print("  " + rows[-1], file=sys.stderr, flush=True)
     return rows
@@ -181,6 +229,9 @@ def main() -> None:
     ap.add_argument("--smoke", action="store_true", help="a 12-frame flight of each section (that the bench runs)")
     ap.add_argument("--cache", default="", help="a folder to keep the fused frames in between runs (default: none)")
     ap.add_argument("--out", default="", help="also write the tables to this file")
+    ap.add_argument("--sections", default="calm,flapping,maps,where",
+                    help="which tables, comma-separated (default: all four; the whole run is ~40 registrations of "
+                         "300 frames)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(a.cache or tmp)
@@ -191,12 +242,18 @@ def main() -> None:
 def run(a: argparse.Namespace, cache: Path) -> None:
     cv2.setNumThreads(1)
     n = 12 if a.smoke else 300
-    lines = [f"Machine: {machine()}", "", "### 300-frame flapping flights (roll 3 deg, 4 ms exposure)", ""]
-    lines += seed_rows(n, (1,) if a.smoke else (1, 2, 3, 4), cache)
-    lines += ["", "### bench/accuracy.py's flights (120 frames, seed 1)", ""]
-    lines += map_rows(12 if a.smoke else 120, cache, a.smoke)
-    lines += ["", "### Where the error enters (seed 1, no gyro)", ""]
-    lines += where_rows(n, cache)
+    seeds = (1,) if a.smoke else (1, 2, 3, 4)
+    want = set(a.sections.split(","))
+    lines = [f"Machine: {machine()}"]
+    if "calm" in want:
+        lines += ["", "### 300-frame calm flights (roll, pitch, bob 0; 1 ms exposure)", "", *calm_rows(n, seeds, cache, a.smoke)]
+    if "flapping" in want:
+        lines += ["", "### 300-frame flapping flights (roll 3 deg, 4 ms exposure)", "", *seed_rows(n, seeds, cache)]
+    if "maps" in want:
+        lines += ["", "### bench/accuracy.py's flights (120 frames, seed 1)", "",
+                  *map_rows(12 if a.smoke else 120, cache, a.smoke)]
+    if "where" in want:
+        lines += ["", "### Where the error enters (seed 1, no gyro)", "", *where_rows(n, cache)]
     print("\n".join(lines))
     if a.out:
         Path(a.out).write_text("\n".join(lines) + "\n")
