@@ -6,7 +6,7 @@ mosaic stage in process (``pipeline.testing.run_stage``) with and without ``mosa
 graph held to calibrated views of one plane), and prints markdown:
 1. largest corner error against the simulator's truth (median over the flight / at its last frame) on
    300-frame calm flights (roll, pitch and bob 0, 1 ms exposure), seeds 1-4, with the model selection off
-   (every pair a homography, as before it) and on (the default); also with the path's turns half a frame
+   (the default: every pair a homography) and on; also with the path's turns half a frame
    later: the simulator banks instantly at a turn, and the default path's turns start exactly at frames
    150 and 250, whose 1 ms exposures then straddle a 1.7 deg step (a double image);
 2. the same on the 300-frame flapping flights (roll 3 deg, 4 ms exposure), seeds 1-4, without and with the
@@ -115,7 +115,7 @@ def calm_rows(frames: int, seeds: tuple[int, ...], cache: Path, smoke: bool) -> 
             + " |", "|---" * (len(seeds) + 2) + "|"]
     paths = [("default (turns start at frames 150, 250)", ""), ("turns half a frame later", LATE_TURNS)]
     for path, extra in paths[:1] if smoke else paths:
-        for label, select in (("off (every pair a homography)", "off"), ("GRIC (the default)", "gric")):
+        for label, select in (("off (the default: every pair a homography)", "off"), ("GRIC", "gric")):
             selected(select)
             cells = []
             for s in seeds:
@@ -124,18 +124,18 @@ def calm_rows(frames: int, seeds: tuple[int, ...], cache: Path, smoke: bool) -> 
                 cells.append(cell(errors(mosaic(fused(spec, {}, cache), {})[0], truth, shape)))
                 print(f"  calm {path} {label} seed {s}: {cells[-1]}", file=sys.stderr, flush=True)
             rows.append(f"| {path} | {label} | " + " | ".join(cells) + " |")
-    selected("gric")
+    selected("off")
     return rows
 
 
 def seed_rows(frames: int, seeds: tuple[int, ...], cache: Path) -> list[str]:
     rows = ["| registration | mosaic | " + " | ".join(f"seed {s}: median / end px" for s in seeds)
             + " | mosaic CPU s (seed 1) |", "|---" * (len(seeds) + 3) + "|"]
-    variants = [("homography (no gyro)", False, "off", "model selection off (before)", False),
-                ("homography (no gyro)", False, "gric", "keyframe graph (the default)", False),
-                ("homography (no gyro)", False, "gric", "+ mosaic.focal_px", True),
-                ("gyro rotation (register.model=attitude)", True, "off", "model selection off (before)", False),
-                ("gyro rotation (register.model=attitude)", True, "gric", "keyframe graph (the default)", False)]
+    variants = [("homography (no gyro)", False, "off", "keyframe graph (the default)", False),
+                ("homography (no gyro)", False, "gric", "+ GRIC model selection", False),
+                ("homography (no gyro)", False, "off", "+ mosaic.focal_px", True),
+                ("gyro rotation (register.model=attitude)", True, "off", "keyframe graph (the default)", False),
+                ("gyro rotation (register.model=attitude)", True, "gric", "+ GRIC model selection", False)]
     for label, gyro, select, name, plane in variants:
         selected(select)
         cells, cpu = [], None
@@ -148,7 +148,7 @@ def seed_rows(frames: int, seeds: tuple[int, ...], cache: Path) -> list[str]:
             cells.append(cell(errors(st, truth, shape)))
             print(f"  {label} {name} seed {s}: {cells[-1]}", file=sys.stderr, flush=True)
         rows.append(f"| {label} | {name} | " + " | ".join(cells) + f" | {cpu:.1f} |")
-    selected("gric")
+    selected("off")
     return rows
 
 
@@ -157,19 +157,20 @@ def map_rows(frames: int, cache: Path, smoke: bool) -> list[str]:
                                    if p.suffix.lower() in (".png", ".tif", ".jpg")]
     maps += [(f"{name} (unseen)", str(DATA / "panorama" / name)) for name in ("boat1.jpg", "newspaper1.jpg")
              if (DATA / "panorama" / name).exists()]
-    rows = ["| map | flight | model selection off (before): median / end px | default | + mosaic.focal_px "
+    rows = ["| map | flight | default: median / end px | + GRIC model selection | + mosaic.focal_px "
             "| chained ECC |", "|---|---|---|---|---|---|"]
     for name, path in maps[:1] if smoke else maps:
         for kind in ("calm",) if smoke else ("calm", "flapping"):
             spec = flight_spec(path, frames, 1, kind == "calm")
             fl, truth, shape = flight(spec)
             cells = []
-            for select, p in (("off", {}), ("gric", {}), ("gric", {"focal_px": float(fl.K[0, 0])})):
+            for select, p in (("off", {}), ("gric", {}), ("off", {"focal_px": float(fl.K[0, 0])})):
                 selected(select)
                 cells.append(cell(errors(mosaic(fused(spec, {}, cache), p)[0], truth, shape)))
             grey = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in fl.frames()] if kind == "calm" else []
             cells.append(cell(corner_errors(chain(ecc, grey), truth, shape)) if grey else "")
             rows.append(f"| {name} | {kind} | " + " | ".join(cells) + " |")
+            selected("off")
             print("  " + rows[-1], file=sys.stderr, flush=True)
     return rows
 
@@ -194,12 +195,14 @@ def where_rows(frames: int, cache: Path) -> list[str]:
     """Seed 1 without the gyro: each error source's size, default and with mosaic.focal_px."""
     spec = f"synthetic:frames={frames},seed=1"
     fl, truth, shape = flight(spec)
-    fu = fused(spec, {}, cache)
     rows = ["| mosaic | keyframes | keyframe edges: corner px median / max | frames on their keyframe: median / max "
             "| keyframe placements: median / max px | their scale error at worst % | their perspective part at "
             "worst px | placements up to one homography: median / end px |", "|---|---|---|---|---|---|---|---|"]
-    for name, p in (("default", {}), ("+ mosaic.focal_px", {"focal_px": float(fl.K[0, 0])})):
-        st, _ = mosaic(fu, p)
+    for name, select, p in (("default", "off", {}), ("+ GRIC model selection", "gric", {}),
+                            ("+ mosaic.focal_px", "off", {"focal_px": float(fl.K[0, 0])})):
+        selected(select)
+        st, _ = mosaic(fused(spec, {}, cache), p)
+        selected("off")
         g = st.graph
         assert g is not None
         edge_err = []

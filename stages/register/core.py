@@ -59,8 +59,11 @@ class RegisterConfig:
 JUDGE = ("min_ncc", "min_ncc_peak", "max_area", "max_anisotropy", "max_perspective")
 
 
-# a homography's fit is replaced by the simplest model its blocks cannot tell from it (``globalmotion.select``)
-SELECT = "gric"
+# "gric": a homography's fit gives way to the simplest model its blocks cannot tell from it
+# (``globalmotion.select``). Off by default: on calm flights it takes the median corner error from 2.3-11 px to
+# 0.25-0.5 px (300 frames) but the error after a turn grows more than without it (bench/results/mosaic.md,
+# 2026-12-18), and airplane01's neighbours 30 apart agree 0.739 instead of 0.750. bench/drift.py switches it.
+SELECT = "off"
 
 
 # why a pair failed, in words a counter can carry (``rejected_<kind>``)
