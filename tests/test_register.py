@@ -98,6 +98,24 @@ def test_model_selection_judges_a_correction_by_the_whole_relation():
     assert corner_error(base @ alone.H, T, (240, 320)) > corner_error(total / total[2, 2], T, (240, 320))
 
 
+def test_register_pair_with_model_selection_places_a_similar_pair_by_a_similarity(sample_frames, monkeypatch):
+    """With ``SELECT = "gric"`` the registration of a real frame against itself rotated, scaled and shifted
+    is a similarity (no perspective terms), at least as close to the truth as the homography it replaces."""
+    from stages.register import core
+    img = sample_frames[60]
+    m = 40
+    ref = img[m:-m, m:-m]
+    G = about_centre(ref.shape, angle_deg=1.5, scale=1.02, tx=3.2, ty=-1.7)
+    T = np.array([[1.0, 0, m], [0, 1.0, m], [0, 0, 1.0]])
+    cur = cv2.warpPerspective(img, T @ G, ref.shape[::-1], flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
+    plain = register_pair(ref, cur, RegisterConfig(), seed=1)
+    monkeypatch.setattr(core, "SELECT", "gric")
+    chosen = register_pair(ref, cur, RegisterConfig(), seed=1)
+    assert chosen.status == "ok" and np.all(chosen.H[2, :2] == 0)
+    assert corner_error(chosen.H, G, ref.shape) <= corner_error(plain.H, G, ref.shape) + 0.02
+    assert corner_error(chosen.H, G, ref.shape) < 0.3
+
+
 CASES = {
     "subpixel shift": dict(tx=2.6, ty=-1.3),
     "large shift": dict(tx=-27.4, ty=18.2),
