@@ -151,6 +151,8 @@ def test_keypoints_start_the_blocks_where_the_rotation_is_too_large_for_them(sam
     res = register_pair(ref, cur, RegisterConfig(), seed=1)
     assert res.status == "ok", res.reason
     assert res.method == "blocks" and corner_error(res.H, G, ref.shape) < 0.5  # blocks refined the SIFT guess
+    # a prediction (``base``) reaches the keypoint fallback too; with the selection off it changes nothing
+    assert np.array_equal(register_pair(ref, cur, RegisterConfig(), seed=1, base=np.eye(3)).H, res.H)
 
 
 def test_real_consecutive_frames_register_with_high_confidence(sample_frames):
