@@ -25,8 +25,9 @@ ORDER = ["capture", "denoise", "register", "fuse", "mosaic", "orchestrator"]
 PROJECT = re.compile(r"^(.*) \(((?:pipeline|stages|schemas)/[^:]+):\d+\)$")
 STARTUP = ("_find_and_load", "_wait_alive")
 # py-spy's idle detection does not see these waits here: a stack ending in one is a thread waiting, not working
+# (the signal relay thread of ``pipeline.processes.stop_on_signals`` sits in os.read on its pipe all run long)
 WAITING = re.compile(r"^(Condition\.wait|Event\.wait|Queue\.get|Thread\.run|Thread\.join|_wait_for_tstate_lock|"
-                     r"BaseSelector\.select|EpollSelector\.select|sleep) ")
+                     r"BaseSelector\.select|EpollSelector\.select|sleep|(?:stop_on_signals\.<locals>\.)?relay) ")
 
 
 def process_names(lines: list[str]) -> dict[str, str]:
