@@ -190,9 +190,11 @@ class MosaicStage(Stage):
         if not self.placed and P is not None:
             self.P0 = P
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
+        g = grey(img)
+        cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
-            refined = self._refine(img, H, seed, anchored, P if constrained else None, on)
+            refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
             if refined is not None:
                 correction = corner_shift(self.S @ H, self.S @ refined, img.shape[:2])
                 H = refined
@@ -205,7 +207,9 @@ class MosaicStage(Stage):
                 yield "update", self._failed(seq, f.stamp_ns, f.source,
                                              f"registration failed ({why}) and the frame does not match the canvas")
                 return
-        top = horizon.ground_top(grey(img))  # an oblique view is placed by its ground part, sky never pasted
+        # an oblique view is placed by its ground part, sky never pasted (at full size: the prepared one's top
+        # is the working-size frame's)
+        top = cur.top if cur.work is g else horizon.ground_top(g)
         # an oblique view's far ground, towards its horizon, may stretch without bound: keep the rows that hold
         held = held_top(H, img.shape[:2], top=top)
         problem = placement_problem(H, img.shape[:2], top=top if held < 0 else held)  # in frame 0's pixels: the gyro's level view may be wrong
@@ -235,7 +239,7 @@ class MosaicStage(Stage):
             revision = None
             if self.key is None or anchored or p.adjust or overlap_fraction(np.linalg.inv(self.key[1]) @ H,
                                                                             img.shape[:2]) < p.key_overlap:
-                self.key = (grey(img), H, P)
+                self.key = (g, H, P)
                 self.count("keyframes")
                 revision = self._add_keyframe(seq, img, H, ready, pre, seed)
             else:
@@ -296,13 +300,13 @@ class MosaicStage(Stage):
                                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         return view, valid
 
-    def _refine(self, img: np.ndarray, H: np.ndarray, seed: int, anchored: bool, P: np.ndarray | None,
+    def _refine(self, cur: Prepared, H: np.ndarray, seed: int, anchored: bool, P: np.ndarray | None,
                 on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
         """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
         if that fails or asks for an implausible correction. With the frame's gyro rectifier ``P`` the
         rotation stays the gyro's: the blocks fit scale and translation between the rectified frame and the
         rectified reference (the view's pixels are the keyframe's through M, or frame 0's through H)."""
-        h, w = img.shape[:2]
+        h, w = cur.grey.shape
         seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
         if seen is None or seen[1].mean() < 0.2:
             return None
@@ -316,7 +320,7 @@ class MosaicStage(Stage):
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
         ref = self._prepared(cfg) if on == "canvas" else seen[0]
-        res = register_pair(ref, grey(img), cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
+        res = register_pair(ref, cur, cfg, seed=seed, ref_valid=seen[1], rectify=fixed)
         if res.status != "ok":
             return None
         refined = H @ res.H
