@@ -1,7 +1,9 @@
 """Where the mosaic's and the register stage's CPU goes, phase by phase: the stage adapter run in-process
 (``pipeline.testing.run_stage``) on the inputs a full recording holds, its main functions timed with the
 calling thread's CPU time (``time.thread_time``: the same on a loaded machine, less cache effects), in ms
-per frame. Phases nest (a keyframe's solve includes its repaint); the stage total includes decoding.
+per frame. Phases nest (a keyframe's settle includes its repaint); the stage total includes decoding. The
+mosaic's keyframe work (``_keyframe_job``) runs on its own thread: the totals give the calling (main)
+thread's CPU, which bounds the stage's rate, and the whole process's (every thread).
 
 Without ``--recording`` the clip is stitched first with ``--record full`` (``--frames`` frames).
 
@@ -32,7 +34,8 @@ from schemas import decode  # noqa: E402
 DATA = Path(os.environ.get("FLAPSTITCH_DATA", ROOT.parent / "shared" / "data"))
 PHASES = {  # stage -> (input topic suffix, [(module, owner or "", function)])
     "mosaic": ("fuse/frame", [("stages.mosaic.stage", "MosaicStage", f) for f in (
-        "_refine", "_paste", "_paste_local", "_add_keyframe", "_solve", "_repaint", "_loop_blocks", "_preview")]
+        "_refine", "_paste", "_paste_local", "_add_keyframe", "_keyframe_job", "_settle", "_repaint", "_loop_blocks",
+        "_preview")]
         + [("stages.mosaic.stage", "", "register_pair"), ("stages.mosaic.graph", "PoseGraph", "solve"),
            ("stages.mosaic.canvas", "TiledCanvas", "_freeze"), ("stages.mosaic.loops", "", "describe"),
            ("stages.mosaic.loops", "", "shared_points"), ("stages.register.horizon", "", "ground_top"),
@@ -76,15 +79,15 @@ def phases(rec: recording.Recording, stage: str) -> list[str]:
         undo.append((holder, fn, getattr(holder, fn)))
         setattr(holder, fn, _timed(spent, calls, label, getattr(holder, fn)))
     try:
-        t0 = time.thread_time()
+        t0, p0 = time.thread_time(), time.process_time()
         run_stage(cls, {}, msgs)
-        total = time.thread_time() - t0
+        total, whole = time.thread_time() - t0, time.process_time() - p0
     finally:
         for holder, fn, f in undo:
             setattr(holder, fn, f)
     n = max(len(msgs), 1)
-    lines = [f"### {stage}: {len(msgs)} frames, {1000 * total / n:.2f} CPU ms per frame "
-             f"(load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", "",
+    lines = [f"### {stage}: {len(msgs)} frames, {1000 * total / n:.2f} CPU ms per frame on the main thread, "
+             f"{1000 * whole / n:.2f} in all threads (load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", "",
              "| phase | ms per frame | calls | ms per call |", "|---|---|---|---|"]
     for label, v in sorted(spent.items(), key=lambda kv: -kv[1]):
         lines.append(f"| {label} | {1000 * v / n:.2f} | {calls[label]} | {1000 * v / calls[label]:.1f} |")

@@ -62,9 +62,17 @@ class TiledCanvas:
         x1, y1 = np.ceil(c.max(0)).astype(int)
         return int(x0), int(y0), int(x1), int(y1)
 
-    def warp(self, img: np.ndarray, weight: np.ndarray, H: np.ndarray):
-        """Warp an image and its weight map into their canvas bounding box: (x0, y0, patch, wpatch)."""
+    def warp(self, img: np.ndarray, weight: np.ndarray, H: np.ndarray, only: set[Key] | None = None):
+        """Warp an image and its weight map into their canvas bounding box (cut to the tiles ``only``, if
+        given, or None when it misses them): (x0, y0, patch, wpatch)."""
         x0, y0, x1, y1 = self.footprint(H, img.shape[:2])
+        if only is not None:
+            t = self.tile
+            keys = self.tile_keys((x0, y0, x1, y1)) & only
+            if not keys:
+                return None
+            x0, y0 = max(x0, min(k[1] for k in keys) * t), max(y0, min(k[0] for k in keys) * t)
+            x1, y1 = min(x1, (max(k[1] for k in keys) + 1) * t), min(y1, (max(k[0] for k in keys) + 1) * t)
         T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64) @ H
         size = (x1 - x0, y1 - y0)
         patch = cv2.warpPerspective(img, T, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -72,8 +80,9 @@ class TiledCanvas:
         return x0, y0, patch, wpatch
 
     def add(self, x0: int, y0: int, patch: np.ndarray, wpatch: np.ndarray, overwrite: bool = False,
-            only: set[Key] | None = None) -> None:
-        """Accumulate a warped patch at canvas position (x0, y0) (into the tiles ``only``, if given)."""
+            only: set[Key] | None = None, weighted: bool = False) -> None:
+        """Accumulate a warped patch at canvas position (x0, y0) (into the tiles ``only``, if given);
+        ``weighted``: the patch is pixels times weight already (float32, a submap's)."""
         if patch.ndim == 2:
             patch = patch[..., None]
         ph, pw = wpatch.shape
@@ -82,6 +91,10 @@ class TiledCanvas:
             if (only is not None and key not in only) or not (w > 0).any():
                 continue
             acc, ws = self._tile(key)
+            if weighted:
+                acc[ts] += patch[rs]
+                ws[ts] += w
+                continue
             p = patch[rs].astype(np.float32)
             if overwrite:
                 m = w > 0

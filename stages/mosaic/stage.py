@@ -27,6 +27,8 @@ from __future__ import annotations
 import json
 import os
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Literal
 
@@ -44,7 +46,7 @@ from stages.mosaic import blend, compare, loops
 from stages.mosaic.blend import multiband
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
-from stages.mosaic.graph import Edge, PoseGraph
+from stages.mosaic.graph import Edge, PoseGraph, SolveReport
 from stages.register import horizon
 from stages.register.core import (Prepared, RegisterConfig, held_top, motion_problem, overlap_fraction,
                                   placement_problem, prepare, register_pair, source_seed, warm_up)
@@ -53,6 +55,20 @@ from stages.register.core import (Prepared, RegisterConfig, held_top, motion_pro
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
 SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
 SUBMAP_CACHE_BYTES = 96 << 20  # complete submaps kept decoded for repaints (the most recently used first)
+
+
+@dataclass
+class KeyframeWork:
+    """A new keyframe's loop matching and graph solve, running beside the frames after it (``keyframe_lag``):
+    those frames are placed on the keyframe where it was (``base``); the solve's result is taken in at a
+    point fixed by the input alone (see ``MosaicStage._settle``), so outputs do not depend on thread timing."""
+
+    node: int
+    due: int                        # the first seq that waits for it
+    base: np.ndarray                # the keyframe's placement before the solve
+    views: list[np.ndarray] = field(default_factory=list)  # add_view calls held until the solve is in
+    future: Future | None = None
+    result: tuple[SolveReport, dict[str, int]] | None = None
 
 
 class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
@@ -76,6 +92,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     loop_span: int = 64             # a loop re-solves at most this many keyframes back (bounds a solve)
     revise_px: float = 1.0          # canvas px; a keyframe moved further has its tiles painted again
     focal_px: float = 0.0           # > 0 (no gyro): the camera's focal length; keyframes are held to views of a plane
+    keyframe_lag: int = 8           # a keyframe's loop matching and solve run beside this many frames; 0: at once
     compare_with: str = ""          # an earlier run's folder: compare.png, A/B with its mosaic
     bands: int = default_of(multiband, "levels")  # multiband levels
 
@@ -86,6 +103,8 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
         if not 0 <= self.focal_px < 1e6:
             raise ValueError("mosaic.focal_px must be >= 0 (0: unknown)")
+        if self.keyframe_lag < 0:
+            raise ValueError("mosaic.keyframe_lag must be >= 0 (0: each keyframe's solve before the next frame)")
         if min(self.window, self.loop_span, self.loop_gap) < 1 or self.loop_limit < 0 or self.revise_px < 0 \
                 or not 0 < self.loop_overlap < 1:
             raise ValueError("mosaic.window, mosaic.loop_span and mosaic.loop_gap must be >= 1, mosaic.loop_limit "
@@ -119,8 +138,11 @@ class MosaicStage(Stage):
         self.graph: PoseGraph | None = None           # keyframe graph (refine=keyframe)
         self.key_node = -1                            # the current keyframe's node
         self.key_seq: list[int] = []                  # node -> its frame's seq
-        self.key_points: list[loops.Keypoints] = []   # node -> keypoints (frame pixels)
+        self.key_points: list[loops.Keypoints | None] = []  # node -> keypoints (frame pixels), once needed
         self.key_grey: list[np.ndarray] = []          # node -> grey pixels at most 480 wide (for blocks)
+        self.key_full: dict[int, np.ndarray] = {}     # node -> its full grey while not described (if wider)
+        self.work: KeyframeWork | None = None         # the newest keyframe's graph work, while not taken in
+        self.pool: ThreadPoolExecutor | None = None   # its one worker thread
         self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its canvas-ready pixels
         self.key_pre: list[np.ndarray] = []           # node -> canvas-ready pixels -> frame pixels
         self.painted: list[np.ndarray] = []           # node -> the placement its submap is painted at
@@ -140,10 +162,17 @@ class MosaicStage(Stage):
     def snapshot(self) -> dict:
         """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels) and the
         last canvas view's preparation (a cache too)."""
+        if self.work is not None and self.work.future is not None:  # the keyframe work's result, not applied
+            self.work.result, self.work.future = self.work.future.result(), None
         state = super().snapshot()
         state["decoded"] = OrderedDict()
         state["last_view"] = None
+        state["pool"] = None
         return state
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
     def save(self, ended: str) -> None:
         """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop)."""
@@ -171,6 +200,11 @@ class MosaicStage(Stage):
             self.S = np.diag([self.scale, self.scale, 1.0])
             if P is not None and self.params.frame == "level":
                 self.S = self.S @ P / P[2, 2]  # a map: level, heading from the gyro, not frame 0's pose
+        chained = reg.status == "ok" and (reg.reference_seq < 0 and not self.placed or reg.reference_seq in self.placed)
+        if self.work is not None and (seq >= self.work.due or not chained):  # due, or a re-anchor on the canvas
+            revision = self._settle()
+            if revision is not None:
+                yield "revision", revision
         H, anchored = None, False
         if reg.status == "ok" and reg.reference_seq < 0 and not self.placed:
             H = np.eye(3)
@@ -224,6 +258,16 @@ class MosaicStage(Stage):
             self.count("rejected_motion")
             yield "update", self._failed(seq, f.stamp_ns, f.source, jump)
             return
+        keyframe = p.refine == "keyframe" and (self.key is None or anchored or p.adjust or overlap_fraction(
+            np.linalg.inv(self.key[1]) @ H, img.shape[:2]) < p.key_overlap)
+        if keyframe and self.work is not None:  # the graph must be solved first: H moves with the keyframe
+            node, base = self.work.node, self.work.base
+            revision = self._settle()
+            if revision is not None:
+                yield "revision", revision
+            assert self.graph is not None
+            H = self.graph.H[node] @ np.linalg.inv(base) @ H
+            H = H / H[2, 2]
         ready, pre = self._paste(img, H)
         self.placed[seq] = H
         self.last, self.last_seq, self.last_stamp = H, seq, f.stamp_ns
@@ -237,18 +281,20 @@ class MosaicStage(Stage):
                                      canvas=list(self.canvas.box))
         if p.refine == "keyframe":
             revision = None
-            if self.key is None or anchored or p.adjust or overlap_fraction(np.linalg.inv(self.key[1]) @ H,
-                                                                            img.shape[:2]) < p.key_overlap:
+            if keyframe:
                 self.key = (g, H, P)
                 self.count("keyframes")
                 revision = self._add_keyframe(seq, img, H, ready, pre, seed)
             else:
                 node = self.key_node
                 assert self.graph is not None
+                # while the keyframe's solve runs, its frames are placed on it where it was
+                Hk = self.graph.H[node] if self.work is None else self.work.base
+                self.relative[seq] = (node, np.linalg.inv(Hk) @ H)
                 self.members[node].append(seq)
-                self.relative[seq] = (node, np.linalg.inv(self.graph.H[node]) @ H)
                 if self.graph.K is not None:
-                    self.graph.add_view(node, self.relative[seq][1])
+                    (self.work.views.append if self.work is not None else
+                     lambda M: self.graph.add_view(node, M))(self.relative[seq][1])
                 self._paste_local(node, ready, np.linalg.inv(self.key_pre[node]) @ self.relative[seq][1] @ pre)
             if revision is not None:
                 yield "revision", revision
@@ -384,12 +430,19 @@ class MosaicStage(Stage):
         unpainted does not darken the edge)."""
         p: MosaicParams = self.params
         assert self.canvas is not None
-        if weight is None:
-            x0, y0, patch, wpatch = self.canvas.warp(img, self._weight(img.shape[:2]), Hc)
-        else:
-            x0, y0, patch, wpatch = self.canvas.warp(img, weight, Hc)
-            patch = patch.reshape(*wpatch.shape, -1) / np.maximum(wpatch, 1e-12)[..., None]
-        if p.blend in ("overwrite", "average", "hat", "feather"):
+        additive = p.blend in ("overwrite", "average", "hat", "feather")  # each pixel on its own: warp only ``only``
+        warped = self.canvas.warp(img, self._weight(img.shape[:2]) if weight is None else weight, Hc,
+                                  only if additive else None)
+        if warped is None:
+            return
+        x0, y0, patch, wpatch = warped
+        if weight is not None:
+            patch = patch.reshape(*wpatch.shape, -1)
+            if additive and p.blend != "overwrite":  # weighted sums add up as they are
+                self.canvas.add(x0, y0, patch, wpatch, only=only, weighted=True)
+                return
+            patch = patch / np.maximum(wpatch, 1e-12)[..., None]
+        if additive:
             self.canvas.add(x0, y0, patch, wpatch, overwrite=p.blend == "overwrite", only=only)
             return
         box = (x0, y0, x0 + wpatch.shape[1], y0 + wpatch.shape[0])
@@ -428,8 +481,12 @@ class MosaicStage(Stage):
 
     def finish(self) -> Iterable[Output]:
         out: list[Output] = []
+        if self.work is not None:
+            revision = self._settle()
+            if revision is not None:
+                out.append(("revision", revision))
         if self.params.adjust and self.graph is not None and len(self.graph.H) > 1:
-            revision = self._solve(list(range(len(self.graph.H))), self.last_seq, self.last_stamp)
+            revision = self._moved(self.graph.solve(list(range(len(self.graph.H)))), self.last_seq, self.last_stamp)
             if revision is not None:
                 out.append(("revision", revision))
         if self.graph is not None:
@@ -464,8 +521,10 @@ class MosaicStage(Stage):
         node = g.add_node(H)
         self.key_node = node
         self.key_seq.append(seq)
-        self.key_points.append(loops.describe(grey(img)))
         self.key_grey.append(loops.small_grey(grey(img)))
+        self.key_points.append(None)  # described when a loop first needs it (``_keypoints``)
+        if self.key_grey[-1].shape[1] < img.shape[1]:
+            self.key_full[node] = grey(img)
         if self.submaps:  # the previous keyframe's submap is complete
             self.submaps[-1].freeze()
         sub = TiledCanvas(channels=self.canvas.channels if self.canvas else 3, tile=p.tile)
@@ -479,24 +538,64 @@ class MosaicStage(Stage):
             pts = loops.relation_points(np.linalg.inv(g.H[prev]) @ H, shape)
             if pts is not None:
                 g.add_edge(Edge(prev, node, *pts, "next", SIGMA_BLOCKS * max(1.0, shape[1] / 480)))
-        span = set(range(max(0, node - p.window), node + 1))
         canvas_H = [g.canvas(k) for k in range(node + 1)]
-        for m in loops.candidates(canvas_H[:max(0, node - p.loop_gap + 1)] + [canvas_H[node]], -1, shape,
-                                  p.loop_overlap, p.loop_limit):
-            found = loops.shared_points(self.key_points[m], self.key_points[node], np.linalg.inv(g.H[m]) @ H,
+        near = loops.candidates(canvas_H[:max(0, node - p.loop_gap + 1)] + [canvas_H[node]], -1, shape,
+                                p.loop_overlap, p.loop_limit)
+        self.work = KeyframeWork(node, seq + p.keyframe_lag, g.H[node].copy())
+        if p.keyframe_lag == 0:
+            self.work.result = self._keyframe_job(node, H, seed, near)
+            return self._settle()
+        if self.pool is None:
+            self.pool = ThreadPoolExecutor(1, thread_name_prefix="mosaic-keyframes")
+        self.work.future = self.pool.submit(self._keyframe_job, node, H, seed, near)
+        return None
+
+    def _keyframe_job(self, node: int, H: np.ndarray, seed: int, near: list[int]
+                      ) -> tuple[SolveReport, dict[str, int]]:
+        """Keyframe ``node`` (placed at ``H``) tied by keypoint matches to the earlier keyframes ``near`` it,
+        then the graph solved over the window and whatever a loop spans: the solve's report and the counts.
+        Runs on the worker thread: it touches only the graph, the keyframes' keypoints and grey pixels, which
+        nothing else changes until ``_settle`` has taken its result in."""
+        p: MosaicParams = self.params
+        g, shape = self.graph, self.shape
+        assert g is not None and shape is not None
+        counts: dict[str, int] = {}
+        span = set(range(max(0, node - p.window), node + 1))
+        for m in near:
+            found = loops.shared_points(self._keypoints(m), self._keypoints(node), np.linalg.inv(g.H[m]) @ H,
                                         shape[1])
             if found is None:
-                self.count("loop_unmatched")
+                counts["loop_unmatched"] = counts.get("loop_unmatched", 0) + 1
                 continue
             pts = self._loop_blocks(m, node, found[2], seed)  # blocks are more precise than keypoints
             if pts is None:
-                self.count("loop_keypoint_edges")
+                counts["loop_keypoint_edges"] = counts.get("loop_keypoint_edges", 0) + 1
             g.add_edge(Edge(m, node, *(found[:2] if pts is None else pts), "loop",
                             SIGMA_KEYPOINTS * max(1.0, shape[1] / 1024) if pts is None
                             else SIGMA_BLOCKS * max(1.0, shape[1] / 480)))
-            self.count("loop_edges")
+            counts["loop_edges"] = counts.get("loop_edges", 0) + 1
             span |= set(range(max(m, node - p.loop_span), node + 1))  # older keyframes hold the map
-        return self._solve(sorted(span), seq, self.last_stamp)
+        return g.solve(sorted(span)), counts
+
+    def _keypoints(self, k: int) -> loops.Keypoints:
+        """Keyframe ``k``'s keypoints, described the first time a loop needs them (a straight flight never)."""
+        kp = self.key_points[k]
+        if kp is None:
+            kp = self.key_points[k] = loops.describe(self.key_full.pop(k, self.key_grey[k]))
+        return kp
+
+    def _settle(self) -> MosaicRevision | None:
+        """Take the newest keyframe's graph work in (waiting for it if it is still running): at its due seq,
+        before the next keyframe or a re-anchor, at the end. The frames placed on the keyframe meanwhile move
+        with it, as every frame does with its keyframe; the revision is dated by the last placed frame."""
+        work, self.work = self.work, None
+        assert work is not None and self.graph is not None
+        report, counts = work.result if work.future is None else work.future.result()
+        for name, n in counts.items():
+            self.count(name, n)
+        for M in work.views:
+            self.graph.add_view(work.node, M)
+        return self._moved(report, self.last_seq, self.last_stamp)
 
     def _loop_blocks(self, m: int, n: int, M: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Keyframes ``m`` and ``n`` registered by blocks, starting from their keypoint homography ``M`` (n
@@ -518,12 +617,11 @@ class MosaicStage(Stage):
             return None  # the blocks disagree with the keypoints where the two overlap
         return pts
 
-    def _solve(self, active: list[int], seq: int, stamp: int) -> MosaicRevision | None:
-        """Solve the graph over ``active``; move the frames of every keyframe that moved, paint the tiles of
-        those that moved more than ``revise_px`` again, and say so in a revision (None if nothing moved)."""
+    def _moved(self, report: SolveReport, seq: int, stamp: int) -> MosaicRevision | None:
+        """After a solve: move the frames of every keyframe that moved, paint the tiles of those that moved
+        more than ``revise_px`` again, and say so in a revision (None if nothing moved)."""
         g, S, shape = self.graph, self.S, self.shape
         assert g is not None and S is not None and shape is not None and self.canvas is not None
-        report = g.solve(active)
         self.count("graph_solves")
         self.count("loop_rejected", report.rejected)
         moved: list[tuple[int, np.ndarray, float]] = []
