@@ -3,7 +3,8 @@ update latency (p50/p95), on the bundled sample, airplane01.mjpeg (320x240) and 
 ../shared/data is present; at full speed (best of ``--runs``) and paced at 25 frames per second (``--rate``
 is a factor of the clip's own frame rate: 25 / fps). Prints a table; run it with `make bench`.
 
-Usage: .venv/bin/python bench/e2e.py [--runs N] [--paced-fps F] [--set stage.name=value ...] [--smoke]
+Usage: .venv/bin/python bench/e2e.py [--runs N] [--paced-fps F] [--clip NAME ...] [--set stage.name=value ...]
+       [--smoke]
 """
 from __future__ import annotations
 
@@ -49,6 +50,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="full-speed runs per clip, the best is shown (default 3)")
     ap.add_argument("--paced-fps", type=float, default=25.0, help="frame rate of the paced run (default 25)")
     ap.add_argument("--set", action="append", default=[], help="stage.name=value for every run")
+    ap.add_argument("--clip", action="append", choices=[c[0].split()[0] for c in CLIPS],
+                    help="only this clip (repeatable; default: every clip)")
     ap.add_argument("--smoke", action="store_true", help="that it runs: 12 frames of the sample, once, unpaced")
     a = ap.parse_args()
     if a.smoke:
@@ -59,7 +62,7 @@ def main() -> None:
     print("| clip | pace | frames | placed | wall s | fps | stream fps | latency p50 ms | latency p95 ms | "
           "per-stage ms p50 (capture denoise register fuse mosaic) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for name, clip in CLIPS[:1] if a.smoke else CLIPS:
+    for name, clip in CLIPS[:1] if a.smoke else [c for c in CLIPS if not a.clip or c[0].split()[0] in a.clip]:
         if not clip.exists():
             print(f"| {name} | skipped: {clip} not present |")
             continue
