@@ -138,7 +138,8 @@ class MosaicStage(Stage):
         self.graph: PoseGraph | None = None           # keyframe graph (refine=keyframe)
         self.key_node = -1                            # the current keyframe's node
         self.key_seq: list[int] = []                  # node -> its frame's seq
-        self.key_points: list[loops.Keypoints | None] = []  # node -> keypoints (frame pixels), once needed
+        self.key_points: list[loops.Keypoints] = []   # node -> keypoints (frame pixels); none until needed:
+        self.undescribed: set[int] = set()            # the nodes not described yet
         self.key_grey: list[np.ndarray] = []          # node -> grey pixels at most 480 wide (for blocks)
         self.key_full: dict[int, np.ndarray] = {}     # node -> its full grey while not described (if wider)
         self.work: KeyframeWork | None = None         # the newest keyframe's graph work, while not taken in
@@ -522,7 +523,8 @@ class MosaicStage(Stage):
         self.key_node = node
         self.key_seq.append(seq)
         self.key_grey.append(loops.small_grey(grey(img)))
-        self.key_points.append(None)  # described when a loop first needs it (``_keypoints``)
+        self.key_points.append((np.empty((0, 2), np.float32), np.empty((0, 128), np.uint8)))
+        self.undescribed.add(node)  # described when a loop first needs it (``_keypoints``)
         if self.key_grey[-1].shape[1] < img.shape[1]:
             self.key_full[node] = grey(img)
         if self.submaps:  # the previous keyframe's submap is complete
@@ -579,10 +581,10 @@ class MosaicStage(Stage):
 
     def _keypoints(self, k: int) -> loops.Keypoints:
         """Keyframe ``k``'s keypoints, described the first time a loop needs them (a straight flight never)."""
-        kp = self.key_points[k]
-        if kp is None:
-            kp = self.key_points[k] = loops.describe(self.key_full.pop(k, self.key_grey[k]))
-        return kp
+        if k in self.undescribed:
+            self.key_points[k] = loops.describe(self.key_full.pop(k, self.key_grey[k]))
+            self.undescribed.discard(k)
+        return self.key_points[k]
 
     def _settle(self) -> MosaicRevision | None:
         """Take the newest keyframe's graph work in (waiting for it if it is still running): at its due seq,
