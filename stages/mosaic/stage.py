@@ -10,6 +10,9 @@ keypoint matches to each earlier one its footprint overlaps (``stages.mosaic.loo
 a racetrack's next lap). After each new keyframe the graph is solved over a window of recent keyframes plus
 whatever a new loop spans; frames whose keyframe moved get their new placement in a MosaicRevision, and
 the canvas tiles under keyframes now more than ``revise_px`` from where they are painted are painted again.
+The loop matching and the solve of a keyframe run on a worker thread beside the next ``keyframe_lag`` frames
+(placed on the keyframe where it was, moved with it once the solve is taken in at a seq fixed by the input), so
+a frame's update does not wait for them and the outputs do not depend on the thread's timing.
 For that each keyframe keeps a submap: its frames blended in its own pixels (weighted sums and weights, in
 frozen compressed tiles once the next keyframe starts), so a repaint composites the same frames, with the same
 weights, as the live pastes did, at the placements the revisions publish; at the end every keyframe that
@@ -293,9 +296,10 @@ class MosaicStage(Stage):
                 Hk = self.graph.H[node] if self.work is None else self.work.base
                 self.relative[seq] = (node, np.linalg.inv(Hk) @ H)
                 self.members[node].append(seq)
-                if self.graph.K is not None:
-                    (self.work.views.append if self.work is not None else
-                     lambda M: self.graph.add_view(node, M))(self.relative[seq][1])
+                if self.graph.K is not None and self.work is not None:
+                    self.work.views.append(self.relative[seq][1])  # the graph is the worker's until settled
+                elif self.graph.K is not None:
+                    self.graph.add_view(node, self.relative[seq][1])
                 self._paste_local(node, ready, np.linalg.inv(self.key_pre[node]) @ self.relative[seq][1] @ pre)
             if revision is not None:
                 yield "revision", revision
