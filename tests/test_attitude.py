@@ -84,3 +84,23 @@ def test_an_imu_mounted_with_its_own_axes_in_ros_convention_flies_like_the_camer
     assert len(wrong) <= len(alone), (wrong, alone)
     summary = json.loads((tmp_path / "wrong" / "summary.json").read_text())
     assert summary["reports"]["gyro"]["adopted_seq"] == -1 and "ambiguous" in summary["reports"]["gyro"]["why"]
+
+
+def test_frames_outside_the_attitude_log_carry_no_attitude(tmp_path):
+    """An IMU log that starts after the camera: the frames before it get no attitude (counted), not the log's
+    first sample held over them, which would tell the register stage the camera did not turn."""
+    from pipeline.testing import run_stage
+    from stages.capture.stage import CaptureStage
+    sim = tmp_path / "sim"
+    assert run_cli("simulate", "synthetic:frames=20,seed=2,roll_deg=3", "-o", str(sim)).returncode == 0
+    t, q = read_csv(sim / "attitude.csv")
+    start = 10 * 40_000_000  # 25 fps: the log begins at frame 10's stamp
+    late = tmp_path / "late.csv"
+    late.write_text("t_ns,qw,qx,qy,qz\n" + "".join(f"{ti},{qi[0]:.12f},{qi[1]:.12f},{qi[2]:.12f},{qi[3]:.12f}\n"
+                                                    for ti, qi in zip(t, q) if ti >= start))
+    out = run_stage(CaptureStage, {"source": "synthetic:frames=20,seed=2,roll_deg=3", "attitude": str(late)})
+    frames = out.of("frame")
+    assert [f.attitude is None for f in frames] == [f.stamp_ns < start for f in frames]
+    whole = run_stage(CaptureStage, {"source": "synthetic:frames=20,seed=2,roll_deg=3"}).of("frame")
+    assert all(np.allclose(a.attitude, b.attitude, atol=1e-6) for a, b in zip(frames[10:], whole[10:]))
+    assert out.counters["attitude_outside_log"] == 10

@@ -78,11 +78,16 @@ class CaptureStage(Stage):
         return msgspec.structs.replace(frame, status="dropped", reason="pipeline busy (live source)", image=None)
 
     def _attitude(self, stamp_ns: int, given: np.ndarray | None) -> list[float] | None:
+        """The frame's attitude: from the log when there is one, else the source's own. A frame outside the
+        log has none (counted): the log's first or last sample held over the frames before or after it would
+        tell the register stage the camera did not turn, and pairs registered by that are worse than without
+        a gyro (an IMU log that starts 2.6 s after the camera: 20 px off against 7 at frame 24)."""
         if self.log is not None:
             q, inside = attitude.at(self.log[0], self.log[1],
                                     stamp_ns - int(round(self.params.attitude_offset_ms * 1e6)))
             if not inside:
                 self.count("attitude_outside_log")
+                return None
             return attitude.world_to_body(q, self.params.attitude_frame)
         return None if given is None else attitude.world_to_body(given, self.params.attitude_frame)
 
