@@ -26,10 +26,12 @@ BAD = {  # file name (sorted between the good frames) -> the reason its frame mu
 }
 
 
-def one_line_error(r: subprocess.CompletedProcess, words: str) -> None:
+def one_line_error(r: subprocess.CompletedProcess, words: str) -> str:
+    """The one line of a user mistake's error (exit 2, ``words`` in it, no traceback)."""
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and words in lines[0] and "Traceback" not in r.stderr, r.stderr
+    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +151,7 @@ def test_pair_commands_refuse_tiny_and_damaged_images_in_one_line(tmp_path, samp
     good = tmp_path / "a.png"
     cv2.imwrite(str(good), sample_frames[0])
     one_line_error(run_cli("register", str(good), str(good), "--set", "register.block=100000"), "at most 80")
+    assert run_cli("register", str(good), str(good)).returncode == 0  # the same pair with a block that fits
 
 
 def test_fuse_method_none_fuses_nothing(tmp_path, sample_frames):
@@ -166,11 +169,13 @@ def test_a_folder_without_images_names_the_folder_inside_that_has_them(tmp_path,
     (tmp_path / "flight" / "notes").mkdir(parents=True)
     (tmp_path / "flight" / "images").mkdir()
     cv2.imwrite(str(tmp_path / "flight" / "images" / "a.jpg"), sample_frames[0])
-    one_line_error(run_cli("stitch", str(tmp_path / "flight"), "-o", str(tmp_path / "out"), timeout=60),
-                   f"holds no images (.bmp, .jpeg, .jpg, .pgm, .png, .ppm, .tif, .tiff, .webp); its folder images/ "
-                   f"does: pass {tmp_path / 'flight' / 'images'}")
-    one_line_error(run_cli("stitch", str(tmp_path / "flight" / "notes"), "-o", str(tmp_path / "out"), timeout=60),
-                   "notes holds no images (.bmp, .jpeg, .jpg, .pgm, .png, .ppm, .tif, .tiff, .webp)")
+    line = one_line_error(run_cli("stitch", str(tmp_path / "flight"), "-o", str(tmp_path / "out"), timeout=60),
+                          "holds no images (.bmp, .jpeg, .jpg, .pgm, .png, .ppm, .tif, .tiff, .webp)")
+    assert line.endswith(f"; its folder images/ does: pass {tmp_path / 'flight' / 'images'}"), line
+    line = one_line_error(run_cli("stitch", str(tmp_path / "flight" / "notes"), "-o", str(tmp_path / "out"),
+                                  timeout=60), "holds no images")
+    assert "its folder" not in line, line  # nothing inside holds images: no hint
+    assert not (tmp_path / "out" / "mosaic.png").exists()  # refused before anything started
 
 
 def read_only_folder(tmp_path: Path) -> Path:
