@@ -669,7 +669,7 @@ def register_pair(ref: np.ndarray | Prepared, cur: np.ndarray | Prepared, cfg: R
                                                         block_predictions(G, cur.shape, cfg.block), usable,
                                                         rectify, top, base)))
     if cfg.features and not any(c.status == "ok" and c.ncc >= cfg.min_ncc for c in candidates):
-        candidates += [judged(c) for c in _feature_pair(ref_p, raw, (ref, cur), cfg, seed, s, rectify, ref_valid,
+        candidates += [judged(c) for c in _feature_pair(ref_p, cur_p, (ref, cur), cfg, seed, s, rectify, ref_valid,
                                                          usable, top, base)]
     good = [c for c in candidates if c.status == "ok"]
     if not good:  # an oblique view's turn or climb changes scale and perspective beyond the bounds: measure
@@ -717,15 +717,17 @@ def _beyond_bounds(res: PairResult, banded: tuple[np.ndarray, np.ndarray], s: fl
                                                                f"{ncc:.2f})")
 
 
-def _feature_pair(ref_p: Prepared, raw: tuple[np.ndarray, np.ndarray], prepared: tuple[np.ndarray, np.ndarray],
+def _feature_pair(ref_p: Prepared, cur_p: Prepared, prepared: tuple[np.ndarray, np.ndarray],
                   cfg: RegisterConfig, seed: int, s: float, rectify: tuple[np.ndarray, np.ndarray] | None,
                   ref_valid: np.ndarray | None, usable: np.ndarray | None, top: float = 0.0,
                   base: np.ndarray | None = None) -> list[PairResult]:
     """Candidates from SIFT keypoints, else ORB's (working scale ``s``): the blocks matched around the keypoint fit,
-    and the keypoint fit itself; empty if the keypoints give no consistent motion."""
+    and the keypoint fit itself; empty if the keypoints give no consistent motion. The current frame's keypoints
+    are kept with it (``Prepared.keypoints``): the next pair, where it is the reference, needs them again."""
     fit = None
+    raw = (ref_p.work, cur_p.work)
     for detect, match in ((features.detect, features.match), (features.orb_detect, features.orb_match)):
-        src, dst = match(ref_p.keypoints(detect, ref_valid), detect(raw[1], None))  # ORB: where SIFT fails
+        src, dst = match(ref_p.keypoints(detect, ref_valid), cur_p.keypoints(detect, None))  # ORB: where SIFT fails
         fit = _feature_fit(cfg, src, dst, seed, s, rectify) if len(src) >= 2 * cfg.min_blocks else None
         if fit is not None and fit.inliers.sum() >= 2 * cfg.min_blocks and \
                 fit.inliers.mean() >= cfg.min_inlier_ratio / 2:
