@@ -1,9 +1,11 @@
 """Block matching on real frames with known shifts: every search and criterion, and the classic counting."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
+from stages.register import blockmatch
 from stages.register.blockmatch import CRITERIA, SEARCHES, block_motion, compensate, psnr
 from stages.register.core import textured_blocks
 
@@ -93,3 +95,30 @@ def test_zero_motion_costs_the_textbook_number_of_points(sample_frames, search, 
     m = block_motion(img, img, search=search, criterion="mad")
     assert set(np.unique(m.points[1:-1, 1:-1])) == {points}
     assert np.all(m.vectors[m.evaluated] == 0)
+
+
+def _shift_ncc(ref: np.ndarray, cur: np.ndarray, dy: int, dx: int) -> float:
+    """Zero-mean NCC of ``cur`` against ``ref`` moved by (dy, dx), summed pixel by pixel over the overlap."""
+    h, w = cur.shape
+    a = cur[max(0, -dy):min(h, h - dy), max(0, -dx):min(w, w - dx)].astype(np.float64)
+    b = ref[max(0, dy):min(h, h + dy), max(0, dx):min(w, w + dx)].astype(np.float64)
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+@pytest.mark.parametrize("size", [(45, 60), (31, 47)])
+def test_global_shift_is_the_exhaustive_ncc_optimum(sample_frames, size):
+    """The whole-frame search (cross terms by FFT) returns the shift that scoring every shift pixel by pixel
+    ranks first, with that NCC: on real frames 6 apart and on saturated noise (the largest sums)."""
+    rng = np.random.default_rng(3)
+    pairs = [tuple(cv2.resize(f, size[::-1], interpolation=cv2.INTER_AREA) for f in (sample_frames[0], sample_frames[6])),
+             (rng.choice([0, 255], size).astype(np.uint8), rng.choice([0, 255], size).astype(np.uint8))]
+    for ref, cur in pairs:
+        dy, dx, ncc = blockmatch.global_shift(ref, cur)
+        h, w = size
+        scores = {(y, x): _shift_ncc(ref, cur, y, x) for y in range(-int(h * 0.6), int(h * 0.6) + 1)
+                  for x in range(-int(w * 0.6), int(w * 0.6) + 1)
+                  if (h - abs(y)) * (w - abs(x)) >= 0.3 * h * w}
+        best = max(scores, key=scores.get)
+        assert scores[(dy, dx)] == pytest.approx(scores[best], abs=1e-9)
+        assert ncc == pytest.approx(scores[(dy, dx)], abs=1e-9)

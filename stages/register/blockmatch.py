@@ -390,11 +390,12 @@ def _integral(img):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _global_ncc(ref, cur, max_dy, max_dx, min_overlap):
+def _global_ncc(ref, cur, cross, max_dy, max_dx, min_overlap):
     """Best zero-mean NCC over whole-frame shifts. The sums are of integers (uint8 pixels and their
-    products), exact in int64: the overlap's sums and sums of squares come from summed-area tables, only the
-    cross term is summed pixel by pixel, and the result is that of summing all five pixel by pixel."""
+    products), exact in int64: the overlap's sums and sums of squares come from summed-area tables and the
+    cross term from ``cross`` (``_cross_sums``), so the result is that of summing all five pixel by pixel."""
     h, w = cur.shape
+    ch, cw = cross.shape
     sc, qc = _integral(cur)
     sr, qr = _integral(ref)
     best, by, bx = -2.0, 0, 0
@@ -409,13 +410,7 @@ def _global_ncc(ref, cur, max_dy, max_dx, min_overlap):
             saa = np.float64(qc[y1, x1] - qc[y0, x1] - qc[y1, x0] + qc[y0, x0])
             sb = np.float64(sr[y1 + dy, x1 + dx] - sr[y0 + dy, x1 + dx] - sr[y1 + dy, x0 + dx] + sr[y0 + dy, x0 + dx])
             sbb = np.float64(qr[y1 + dy, x1 + dx] - qr[y0 + dy, x1 + dx] - qr[y1 + dy, x0 + dx] + qr[y0 + dy, x0 + dx])
-            cross = np.int64(0)
-            for y in range(y0, y1):
-                row = np.int32(0)  # a row's products: below 2^31 for rows up to 33000 pixels
-                for x in range(x0, x1):
-                    row += np.int32(cur[y, x]) * np.int32(ref[y + dy, x + dx])
-                cross += row
-            sab = np.float64(cross)
+            sab = np.float64(cross[dy % ch, dx % cw])
             va = saa - sa * sa / n
             vb = sbb - sb * sb / n
             if va <= 1e-9 or vb <= 1e-9:
@@ -426,14 +421,25 @@ def _global_ncc(ref, cur, max_dy, max_dx, min_overlap):
     return best, by, bx
 
 
+def _cross_sums(ref: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    """Every whole-frame shift's cross term at once: ``out[dy, dx]`` (indices modulo its shape, 2h x 2w) is
+    the sum of ``cur[y, x] * ref[y + dy, x + dx]`` over the overlap, by the correlation theorem (zero-padded
+    FFTs). Exact: the sums are integers far below 2^53 and the FFT's rounding error (~1e-16 of their scale)
+    far below 0.5, so rounding gives the integer that summing pixel by pixel does."""
+    shape = (2 * cur.shape[0], 2 * cur.shape[1])
+    spectrum = np.fft.rfft2(ref.astype(np.float64), shape) * np.conj(np.fft.rfft2(cur.astype(np.float64), shape))
+    return np.rint(np.fft.irfft2(spectrum, shape)).astype(np.int64)
+
+
 def global_shift(ref: np.ndarray, cur: np.ndarray, max_fraction: float = 0.6, min_overlap: float = 0.3
                  ) -> tuple[int, int, float]:
     """Exhaustive search of the single translation (dy, dx) of the whole of ``cur`` in ``ref`` (grey, same
     size, meant for a small pyramid level), scored by zero-mean NCC over the overlap, which must cover
     ``min_overlap`` of the frame: full search with one frame-sized block. Returns (dy, dx, ncc)."""
     h, w = cur.shape
-    c, dy, dx = _global_ncc(np.ascontiguousarray(ref, np.uint8), np.ascontiguousarray(cur, np.uint8),
-                            int(h * max_fraction), int(w * max_fraction), min_overlap)
+    ref, cur = np.ascontiguousarray(ref, np.uint8), np.ascontiguousarray(cur, np.uint8)
+    c, dy, dx = _global_ncc(ref, cur, _cross_sums(ref, cur), int(h * max_fraction), int(w * max_fraction),
+                            min_overlap)
     return int(dy), int(dx), float(c)
 
 
