@@ -88,10 +88,19 @@ def estimates(params: RegisterParams) -> bool:
     return params.focal_px > 0 and not params.imu_to_camera
 
 
+GYRO_FIELDS = ("focal_px", "attitude_frame", "imu_to_camera")  # with ``model``: what only the gyro reads
+
+
 def seed_of(params: RegisterParams, source: str) -> int:
     """RANSAC seed of a pair: from the configuration and the current frame's source identity only (see
-    ``source_seed``): a replay gets the same draws, and so does a good frame whatever bad files sort before it."""
-    return source_seed(source, msgspec.json.encode(params))
+    ``source_seed``): a replay gets the same draws, and so does a good frame whatever bad files sort before it.
+    The gyro's parameters are left out (``model=attitude`` counts as the homography the core fits without
+    attitude): a frame the gyro does not reach (before its log starts, or before its mounting is adopted) is
+    registered with the very draws of the flight without the gyro, so a gyro can only change what it sees."""
+    plain = RegisterParams()
+    bare = msgspec.structs.replace(params, model=core_config(params).model,
+                                   **{name: getattr(plain, name) for name in GYRO_FIELDS})
+    return source_seed(source, msgspec.json.encode(bare))
 
 
 def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
