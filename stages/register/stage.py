@@ -91,16 +91,18 @@ def estimates(params: RegisterParams) -> bool:
 GYRO_FIELDS = ("focal_px", "attitude_frame", "imu_to_camera")  # with ``model``: what only the gyro reads
 
 
-def seed_of(params: RegisterParams, source: str) -> int:
+def seed_of(params: RegisterParams, source: str, gyro: bool = False) -> int:
     """RANSAC seed of a pair: from the configuration and the current frame's source identity only (see
     ``source_seed``): a replay gets the same draws, and so does a good frame whatever bad files sort before it.
-    The gyro's parameters are left out (``model=attitude`` counts as the homography the core fits without
-    attitude): a frame the gyro does not reach (before its log starts, or before its mounting is adopted) is
-    registered with the very draws of the flight without the gyro, so a gyro can only change what it sees."""
-    plain = RegisterParams()
-    bare = msgspec.structs.replace(params, model=core_config(params).model,
-                                   **{name: getattr(plain, name) for name in GYRO_FIELDS})
-    return source_seed(source, msgspec.json.encode(bare))
+    A pair registered without the frames' attitude (``gyro`` false) is salted without the gyro's parameters
+    (``model=attitude`` counting as the homography the core then fits): a frame the gyro does not reach (before
+    its log starts, before its mounting is adopted) is registered with the very draws of the flight without the
+    gyro, so a gyro can only change what it sees."""
+    if not gyro:
+        plain = RegisterParams()
+        params = msgspec.structs.replace(params, model=core_config(params).model,
+                                         **{name: getattr(plain, name) for name in GYRO_FIELDS})
+    return source_seed(source, msgspec.json.encode(params))
 
 
 def _registration(frame_seq: int, stamp: int, ref_seq: int, H: np.ndarray | None, status: str, reason: str,
@@ -243,7 +245,7 @@ class RegisterStage(Stage):
                 if p.model == "attitude":
                     rect = (rectifier(np.asarray(q_ref), p.focal_px, cur.shape, w2c),
                             rectifier(np.asarray(q), p.focal_px, cur.shape, w2c))
-            seed = seed_of(p, frame.source or f"#{seq}")
+            seed = seed_of(p, frame.source or f"#{seq}", prior is not None)
             if learned is not None and ref_seq == refs[0][0] and prior is None:
                 res = learned  # registered already, for the mounting estimate
             else:
