@@ -16,12 +16,16 @@ every one of the 24 axis-aligned IMU mountings, in both conventions, with the IM
   wrong mounting, convention or offset is counted;
 - with ``--flights``: whole ``flapstitch stitch`` runs of bench/accuracy.py's flapping flight over each map with
   the IMU's log as ``capture.attitude`` (a few mountings), estimated and given, against the same flight
-  without the gyro: global corner error median / end.
+  without the gyro: global corner error median / end;
+- with ``--onset``: the same flights (seeds 1 and 2, two mountings) through capture, denoise, register, fuse and
+  mosaic in process, the gyro arriving mid-flight (mounting estimated; the log starting at frame 60) against no
+  gyro and the gyro from frame 0: global corner error median / end, and the end frame's error relative to the
+  onset frame (what the flight drifted after it).
 
 Prints the tables and writes bench/results/handeye.md.
 
 Usage: .venv/bin/python bench/handeye.py [--frames N] [--map NAME] [--seed N] [--panorama] [--all-offsets]
-       [--flights] [--smoke] [--out FILE]
+       [--flights] [--onset] [--smoke] [--out FILE]
 """
 from __future__ import annotations
 
@@ -169,6 +173,69 @@ def flight_rows(map_path: Path | None, name: str, mountings: list[np.ndarray], f
     return rows
 
 
+LATE = 60  # --onset: the IMU log's first sample is this frame's time
+
+
+def _pipeline(source: str, capture: dict, register: dict) -> tuple[list, dict]:
+    """Capture, denoise, register, fuse and mosaic in process: each frame's final placement (None where not
+    placed) and the register stage's gyro report."""
+    from stages.denoise.stage import DenoiseStage
+    from stages.fuse.stage import FuseStage
+    from stages.mosaic.stage import MosaicStage
+    kept: list[MosaicStage] = []
+
+    class Kept(MosaicStage):
+        def __init__(self, *a, **k) -> None:
+            super().__init__(*a, **k)
+            kept.append(self)
+    frames = run_stage(CaptureStage, dict(capture, source=source)).of("frame")
+    den = run_stage(DenoiseStage, {}, [("frame", x) for x in frames])
+    regs = run_stage(RegisterStage, register, den)
+    run_stage(Kept, {"preview_every": 0}, run_stage(FuseStage, {}, den + regs))
+    return [kept[0].placed.get(k) for k in range(len(frames))], regs.reports.get("gyro", {})
+
+
+def onset_rows(map_path: Path | None, name: str, seeds: list[int], frames: int, tmp: Path) -> list[str]:
+    """bench/accuracy.py's flapping flight over the map: without the gyro, the gyro arriving mid-flight (mounting
+    estimated: adopted partway; the log starting at frame ``LATE``, all given) and the gyro from frame 0."""
+    from accuracy import corner_errors, flight_spec
+    rows = []
+    for seed in seeds:
+        source = flight_spec(str(map_path) if map_path else "", frames, seed, calm=False)
+        cfg, img = synthetic(source)
+        f = Flight(cfg, img)
+        truth = [np.linalg.inv(f.frame_to_map(0)) @ f.frame_to_map(k) for k in range(frames)]
+        shape = (cfg.height, cfg.width)
+
+        def errors(placed: list, onset: int) -> tuple[np.ndarray, float]:
+            rel = [np.linalg.inv(truth[onset]) @ t for t in truth[onset:]]
+            return corner_errors(placed, truth, shape), float(corner_errors(placed[onset:], rel, shape)[-1])
+        alone, _ = _pipeline(source, {}, {})
+        for M, convention, clock in ((axis_aligned()[0], "world_to_body", -40.0),
+                                     (axis_aligned()[17], "body_to_world", 23.0)):
+            t, q = imu_log(f, M, convention, clock)
+            reg = {"model": "attitude", "focal_px": float(f.K[0, 0])}
+            given = {"attitude_frame": convention, "attitude_offset_ms": -clock}
+            cells = []
+            for label in ("estimated", "late", "given"):
+                keep = t - clock * 1e6 >= LATE / cfg.fps * 1e9 if label == "late" else np.ones(len(t), bool)
+                log = tmp / f"imu_{seed}_{convention}_{label}.csv"
+                np.savetxt(log, np.column_stack([t[keep], q[keep]]), fmt=["%d"] + ["%.9f"] * 4, delimiter=",")
+                cap = {"attitude": str(log), **({} if label == "estimated" else given)}
+                placed, gyro = _pipeline(source, cap, reg if label == "estimated" else
+                                         dict(reg, imu_to_camera=axis_map(M)))
+                onset = gyro.get("adopted_seq", -1) if label == "estimated" else LATE
+                e, drift = errors(placed, onset if onset > 0 else LATE)
+                _, drift_alone = errors(alone, onset if onset > 0 else LATE)
+                cells.append(f"{np.nanmedian(e):.2f} / {e[-1]:.2f} ({drift:.2f}; {drift_alone:.2f})" +
+                             (f", from {onset}" if label == "estimated" else ""))
+            e, drift = errors(alone, LATE)
+            rows.append(f"| {name} | {seed} | {axis_map(M)} {convention} {clock:+g} ms | {np.nanmedian(e):.2f} / "
+                        f"{e[-1]:.2f} ({drift:.2f}) | " + " | ".join(cells) + " |")
+            print(rows[-1], file=sys.stderr, flush=True)
+    return rows
+
+
 def _find(tree, key: str) -> dict | None:
     """The first dict in a summary.json tree holding ``key``."""
     if isinstance(tree, dict):
@@ -192,6 +259,7 @@ def main() -> None:
     ap.add_argument("--all-offsets", action="store_true", help="every clock offset for every mounting")
     ap.add_argument("--flights", action="store_true", help="also whole stitch runs of a 120-frame flapping flight")
     ap.add_argument("--flights-only", action="store_true", help="only those")
+    ap.add_argument("--onset", action="store_true", help="only the gyro arriving mid-flight, in process (seeds 1, 2)")
     ap.add_argument("--smoke", action="store_true", help="one map, 40 frames, 3 mountings, through the stage only")
     args = ap.parse_args()
     found = sorted((DATA / "maps").glob("*.png")) + sorted((DATA / "maps").glob("*.tif"))
@@ -227,13 +295,25 @@ def main() -> None:
               "adopted at frame min / median / max | pairs registered without gyro | cases with fewer pairs "
               "registered than without, estimated | the same, all given | ms per frame p50 / p95 (estimated) |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
+    if args.onset:
+        lines += ["## The gyro arriving mid-flight (in process, bench/accuracy.py's flapping flight, "
+                  f"{args.frames} frames)", "",
+                  "Global corner error median / end px, and in brackets the end frame's error relative to the gyro's "
+                  f"onset frame (the adopted seq; frame {LATE} for the late log and the columns without an onset) "
+                  "for the run and for the run without the gyro.", "",
+                  "| map | seed | IMU mounting, convention, clock | without the gyro | mounting estimated | log from "
+                  f"frame {LATE}, the rest given | all given, log from frame 0 |", "|---|---|---|---|---|---|---|"]
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, m in maps:
+                lines += onset_rows(m, name, [args.seed, args.seed + 1], args.frames, Path(tmp))
+        args.flights_only = True
     lines += [] if args.flights_only else stage
     for name, m in ([] if args.flights_only else maps):
         source = spec(m, frames, args.seed)
         cfg, img = synthetic(source)
         lines += stage_rows(Flight(cfg, img), source, name, todo)
         print(*lines[-2:], sep="\n", file=sys.stderr, flush=True)
-    if args.flights or args.flights_only:
+    if (args.flights or args.flights_only) and not args.onset:
         lines += ["", "## Whole flights (`flapstitch stitch`, bench/accuracy.py's flapping flight, 120 frames): global "
                   "corner error median / end px", "",
                   "| map | IMU mounting, convention, clock | without the gyro | gyro estimated | the fit (offset error) "
