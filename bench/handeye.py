@@ -214,7 +214,7 @@ def onset_rows(map_path: Path | None, name: str, seeds: list[int], frames: int, 
         for M, convention, clock in ((axis_aligned()[0], "world_to_body", -40.0),
                                      (axis_aligned()[17], "body_to_world", 23.0)):
             t, q = imu_log(f, M, convention, clock)
-            reg = {"model": "attitude", "focal_px": float(f.K[0, 0])}
+            reg = {"model": "attitude", "focal_px": round(float(f.K[0, 0]), 4)}  # as --flights sets it
             given = {"attitude_frame": convention, "attitude_offset_ms": -clock}
             cells = []
             for label in ("estimated", "late", "given"):
@@ -280,7 +280,7 @@ def main() -> None:
              f"Run: `bench/handeye.py {run}`: a flapping flight (roll 3 deg, 8 ms exposure, seed {args.seed}, a 90 deg "
              f"turn from frame 17 on) over each map; for each convention {len(mountings)} axis-aligned IMU mountings, "
              f"the IMU clock off by {clocks} ms {'each' if args.all_offsets else 'in turn'} ({len(todo)} cases).", ""]
-    if not args.smoke and not args.flights_only:
+    if not args.smoke and not args.flights_only and not args.onset:
         lines += ["## Offline: every pair of the flight registered by `register_pair` (no gyro), one estimate", "",
                   "| map | convention | pairs registered (time) | mounting and convention exact | offset error "
                   "median / max ms | RMS residual deg (median of the cases) | s per estimate |", "|---|---|---|---|---|---|---|"]
