@@ -20,10 +20,14 @@ tilt R0 in frame 0, T^-1 K R0 = K [r1 r2 t] with r1, r2 orthonormal (Zhang 2000,
 for camera calibration"; Triggs 1998, "Autocalibration from planar scenes"). Two residuals per frame, over
 every keyframe and every frame placed on one (``add_view``), in units of ``metric_sigma``: the cosine
 between the columns and the relative difference of their lengths; the tilt (2 parameters) is solved with
-the nodes. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) with a
-trust-region method and a sparse Jacobian, analytic but for the metric rows' central differences (scipy's ``least_squares``, ``trf`` + ``lsmr``: no
-threads, no randomness; each evaluation is one pass over the points, where finite differences took one per
-parameter group). Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
+the nodes. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) by damped
+Gauss-Newton steps, Levenberg 1944 ("A method for the solution of certain non-linear problems in least
+squares") with Marquardt's 1963 scaling ("An algorithm for least-squares estimation of nonlinear
+parameters"): each step solves (J^T J + lambda diag(J^T J)) delta = -J^T r directly, a sparse LU of the
+block-banded normal equations (a keyframe's block touches its neighbours' and a loop's), lambda divided by
+10 after a step that lowers the cost and multiplied by 10 after one that does not. The Jacobian is sparse
+and analytic but for the metric rows' central differences; no threads (BLAS is pinned to one), no
+randomness; the problem is nearly linear, so a solve takes a handful of steps. Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
 rightly many of its own sigmas off, and a Huber or Cauchy loss would discount exactly the edges that
 matter. After a solve, the loop edge whose median residual is worst, if beyond ``reject`` sigmas, is
 dropped and the solve repeated, so one wrong edge cannot keep the map bent.
@@ -38,8 +42,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix, diags
+from scipy.sparse.linalg import splu
 
 from stages.geometry import frame_corners
 
@@ -66,6 +70,39 @@ def _apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     q = np.concatenate([p, np.ones((len(p), 1))], axis=1)
     r = np.einsum("...ij,...j->...i", H, q)
     return r[:, :2] / r[:, 2:]
+
+
+def levenberg_marquardt(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], csr_matrix],
+                        x0: np.ndarray, max_evaluations: int = 30, xtol: float = 1e-8, lam: float = 1e-4
+                        ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Minimise |residuals(x)|^2 from ``x0`` (Levenberg 1944, Marquardt 1963): per step the damped normal
+    equations (J^T J + lam D) delta = -J^T r, D the diagonal of J^T J (floored, so a parameter that no row
+    sees stays where it is), solved by a sparse LU; a step is taken if it lowers the cost (then lam / 10),
+    else lam * 10 and the step is solved again. Stops when a step would move no parameter by more than
+    ``xtol`` (the graph's parameters are in frame half widths: 1e-8 is ~1e-6 px), or after ``max_evaluations``
+    residual evaluations. Returns x, its residuals and the evaluations."""
+    x = np.asarray(x0, float).copy()
+    r = residuals(x)
+    cost, evaluations = float(r @ r), 1
+    while evaluations < max_evaluations:
+        J = jacobian(x)
+        A = (J.T @ J).tocsc()
+        g = J.T @ r
+        D = A.diagonal()
+        D = np.maximum(D, 1e-12 * max(float(D.max()), 1.0))
+        while evaluations < max_evaluations:
+            delta = splu((A + diags(lam * D)).tocsc(), permc_spec="MMD_AT_PLUS_A").solve(-g)
+            if np.abs(delta).max() <= xtol:
+                return x, r, evaluations
+            trial = x + delta
+            r_new = residuals(trial)
+            evaluations += 1
+            new = float(r_new @ r_new)
+            if np.isfinite(new) and new < cost:
+                x, r, cost, lam = trial, r_new, new, max(lam / 10, 1e-12)
+                break
+            lam *= 10
+    return x, r, evaluations
 
 
 def _rotation(tilt: np.ndarray) -> np.ndarray:
@@ -203,29 +240,35 @@ class PoseGraph:
         x0 = np.zeros(self.dof * len(act))
         if self.K is not None:
             x0 = np.concatenate([x0, self.tilt])
-        res = least_squares(residuals, x0, jac=jacobian, method="trf", tr_solver="lsmr",
-                            max_nfev=max_nfev, x_scale=1.0, xtol=1e-10, ftol=1e-10)
-        r = np.linalg.norm(res.fun[:2 * len(owner)].reshape(-1, 2), axis=1)
-        per_edge = [float(np.median(r[owner == n])) for n in range(len(ids))]
-        return res.x, int(res.nfev), per_edge
+        x, fun, evaluations = self._minimise(residuals, jacobian, x0, max_nfev)
+        r = np.linalg.norm(fun[:2 * len(owner)].reshape(-1, 2), axis=1)
+        starts = np.searchsorted(owner, np.arange(len(ids) + 1))  # each edge's points are contiguous
+        per_edge = [float(np.median(r[a:b])) for a, b in zip(starts[:-1], starts[1:])]
+        return x, evaluations, per_edge
+
+    def _minimise(self, residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], csr_matrix],
+                  x0: np.ndarray, max_nfev: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """The solver of one solve: x, its residuals and the evaluations it took."""
+        return levenberg_marquardt(residuals, jacobian, x0, max_nfev)
 
     def problem(self, act: np.ndarray, ids: list[int]) -> tuple[Callable[[np.ndarray], np.ndarray],
                                                                   Callable[[np.ndarray], csr_matrix], np.ndarray]:
         """The least-squares problem of moving nodes ``act`` against edges ``ids``: residuals(x), their
         Jacobian(x) (sparse, analytic) and each point's edge (an index into ``ids``)."""
-        index = {int(k): n for n, k in enumerate(act)}
-        pi = np.vstack([self.edges[e].p_i for e in ids])
-        pj = np.vstack([self.edges[e].p_j for e in ids])
-        ei = np.concatenate([np.full(len(self.edges[e].p_i), self.edges[e].i) for e in ids])
-        ej = np.concatenate([np.full(len(self.edges[e].p_j), self.edges[e].j) for e in ids])
-        owner = np.concatenate([np.full(len(self.edges[e].p_i), n) for n, e in enumerate(ids)])
+        index = np.full(len(self.H), -1)  # node -> its place in ``act`` (-1: held)
+        index[act] = np.arange(len(act))
+        edges = [self.edges[e] for e in ids]
+        count = np.array([len(e.p_i) for e in edges])
+        pi = np.vstack([e.p_i for e in edges])
+        pj = np.vstack([e.p_j for e in edges])
+        ei = np.repeat([e.i for e in edges], count)
+        ej = np.repeat([e.j for e in edges], count)
+        owner = np.repeat(np.arange(len(ids)), count)
         scale = self.unit / (self.shape[1] / 2.0)  # canvas pixels per keyframe pixel
-        weight = np.concatenate([np.full(len(self.edges[e].p_i), 1.0 / (self.edges[e].sigma * scale))
-                                 for e in ids])[:, None]
-        nodes = np.array(sorted(set(ei.tolist()) | set(ej.tolist())), int)
-        slot = {int(k): n for n, k in enumerate(nodes)}
-        si, sj = np.array([slot[k] for k in ei]), np.array([slot[k] for k in ej])
-        moving = np.array([slot[int(k)] for k in act])
+        weight = np.repeat([1.0 / (e.sigma * scale) for e in edges], count)[:, None]
+        nodes = np.unique(np.concatenate([ei, ej, act]))
+        si, sj = np.searchsorted(nodes, ei), np.searchsorted(nodes, ej)
+        moving = np.searchsorted(nodes, act)
         H0, centres = np.stack([self.H[k] for k in act]), self._centres(act)
         d = self.dof
 
@@ -261,8 +304,8 @@ class PoseGraph:
         # per side of the edges (i: +, j: -), the points whose node moves, and that node's parameter columns
         sides = []
         for which, pts, sign in ((ei, pi, 1.0), (ej, pj, -1.0)):
-            r = np.nonzero(np.array([k in index for k in which.tolist()], bool))[0]
-            n = np.array([index[k] for k in which[r].tolist()], int)
+            r = np.nonzero(index[which] >= 0)[0]
+            n = index[which[r]]
             q = np.concatenate([pts[r], np.ones((len(r), 1))], axis=1)
             if self.model == "level":  # the point in the level canvas before the correction
                 q = np.einsum("nij,nj->ni", self.S @ H0[n], q)
