@@ -312,35 +312,35 @@ class PoseGraph:
                 q = q[:, :2] / q[:, 2:]
             else:  # the point in its keyframe's normalised pixels, and what maps the corrected one to the canvas
                 q = q @ self.N.T
-            A = self.S @ H0[n] @ self.Ninv
-            sides.append((r, n, q, A, sign * weight[r, 0]))
+            sides.append((r, n, q, sign * weight[r, 0]))
+        A = self.S @ H0 @ self.Ninv  # per moving node: what maps its corrected normalised pixels to the canvas
         n_rows = 2 * len(pi) + (0 if self.model == "level" else 4 * len(act)) + 2 * n_metric
         n_cols = nv + (2 if metric else 0)
         prior_J = None
         if self.model != "level":  # the prior rows: 4 per active node, constant derivatives
-            rows_p = 2 * len(pi) + np.arange(4 * len(act))
-            cols_p = np.arange(len(act))[:, None, None] * d + np.array([[0, 4], [1, 3], [6, 6], [7, 7]])[None]
-            vals_p = np.tile(np.array([[1.0, -1.0], [1.0, 1.0], [10.0, 0.0], [10.0, 0.0]]), (len(act), 1)) \
-                / self.warp_sigma
-            prior_J = (np.repeat(rows_p, 2), cols_p.reshape(-1, 2).ravel(), vals_p.ravel())
+            row, col = np.array([0, 0, 1, 1, 2, 3]), np.array([0, 4, 1, 3, 6, 7])  # a node's entries
+            at = np.arange(len(act))[:, None]
+            prior_J = ((2 * len(pi) + 4 * at + row).ravel(), (d * at + col).ravel(),
+                       np.tile(np.array([1.0, -1.0, 1.0, 1.0, 10.0, 10.0]) / self.warp_sigma, len(act)))
+
+        structure: list[np.ndarray] = []  # the Jacobian's CSR indices and its entries' order in them (fixed)
 
         def jacobian(x: np.ndarray) -> csr_matrix:
             v = x[:nv].reshape(len(act), d)
             rows, cols, vals = [], [], []
-            for r, n, q, A, w in sides:
+            if self.model != "level":
+                C = np.zeros((len(act), 3, 3))
+                C[:, 0, :], C[:, 1, :], C[:, 2, :2] = v[:, 0:3], v[:, 3:6], v[:, 6:8]
+                AC = A @ (C + np.eye(3))
+            for r, n, q, w in sides:
                 J = np.zeros((len(r), 2, d))
                 if self.model == "level":  # canvas = s (q - centre) + centre + t: linear in the parameters
                     J[:, :, 0] = q - centres[n]
                     J[:, 0, 1] = J[:, 1, 2] = self.unit
                 else:  # canvas = proj(A (I + V) q): the projection's derivative, through A, times dV q
-                    C = np.zeros((len(r), 3, 3))
-                    C[:, 0, :], C[:, 1, :], C[:, 2, :2] = v[n, 0:3], v[n, 3:6], v[n, 6:8]
-                    C += np.eye(3)
-                    y = np.einsum("nij,njk,nk->ni", A, C, q)
-                    P = np.zeros((len(r), 2, 3))
-                    P[:, 0, 0] = P[:, 1, 1] = 1.0 / y[:, 2]
-                    P[:, :, 2] = -y[:, :2] / y[:, 2:] ** 2
-                    PA = np.einsum("nij,njk->nik", P, A)
+                    y = np.einsum("nij,nj->ni", AC[n], q)
+                    An = A[n]  # the projection's derivative (rows 1/y2, 0, -y0/y2^2 and 0, 1/y2, -y1/y2^2) times A
+                    PA = (An[:, :2, :] - (y[:, :2] / y[:, 2:])[:, :, None] * An[:, 2:3, :]) / y[:, 2, None, None]
                     J[:, :, 0:3] = PA[:, :, 0:1] * q[:, None, :]
                     J[:, :, 3:6] = PA[:, :, 1:2] * q[:, None, :]
                     J[:, :, 6:8] = PA[:, :, 2:3] * q[:, None, :2]
@@ -368,7 +368,12 @@ class PoseGraph:
                     g = ((self._metric(every, tilt + dt) - self._metric(every, tilt - dt)) / (2 * eps)).ravel()
                     rows.append(first + np.arange(2 * n_metric)), cols.append(np.full(2 * n_metric, nv + c))
                     vals.append(g)
-            return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(n_rows, n_cols)).tocsr()
+            values = np.concatenate(vals)
+            if not structure:  # no entry repeats a (row, column): the first call's order holds for every call
+                order = coo_matrix((np.arange(1.0, len(values) + 1), (np.concatenate(rows), np.concatenate(cols))),
+                                   shape=(n_rows, n_cols)).tocsr()
+                assert order.nnz == len(values)
+                structure.extend([order.data.astype(int) - 1, order.indices, order.indptr])
+            return csr_matrix((values[structure[0]], structure[1], structure[2]), shape=(n_rows, n_cols))
 
         return residuals, jacobian, owner
