@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
 
 from stages.capture.simulate import Flight, FlightConfig
 from stages.geometry import frame_corners, intrinsics
@@ -56,18 +57,24 @@ def crossing_error(g: PoseGraph, truth: list[np.ndarray]) -> float:
     return float(np.linalg.norm(apply(a, c) - apply(b, c), axis=1).max())
 
 
+def drifted_chain(model: str, rng, truth: list[np.ndarray]) -> PoseGraph:
+    """The ``truth`` keyframes as a chain that drifts, each registration a little off, and its edges."""
+    drift = shifted(0.8, -0.5, 0.05 if model == "homography" else 0.0)
+    placed = [np.linalg.matrix_power(drift, k) @ H for k, H in enumerate(truth)]  # the chain drifts away
+    g = PoseGraph(np.eye(3), SHAPE, model)
+    for H in placed:
+        g.add_node(H)
+    for k in range(1, len(truth)):
+        g.add_edge(edge(placed, k - 1, k, "next", 0.1, rng))  # what the chain measured: consistent with it
+    return g
+
+
 @pytest.mark.parametrize("model", ["homography", "level"])
 def test_a_loop_edge_pulls_a_drifted_chain_back_onto_the_truth(model):
     rng = np.random.default_rng(1)
     truth = ring()
     n = len(truth)
-    drift = shifted(0.8, -0.5, 0.05 if model == "homography" else 0.0)  # each registration a little off
-    placed = [np.linalg.matrix_power(drift, k) @ H for k, H in enumerate(truth)]  # the chain drifts away
-    g = PoseGraph(np.eye(3), SHAPE, model)
-    for H in placed:
-        g.add_node(H)
-    for k in range(1, n):
-        g.add_edge(edge(placed, k - 1, k, "next", 0.1, rng))  # what the chain measured: consistent with it
+    g = drifted_chain(model, rng, truth)
     before, gap_before = worst_corner_error(g, truth), crossing_error(g, truth)
     g.add_edge(edge(truth, 0, n - 1, "loop", 0.1, rng))      # the revisit sees the truth
     report = g.solve(list(range(n)))
@@ -76,6 +83,28 @@ def test_a_loop_edge_pulls_a_drifted_chain_back_onto_the_truth(model):
     assert after < 0.6 * before, (before, after)                        # and the map as a whole is nearer
     assert np.allclose(g.H[0], truth[0])                        # the first keyframe holds the map
     assert report.rejected == 0 and max(report.moved.values()) > 5
+
+
+@pytest.mark.parametrize("model", ["homography", "level"])
+def test_a_solve_reaches_the_least_squares_optimum_in_a_few_steps(model):
+    """The graph's Levenberg-Marquardt ends where MINPACK's (scipy's ``lm``, dense, run to tight tolerances on
+    the same residuals) ends, within a thousandth of a pixel at every corner, and in a handful of evaluations."""
+    rng = np.random.default_rng(4)
+    truth = ring(16)
+    n = len(truth)
+    g = drifted_chain(model, rng, truth)
+    g.add_edge(edge(truth, 0, n - 1, "loop", 0.1, rng))
+    act = np.arange(1, n)
+    residuals, jacobian, _ = g.problem(act, list(range(len(g.edges))))
+    optimum = least_squares(residuals, np.zeros(g.dof * len(act)), jac=lambda x: jacobian(x).toarray(),
+                            method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    H0 = np.stack([g.H[k] for k in act])
+    best = g._posed(act, optimum.x, H0, g._centres(act))
+    report = g.solve(list(range(n)))
+    assert report.evaluations <= 8, report.evaluations
+    c = frame_corners(SHAPE)
+    gap = max(float(np.linalg.norm(apply(g.H[k], c) - apply(H / H[2, 2], c), axis=1).max()) for k, H in zip(act, best))
+    assert gap < 1e-3, gap
 
 
 @pytest.mark.parametrize("model", ["homography", "level", "plane"])
