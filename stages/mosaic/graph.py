@@ -105,6 +105,22 @@ def levenberg_marquardt(residuals: Callable[[np.ndarray], np.ndarray], jacobian:
     return x, r, evaluations
 
 
+def _corners(H: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Points ``c`` (k x 2) through each of homographies ``H`` (m x 3 x 3): m x k x 2."""
+    r = np.einsum("mij,kj->mki", H, np.column_stack([c, np.ones(len(c))]))
+    return r[..., :2] / r[..., 2:]
+
+
+def _medians(values: np.ndarray, group: np.ndarray, n: int) -> list[float]:
+    """The median of ``values`` in each of groups 0..n-1 (``group``: each value's; nan for an empty group)."""
+    order = np.lexsort((values, group))
+    v = np.append(values[order], np.nan)
+    start = np.searchsorted(group[order], np.arange(n))
+    count = np.bincount(group, minlength=n)
+    lo, hi = np.where(count > 0, start + (count - 1) // 2, len(values)), start + count // 2
+    return ((v[lo] + v[np.where(count > 0, hi, len(values))]) / 2).tolist()
+
+
 def _rotation(tilt: np.ndarray) -> np.ndarray:
     """The rotation of rotation vector (tilt x, tilt y, 0) (Rodrigues' formula)."""
     w = np.array([tilt[0], tilt[1], 0.0])
@@ -207,13 +223,12 @@ class PoseGraph:
         new = self._posed(act, x, H0, self._centres(act))
         if self.K is not None:
             self.tilt = x[self.dof * len(act):].copy()
-        moved = {}
+        new = new / new[:, 2:, 2:]
         c = frame_corners(self.shape)
+        shift = np.linalg.norm(_corners(self.S @ new, c) - _corners(self.S @ H0, c), axis=2).max(axis=1)
         for k, H in zip(act.tolist(), new):
-            H = H / H[2, 2]
-            moved[k] = float(np.linalg.norm(_apply(self.S @ H, c) - _apply(self.S @ self.H[k], c), axis=1).max())
             self.H[k] = H
-        return SolveReport(moved, rejected, evaluations)
+        return SolveReport(dict(zip(act.tolist(), shift.tolist())), rejected, evaluations)
 
     def _metric(self, T: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """Per placement ``T`` (m x 3 x 3, frame pixels -> frame-0 pixels): how far the view it implies of the
@@ -228,7 +243,7 @@ class PoseGraph:
 
     def _centres(self, act: np.ndarray) -> np.ndarray:
         h, w = self.shape
-        return np.array([_apply(self.S @ self.H[k], np.array([[w / 2, h / 2]]))[0] for k in act])
+        return _corners(self.S @ np.stack([self.H[k] for k in act]), np.array([[w / 2, h / 2]]))[:, 0]
 
     def _drop(self, e: int) -> None:
         edge = self.edges[e]
@@ -242,9 +257,7 @@ class PoseGraph:
             x0 = np.concatenate([x0, self.tilt])
         x, fun, evaluations = self._minimise(residuals, jacobian, x0, max_nfev)
         r = np.linalg.norm(fun[:2 * len(owner)].reshape(-1, 2), axis=1)
-        starts = np.searchsorted(owner, np.arange(len(ids) + 1))  # each edge's points are contiguous
-        per_edge = [float(np.median(r[a:b])) for a, b in zip(starts[:-1], starts[1:])]
-        return x, evaluations, per_edge
+        return x, evaluations, _medians(r, owner, len(ids))
 
     def _minimise(self, residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], csr_matrix],
                   x0: np.ndarray, max_nfev: int) -> tuple[np.ndarray, np.ndarray, int]:
