@@ -147,7 +147,7 @@ def recording_rows(path: str) -> list[str]:
     finally:
         PoseGraph.solve = solve  # type: ignore[method-assign]
     a = np.array(rows)
-    return [f"{len(rows)} solves of {int(a[:, 0].min())}-{int(a[:, 0].max())} keyframes "
+    return [f"{len(rows)} solves, each moving {int(a[:, 0].min())}-{int(a[:, 0].max())} keyframes "
             f"(load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", "",
             "| solver | CPU ms per solve, mean | p50 | max | total s | evaluations, mean |", "|---|---|---|---|---|---|",
             *(f"| {name} | {1000 * a[:, c].mean():.1f} | {1000 * np.median(a[:, c]):.1f} | {1000 * a[:, c].max():.1f} "
