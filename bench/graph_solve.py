@@ -150,8 +150,9 @@ def recording_rows(path: str) -> list[str]:
     return [f"{len(rows)} solves, each moving {int(a[:, 0].min())}-{int(a[:, 0].max())} keyframes "
             f"(load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", "",
             "| solver | CPU ms per solve, mean | p50 | max | total s | evaluations, mean |", "|---|---|---|---|---|---|",
-            *(f"| {name} | {1000 * a[:, c].mean():.1f} | {1000 * np.median(a[:, c]):.1f} | {1000 * a[:, c].max():.1f} "
-              f"| {a[:, c].sum():.2f} | {a[:, c + 2].mean():.1f} |" for name, c in (("trf + lsmr", 1), ("lm", 2))),
+            *(f"| {name} | {1000 * a[:, c].mean():.1f} | {1000 * np.median(a[:, c]):.1f} | "
+              f"{1000 * a[:, c].max():.1f} | {a[:, c].sum():.2f} | {a[:, c + 2].mean():.1f} |"
+              for name, c in (("trf + lsmr", 1), ("lm", 2))),
             "", f"largest corner difference between the two solutions of one solve: {a[:, 5].max():.4f} canvas px "
             f"(median {np.median(a[:, 5]):.4f})"]
 

@@ -26,11 +26,12 @@ squares") with Marquardt's 1963 scaling ("An algorithm for least-squares estimat
 parameters"): each step solves (J^T J + lambda diag(J^T J)) delta = -J^T r directly, a sparse LU of the
 block-banded normal equations (a keyframe's block touches its neighbours' and a loop's), lambda divided by
 10 after a step that lowers the cost and multiplied by 10 after one that does not. The Jacobian is sparse
-and analytic but for the metric rows' central differences; no threads (BLAS is pinned to one), no
-randomness; the problem is nearly linear, so a solve takes a handful of steps. Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
-rightly many of its own sigmas off, and a Huber or Cauchy loss would discount exactly the edges that
-matter. After a solve, the loop edge whose median residual is worst, if beyond ``reject`` sigmas, is
-dropped and the solve repeated, so one wrong edge cannot keep the map bent.
+and analytic but for the metric rows' central differences; no threads (SuperLU runs on the caller's), no
+randomness; the problem is nearly linear, so a solve takes a handful of steps. Robustness is by rejection
+rather than an M-estimator: a loop closed after a long drift is rightly many of its own sigmas off, and a
+Huber or Cauchy loss would discount exactly the edges that matter. After a solve, the loop edge whose median
+residual is worst, if beyond ``reject`` sigmas, is dropped and the solve repeated, so one wrong edge cannot
+keep the map bent.
 
 After the graph formulation of Lu & Milios 1997 ("Globally consistent range scan alignment for environment
 mapping"), solved incrementally over the affected part only as in Kaess et al. 2012 ("iSAM2: incremental
