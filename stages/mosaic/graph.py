@@ -20,13 +20,18 @@ tilt R0 in frame 0, T^-1 K R0 = K [r1 r2 t] with r1, r2 orthonormal (Zhang 2000,
 for camera calibration"; Triggs 1998, "Autocalibration from planar scenes"). Two residuals per frame, over
 every keyframe and every frame placed on one (``add_view``), in units of ``metric_sigma``: the cosine
 between the columns and the relative difference of their lengths; the tilt (2 parameters) is solved with
-the nodes. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) with a
-trust-region method and a sparse Jacobian, analytic but for the metric rows' central differences (scipy's ``least_squares``, ``trf`` + ``lsmr``: no
-threads, no randomness; each evaluation is one pass over the points, where finite differences took one per
-parameter group). Robustness is by rejection rather than an M-estimator: a loop closed after a long drift is
-rightly many of its own sigmas off, and a Huber or Cauchy loss would discount exactly the edges that
-matter. After a solve, the loop edge whose median residual is worst, if beyond ``reject`` sigmas, is
-dropped and the solve repeated, so one wrong edge cannot keep the map bent.
+the nodes. Each solve minimises the squared residuals (canvas pixels over each edge's sigma) by damped
+Gauss-Newton steps, Levenberg 1944 ("A method for the solution of certain non-linear problems in least
+squares") with Marquardt's 1963 scaling ("An algorithm for least-squares estimation of nonlinear
+parameters"): each step solves (J^T J + lambda diag(J^T J)) delta = -J^T r directly, a sparse LU of the
+block-banded normal equations (a keyframe's block touches its neighbours' and a loop's), lambda divided by
+10 after a step that lowers the cost and multiplied by 10 after one that does not. The Jacobian is sparse
+and analytic but for the metric rows' central differences; no threads (SuperLU runs on the caller's), no
+randomness; the problem is nearly linear, so a solve takes a handful of steps. Robustness is by rejection
+rather than an M-estimator: a loop closed after a long drift is rightly many of its own sigmas off, and a
+Huber or Cauchy loss would discount exactly the edges that matter. After a solve, the loop edge whose median
+residual is worst, if beyond ``reject`` sigmas, is dropped and the solve repeated, so one wrong edge cannot
+keep the map bent.
 
 After the graph formulation of Lu & Milios 1997 ("Globally consistent range scan alignment for environment
 mapping"), solved incrementally over the affected part only as in Kaess et al. 2012 ("iSAM2: incremental
@@ -38,8 +43,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix, diags
+from scipy.sparse.linalg import splu
 
 from stages.geometry import frame_corners
 
@@ -66,6 +71,55 @@ def _apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     q = np.concatenate([p, np.ones((len(p), 1))], axis=1)
     r = np.einsum("...ij,...j->...i", H, q)
     return r[:, :2] / r[:, 2:]
+
+
+def levenberg_marquardt(residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], csr_matrix],
+                        x0: np.ndarray, max_evaluations: int = 30, xtol: float = 1e-8, lam: float = 1e-4
+                        ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Minimise |residuals(x)|^2 from ``x0`` (Levenberg 1944, Marquardt 1963): per step the damped normal
+    equations (J^T J + lam D) delta = -J^T r, D the diagonal of J^T J (floored, so a parameter that no row
+    sees stays where it is), solved by a sparse LU; a step is taken if it lowers the cost (then lam / 10),
+    else lam * 10 and the step is solved again. Stops when a step would move no parameter by more than
+    ``xtol`` (the graph's parameters are in frame half widths: 1e-8 is ~1e-6 px), or after ``max_evaluations``
+    residual evaluations. Returns x, its residuals and the evaluations."""
+    x = np.asarray(x0, float).copy()
+    r = residuals(x)
+    cost, evaluations = float(r @ r), 1
+    while evaluations < max_evaluations:
+        J = jacobian(x)
+        A = (J.T @ J).tocsc()
+        g = J.T @ r
+        D = A.diagonal()
+        D = np.maximum(D, 1e-12 * max(float(D.max()), 1.0))
+        while evaluations < max_evaluations:
+            delta = splu((A + diags(lam * D)).tocsc(), permc_spec="MMD_AT_PLUS_A").solve(-g)
+            if np.abs(delta).max() <= xtol:
+                return x, r, evaluations
+            trial = x + delta
+            r_new = residuals(trial)
+            evaluations += 1
+            new = float(r_new @ r_new)
+            if np.isfinite(new) and new < cost:
+                x, r, cost, lam = trial, r_new, new, max(lam / 10, 1e-12)
+                break
+            lam *= 10
+    return x, r, evaluations
+
+
+def _corners(H: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Points ``c`` (k x 2) through each of homographies ``H`` (m x 3 x 3): m x k x 2."""
+    r = np.einsum("mij,kj->mki", H, np.column_stack([c, np.ones(len(c))]))
+    return r[..., :2] / r[..., 2:]
+
+
+def _medians(values: np.ndarray, group: np.ndarray, n: int) -> list[float]:
+    """The median of ``values`` in each of groups 0..n-1 (``group``: each value's; nan for an empty group)."""
+    order = np.lexsort((values, group))
+    v = np.append(values[order], np.nan)
+    start = np.searchsorted(group[order], np.arange(n))
+    count = np.bincount(group, minlength=n)
+    lo, hi = np.where(count > 0, start + (count - 1) // 2, len(values)), start + count // 2
+    return ((v[lo] + v[np.where(count > 0, hi, len(values))]) / 2).tolist()
 
 
 def _rotation(tilt: np.ndarray) -> np.ndarray:
@@ -170,13 +224,12 @@ class PoseGraph:
         new = self._posed(act, x, H0, self._centres(act))
         if self.K is not None:
             self.tilt = x[self.dof * len(act):].copy()
-        moved = {}
+        new = new / new[:, 2:, 2:]
         c = frame_corners(self.shape)
+        shift = np.linalg.norm(_corners(self.S @ new, c) - _corners(self.S @ H0, c), axis=2).max(axis=1)
         for k, H in zip(act.tolist(), new):
-            H = H / H[2, 2]
-            moved[k] = float(np.linalg.norm(_apply(self.S @ H, c) - _apply(self.S @ self.H[k], c), axis=1).max())
             self.H[k] = H
-        return SolveReport(moved, rejected, evaluations)
+        return SolveReport(dict(zip(act.tolist(), shift.tolist())), rejected, evaluations)
 
     def _metric(self, T: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """Per placement ``T`` (m x 3 x 3, frame pixels -> frame-0 pixels): how far the view it implies of the
@@ -191,7 +244,7 @@ class PoseGraph:
 
     def _centres(self, act: np.ndarray) -> np.ndarray:
         h, w = self.shape
-        return np.array([_apply(self.S @ self.H[k], np.array([[w / 2, h / 2]]))[0] for k in act])
+        return _corners(self.S @ np.stack([self.H[k] for k in act]), np.array([[w / 2, h / 2]]))[:, 0]
 
     def _drop(self, e: int) -> None:
         edge = self.edges[e]
@@ -203,29 +256,33 @@ class PoseGraph:
         x0 = np.zeros(self.dof * len(act))
         if self.K is not None:
             x0 = np.concatenate([x0, self.tilt])
-        res = least_squares(residuals, x0, jac=jacobian, method="trf", tr_solver="lsmr",
-                            max_nfev=max_nfev, x_scale=1.0, xtol=1e-10, ftol=1e-10)
-        r = np.linalg.norm(res.fun[:2 * len(owner)].reshape(-1, 2), axis=1)
-        per_edge = [float(np.median(r[owner == n])) for n in range(len(ids))]
-        return res.x, int(res.nfev), per_edge
+        x, fun, evaluations = self._minimise(residuals, jacobian, x0, max_nfev)
+        r = np.linalg.norm(fun[:2 * len(owner)].reshape(-1, 2), axis=1)
+        return x, evaluations, _medians(r, owner, len(ids))
+
+    def _minimise(self, residuals: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], csr_matrix],
+                  x0: np.ndarray, max_nfev: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """The solver of one solve: x, its residuals and the evaluations it took."""
+        return levenberg_marquardt(residuals, jacobian, x0, max_nfev)
 
     def problem(self, act: np.ndarray, ids: list[int]) -> tuple[Callable[[np.ndarray], np.ndarray],
                                                                   Callable[[np.ndarray], csr_matrix], np.ndarray]:
         """The least-squares problem of moving nodes ``act`` against edges ``ids``: residuals(x), their
         Jacobian(x) (sparse, analytic) and each point's edge (an index into ``ids``)."""
-        index = {int(k): n for n, k in enumerate(act)}
-        pi = np.vstack([self.edges[e].p_i for e in ids])
-        pj = np.vstack([self.edges[e].p_j for e in ids])
-        ei = np.concatenate([np.full(len(self.edges[e].p_i), self.edges[e].i) for e in ids])
-        ej = np.concatenate([np.full(len(self.edges[e].p_j), self.edges[e].j) for e in ids])
-        owner = np.concatenate([np.full(len(self.edges[e].p_i), n) for n, e in enumerate(ids)])
+        index = np.full(len(self.H), -1)  # node -> its place in ``act`` (-1: held)
+        index[act] = np.arange(len(act))
+        edges = [self.edges[e] for e in ids]
+        count = np.array([len(e.p_i) for e in edges])
+        pi = np.vstack([e.p_i for e in edges])
+        pj = np.vstack([e.p_j for e in edges])
+        ei = np.repeat([e.i for e in edges], count)
+        ej = np.repeat([e.j for e in edges], count)
+        owner = np.repeat(np.arange(len(ids)), count)
         scale = self.unit / (self.shape[1] / 2.0)  # canvas pixels per keyframe pixel
-        weight = np.concatenate([np.full(len(self.edges[e].p_i), 1.0 / (self.edges[e].sigma * scale))
-                                 for e in ids])[:, None]
-        nodes = np.array(sorted(set(ei.tolist()) | set(ej.tolist())), int)
-        slot = {int(k): n for n, k in enumerate(nodes)}
-        si, sj = np.array([slot[k] for k in ei]), np.array([slot[k] for k in ej])
-        moving = np.array([slot[int(k)] for k in act])
+        weight = np.repeat([1.0 / (e.sigma * scale) for e in edges], count)[:, None]
+        nodes = np.unique(np.concatenate([ei, ej, act]))
+        si, sj = np.searchsorted(nodes, ei), np.searchsorted(nodes, ej)
+        moving = np.searchsorted(nodes, act)
         H0, centres = np.stack([self.H[k] for k in act]), self._centres(act)
         d = self.dof
 
@@ -261,43 +318,43 @@ class PoseGraph:
         # per side of the edges (i: +, j: -), the points whose node moves, and that node's parameter columns
         sides = []
         for which, pts, sign in ((ei, pi, 1.0), (ej, pj, -1.0)):
-            r = np.nonzero(np.array([k in index for k in which.tolist()], bool))[0]
-            n = np.array([index[k] for k in which[r].tolist()], int)
+            r = np.nonzero(index[which] >= 0)[0]
+            n = index[which[r]]
             q = np.concatenate([pts[r], np.ones((len(r), 1))], axis=1)
             if self.model == "level":  # the point in the level canvas before the correction
                 q = np.einsum("nij,nj->ni", self.S @ H0[n], q)
                 q = q[:, :2] / q[:, 2:]
             else:  # the point in its keyframe's normalised pixels, and what maps the corrected one to the canvas
                 q = q @ self.N.T
-            A = self.S @ H0[n] @ self.Ninv
-            sides.append((r, n, q, A, sign * weight[r, 0]))
+            sides.append((r, n, q, sign * weight[r, 0]))
+        A = self.S @ H0 @ self.Ninv  # per moving node: what maps its corrected normalised pixels to the canvas
         n_rows = 2 * len(pi) + (0 if self.model == "level" else 4 * len(act)) + 2 * n_metric
         n_cols = nv + (2 if metric else 0)
         prior_J = None
         if self.model != "level":  # the prior rows: 4 per active node, constant derivatives
-            rows_p = 2 * len(pi) + np.arange(4 * len(act))
-            cols_p = np.arange(len(act))[:, None, None] * d + np.array([[0, 4], [1, 3], [6, 6], [7, 7]])[None]
-            vals_p = np.tile(np.array([[1.0, -1.0], [1.0, 1.0], [10.0, 0.0], [10.0, 0.0]]), (len(act), 1)) \
-                / self.warp_sigma
-            prior_J = (np.repeat(rows_p, 2), cols_p.reshape(-1, 2).ravel(), vals_p.ravel())
+            row, col = np.array([0, 0, 1, 1, 2, 3]), np.array([0, 4, 1, 3, 6, 7])  # a node's entries
+            at = np.arange(len(act))[:, None]
+            prior_J = ((2 * len(pi) + 4 * at + row).ravel(), (d * at + col).ravel(),
+                       np.tile(np.array([1.0, -1.0, 1.0, 1.0, 10.0, 10.0]) / self.warp_sigma, len(act)))
+
+        structure: list[np.ndarray] = []  # the Jacobian's CSR indices and its entries' order in them (fixed)
 
         def jacobian(x: np.ndarray) -> csr_matrix:
             v = x[:nv].reshape(len(act), d)
             rows, cols, vals = [], [], []
-            for r, n, q, A, w in sides:
+            if self.model != "level":
+                C = np.zeros((len(act), 3, 3))
+                C[:, 0, :], C[:, 1, :], C[:, 2, :2] = v[:, 0:3], v[:, 3:6], v[:, 6:8]
+                AC = A @ (C + np.eye(3))
+            for r, n, q, w in sides:
                 J = np.zeros((len(r), 2, d))
                 if self.model == "level":  # canvas = s (q - centre) + centre + t: linear in the parameters
                     J[:, :, 0] = q - centres[n]
                     J[:, 0, 1] = J[:, 1, 2] = self.unit
                 else:  # canvas = proj(A (I + V) q): the projection's derivative, through A, times dV q
-                    C = np.zeros((len(r), 3, 3))
-                    C[:, 0, :], C[:, 1, :], C[:, 2, :2] = v[n, 0:3], v[n, 3:6], v[n, 6:8]
-                    C += np.eye(3)
-                    y = np.einsum("nij,njk,nk->ni", A, C, q)
-                    P = np.zeros((len(r), 2, 3))
-                    P[:, 0, 0] = P[:, 1, 1] = 1.0 / y[:, 2]
-                    P[:, :, 2] = -y[:, :2] / y[:, 2:] ** 2
-                    PA = np.einsum("nij,njk->nik", P, A)
+                    y = np.einsum("nij,nj->ni", AC[n], q)
+                    An = A[n]  # the projection's derivative (rows 1/y2, 0, -y0/y2^2 and 0, 1/y2, -y1/y2^2) times A
+                    PA = (An[:, :2, :] - (y[:, :2] / y[:, 2:])[:, :, None] * An[:, 2:3, :]) / y[:, 2, None, None]
                     J[:, :, 0:3] = PA[:, :, 0:1] * q[:, None, :]
                     J[:, :, 3:6] = PA[:, :, 1:2] * q[:, None, :]
                     J[:, :, 6:8] = PA[:, :, 2:3] * q[:, None, :2]
@@ -325,7 +382,12 @@ class PoseGraph:
                     g = ((self._metric(every, tilt + dt) - self._metric(every, tilt - dt)) / (2 * eps)).ravel()
                     rows.append(first + np.arange(2 * n_metric)), cols.append(np.full(2 * n_metric, nv + c))
                     vals.append(g)
-            return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(n_rows, n_cols)).tocsr()
+            values = np.concatenate(vals)
+            if not structure:  # no entry repeats a (row, column): the first call's order holds for every call
+                order = coo_matrix((np.arange(1.0, len(values) + 1), (np.concatenate(rows), np.concatenate(cols))),
+                                   shape=(n_rows, n_cols)).tocsr()
+                assert order.nnz == len(values)
+                structure.extend([order.data.astype(int) - 1, order.indices, order.indptr])
+            return csr_matrix((values[structure[0]], structure[1], structure[2]), shape=(n_rows, n_cols))
 
         return residuals, jacobian, owner
