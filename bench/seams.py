@@ -5,9 +5,9 @@ ground, along the flight line (photos next to each other in the sequence) and ac
 whose placements overlap by at least ``--min-overlap`` of a photo, photo j is warped into photo i's full-resolution
 pixels by the two placements, SIFT keypoints (Lowe 2004) are matched between i and the warped j inside their
 overlap (Lowe's ratio test, then only matches within ``--radius`` px of each other: farther ones are wrong
-matches, not the seam), and the seam is the median distance of the matched points. Flight lines are cut where
-the direction from one photo's centre to the next turns by more than 90 degrees. Prints markdown and writes
-bench/results/seams.md.
+matches, not the seam), and the seam is the median distance of the matched points. A photo whose step from
+the one before turns more than 60 degrees from its line's first step starts a new flight line. Prints
+markdown and writes bench/results/seams.md.
 
 Usage: .venv/bin/python bench/seams.py [--images DIR] [--from OUT] [--scale S] [--out FILE]
 """
@@ -49,17 +49,19 @@ def placements(out: Path, files: list[Path]) -> dict[int, np.ndarray]:
 
 
 def flight_lines(H: dict[int, np.ndarray], shape: tuple[int, int]) -> dict[int, int]:
-    """Each photo's flight line (0, 1, ...): a new line where the direction of travel turns by more than 90 deg."""
+    """Each photo's flight line (0, 1, ...): a photo whose step from the one before turns more than 60 degrees
+    from its line's direction (the line's first step) starts a new line."""
     h, w = shape
     order = sorted(H)
     c = {n: (H[n] @ np.array([w / 2, h / 2, 1.0]))[:2] / (H[n] @ np.array([w / 2, h / 2, 1.0]))[2] for n in order}
-    line, out, prev = 0, {order[0]: 0}, None
+    line, out, heading = 0, {order[0]: 0}, None
     for a, b in zip(order, order[1:]):
         step = c[b] - c[a]
-        if prev is not None and float(step @ prev) < 0:
-            line += 1
+        if heading is None:
+            heading = step
+        elif float(step @ heading) < 0.5 * np.linalg.norm(step) * np.linalg.norm(heading):
+            line, heading = line + 1, None
         out[b] = line
-        prev = step
     return out
 
 
