@@ -1,11 +1,13 @@
 """Seams of a survey mosaic at the photos' full resolution: how far apart two overlapping photos put the same
-ground, along the flight line (photos next to each other in the sequence) and across flight lines.
+ground, along a flight line (consecutive photos of one line), farther apart on one line, and across lines.
 
 ``flapstitch stitch`` places every photo (transforms.jsonl, in the pixels it worked at); for each pair of photos
 whose placements overlap by at least ``--min-overlap`` of a photo, photo j is warped into photo i's full-resolution
-pixels by the two placements, SIFT keypoints (Lowe 2004) are matched between i and the warped j inside their
+pixels by the two placements, SIFT keypoints (Lowe 2004; detected at ``--scale`` of full resolution: at full
+resolution forest yields few matches that pass the ratio test) are matched between i and the warped j inside their
 overlap (Lowe's ratio test, then only matches within ``--radius`` px of each other: farther ones are wrong
-matches, not the seam), and the seam is the median distance of the matched points. A photo whose step from
+matches, not the seam), and the seam is the median distance of the matched points (pairs with fewer than
+``--min-matches`` are not measured: forest at full resolution). A photo whose step from
 the one before turns more than 60 degrees from its line's first step starts a new flight line. Prints
 markdown and writes bench/results/seams.md.
 
@@ -88,9 +90,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--images", help="the survey's photos (default: ../shared/data's Brighton survey)")
     ap.add_argument("--from", dest="from_", help="an earlier `flapstitch stitch` output folder of these photos")
-    ap.add_argument("--scale", type=float, default=1.0, help="measure at this fraction of full resolution")
+    ap.add_argument("--scale", type=float, default=0.5,
+                    help="detect keypoints at this fraction of full resolution (seams are given in full-resolution px)")
     ap.add_argument("--min-overlap", type=float, default=0.15)
     ap.add_argument("--radius", type=float, default=40.0, help="full-resolution px: farther matches are wrong")
+    ap.add_argument("--min-matches", type=int, default=10, help="a pair with fewer matches is not measured")
     ap.add_argument("--limit", type=int, default=0, help="only the first N photos (a smoke run)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "seams.md"))
     a = ap.parse_args()
@@ -132,16 +136,18 @@ def main() -> None:
             if overlap_fraction(M, shape) < a.min_overlap:
                 continue
             d, n = seam(grey[i], grey[j], M, a.radius * s)
-            kind = "along" if j == i + 1 else ("across" if lines[i] != lines[j] else "same line")
+            kind = "across" if lines[i] != lines[j] else ("along" if j == i + 1 else "same line")
             rows.append((i, j, kind, d / s, n))
             print(f"{files[i].name} {files[j].name} {kind}: {d / s:.2f} px ({n} matches)", file=sys.stderr)
     table = ["| photos | kind | seam px (full resolution) | matches |", "|---|---|---|---|"]
     table += [f"| {files[i].name} / {files[j].name} | {k} | {d:.2f} | {n} |" for i, j, k, d, n in rows]
-    summary = ["| seams | pairs | median px | worst px |", "|---|---|---|---|"]
+    summary = ["| seams | pairs measured | median px | worst px | pairs with too few matches |", "|---|---|---|---|---|"]
     for kind in ("along", "same line", "across"):
-        v = np.array([d for _, _, k, d, _ in rows if k == kind and np.isfinite(d)])
-        if len(v):
-            summary.append(f"| {kind} | {len(v)} | {np.median(v):.2f} | {v.max():.2f} |")
+        v = np.array([d for _, _, k, d, n in rows if k == kind and n >= a.min_matches])
+        few = sum(1 for _, _, k, _, n in rows if k == kind and n < a.min_matches)
+        if len(v) or few:
+            summary.append(f"| {kind} | {len(v)} | {np.median(v) if len(v) else float('nan'):.2f} | "
+                           f"{v.max() if len(v) else float('nan'):.2f} | {few} |")
     text = "\n".join(summary + [""] + table)
     print(text)
     head = (f"# Survey seams at full resolution (bench/seams.py)\n\n{len(H)} of {len(files)} photos placed "
