@@ -11,6 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	$(BIN)/python -m stages.register.blockmatch  # compile the block-matching kernels into numba's cache
+	$(BIN)/python -c 'from stages.mosaic import canvas; canvas.warm_up()'  # and the canvas's tile kernel
 	touch $(STAMP)
 
 demo: $(STAMP)

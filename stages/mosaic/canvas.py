@@ -47,6 +47,11 @@ def _running_sums(d: np.ndarray) -> np.ndarray:
     return out
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) the tile kernel now, not at the first repaint."""
+    unpack_pixels(pack_pixels(np.zeros((2, 2, 1), np.uint8)), (2, 2, 1))
+
+
 def pack_weights(w: np.ndarray) -> bytes:
     """float16 weights, losslessly (zstd level 1: smooth ramps, ~130x)."""
     return _compressed(w.astype(np.float16).tobytes())

@@ -45,7 +45,7 @@ from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message, MosaicRevision
 from stages.geometry import grey, intrinsics, matrix_list
 from stages.imagemsg import from_array, image_of
-from stages.mosaic import blend, compare, loops
+from stages.mosaic import blend, canvas, compare, loops
 from stages.mosaic.blend import multiband
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
@@ -157,6 +157,7 @@ class MosaicStage(Stage):
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
         self.last_view: tuple[tuple, tuple[np.ndarray, np.ndarray], dict[RegisterConfig, Prepared]] | None = None
         warm_up(self.refine_cfg)
+        canvas.warm_up()
 
     @classmethod
     def memory(cls, params: MosaicParams) -> None:
