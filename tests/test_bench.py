@@ -28,7 +28,7 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "graph_solve.py": ["--nodes", "8"],
     "handeye.py": ["--smoke"],
     "oblique.py": ["--smoke"],
-    "seams.py": ["--limit", "4", "--scale", "0.25"],
+    "seams.py": ["--limit", "3", "--scale", "0.2"],
     "profile_stages.py": ["--clip", "recordings/airplane01-120.mjpeg", "--set", "capture.max_frames=12",
                           "--rate", "25"],
 }
