@@ -118,6 +118,9 @@ class Registration(Message, tag="flapstitch.Registration/1"):
     confidence: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.0
     search_points: float = 0.0
     rectifier: Matrix3 | None = None  # model attitude: the gyro's rectifier of frame seq (pixels -> level view)
+    # model attitude with an estimated mounting: frame 0's rectifier as the fit reads frame 0's log (frame 0 was
+    # registered before the fit; the mosaic levels the flight's placements with it). Absent otherwise.
+    first_rectifier: Matrix3 | msgspec.UnsetType = msgspec.UNSET
 
 
 class FusedFrame(Message, tag="flapstitch.FusedFrame/1"):

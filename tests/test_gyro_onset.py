@@ -11,13 +11,15 @@ import numpy as np
 import pytest
 
 from pipeline.testing import run_stage
-from stages.capture.simulate import Flight, imu_log
+from stages.capture.simulate import Flight, imu_log, quaternion
 from stages.capture.sources import synthetic
 from stages.capture.stage import CaptureStage
 from stages.denoise.stage import DenoiseStage
 from stages.fuse.stage import FuseStage
+from stages.mosaic.compare import corner_shift
 from stages.mosaic.stage import MosaicStage
-from stages.register.core import parse_rotation
+from stages.register.core import parse_rotation, rectifier
+from stages.register.globalmotion import apply, fit_least_squares
 from stages.register.stage import RegisterStage
 
 SOURCE = "synthetic:frames=48,seed=1,altitude=672,speed=288,legs=672/90/672/90,roll_deg=3,exposure_s=0.008"
@@ -37,9 +39,9 @@ def flight(tmp_path_factory) -> tuple[Flight, Path]:
     return f, folder
 
 
-def _placements(capture: dict, register: dict) -> tuple[list, list[np.ndarray]]:
+def _placements(capture: dict, register: dict, source: str = SOURCE) -> tuple[list, list[np.ndarray]]:
     """The registrations and every frame's placement as the mosaic published it when placing it."""
-    frames = run_stage(CaptureStage, dict(capture, source=SOURCE)).of("frame")
+    frames = run_stage(CaptureStage, dict(capture, source=source)).of("frame")
     den = run_stage(DenoiseStage, {}, [("frame", x) for x in frames])
     regs = run_stage(RegisterStage, register, den)
     fused = run_stage(FuseStage, {}, den + regs).of("frame")
@@ -97,3 +99,33 @@ def test_frames_before_the_mounting_is_adopted_are_registered_as_without_the_gyr
     assert len(before) >= ONSET
     for r in before:
         assert r.H == alone[r.seq].H and r.status == alone[r.seq].status, r.seq
+
+
+def test_an_estimated_mounting_levels_the_flight_from_its_adoption_on(tmp_path):
+    """The mounting estimated from the whole log: the frames before its adoption are placed by the chain, with
+    its tilt error; the first registration the fit reaches brings frame 0's attitude as the fit reads it, and
+    from then on every placement is the true level ground up to a scale and shift (the gyro holds it there),
+    not the chain's tilted plane (before frame 0's rectifier came with it: 5.0 px off a level placement)."""
+    source = SOURCE.replace("frames=48", "frames=80")
+    cfg, img = synthetic(source)
+    f = Flight(cfg, img)
+    t, q = imu_log(f, parse_rotation(MOUNT), "body_to_world", CLOCK_MS)
+    np.savetxt(tmp_path / "imu.csv", np.column_stack([t, q]), fmt=["%d"] + ["%.9f"] * 4, delimiter=",")
+    focal, shape = float(f.K[0, 0]), (cfg.height, cfg.width)
+    regs, placed = _placements({"attitude": str(tmp_path / "imu.csv")}, {"model": "attitude", "focal_px": focal},
+                               source)
+    gyro = [r for r in regs if r.model == "attitude"]
+    assert gyro, "the mounting was not adopted within 80 frames"
+    onset = gyro[0].seq
+    assert all(r.first_rectifier is msgspec.UNSET for r in regs if r.seq < onset)
+
+    def level(k: int) -> np.ndarray:
+        return rectifier(quaternion(f.pose(k / cfg.fps)[1]), focal, shape)
+    P0 = np.reshape(gyro[0].first_rectifier, (3, 3))
+    assert corner_shift(P0 / P0[2, 2], level(0), shape) < 0.5  # frame 0's attitude, read by the fit
+    grid = np.stack(np.meshgrid(np.linspace(0, shape[1], 5), np.linspace(0, shape[0], 5)), -1).reshape(-1, 2)
+    for k in range(onset, cfg.frames):
+        src = apply(level(k), grid)
+        dst = apply(level(0) @ np.linalg.inv(placed[0]) @ placed[k] @ np.linalg.inv(level(k)), src)
+        off = np.abs(apply(fit_least_squares("scale_translation", src, dst), src) - dst).max()
+        assert off < 0.5, (k, off)  # px in the level view: the placement is level

@@ -22,7 +22,10 @@ registration failed is not pasted; the next good frame is re-anchored against th
 Placements are in frame 0's pixels; the canvas sees them through ``S``. With the gyro (registrations that
 carry a rectifier) and ``frame=level``, ``S`` includes frame 0's rectifier: the mosaic is the ground as a
 level camera with the world's heading sees it, a map rather than frame 0's banked, pitched view; the graph
-then corrects keyframes by a scale and shift in that level map, the rotation staying the gyro's. Without the
+then corrects keyframes by a scale and shift in that level map, the rotation staying the gyro's. A gyro whose
+mounting the register stage estimates reaches the frames only from the fit's adoption on: the first registration
+it reaches brings frame 0's rectifier, that frame's placement is levelled to it (``_levelled``), and every later
+one is held level by the gyro (the canvas stays frame 0's pixels). Without the
 gyro and with ``focal_px``, the graph also holds every keyframe and every frame placed on one to a calibrated
 view of one ground plane (``stages.mosaic.graph``), which removes the chain's slow projective bend."""
 from __future__ import annotations
@@ -51,6 +54,7 @@ from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph, SolveReport
 from stages.register import horizon
+from stages.register.globalmotion import fit_least_squares
 from stages.register.core import (Prepared, RegisterConfig, held_top, motion_problem, overlap_fraction,
                                   placement_problem, prepare, register_pair, source_seed, warm_up)
 
@@ -222,12 +226,15 @@ class MosaicStage(Stage):
             yield "update", self._failed(seq, f.stamp_ns, f.source, f"registration failed: {why}")
             return
         H = H / H[2, 2]
-        correction = 0.0
+        before, correction = H, 0.0
         self.since_refine += 1
         p: MosaicParams = self.params
         constrained = reg.status == "ok" and reg.model == "attitude"
         if not self.placed and P is not None:
             self.P0 = P
+        elif constrained and self.P0 is None and reg.first_rectifier is not msgspec.UNSET and not anchored:
+            H, correction = self._levelled(H, P, np.asarray(reg.first_rectifier, np.float64).reshape(3, 3),
+                                           img.shape[:2])
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
         g = grey(img)
         cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
@@ -235,7 +242,7 @@ class MosaicStage(Stage):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
             refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
             if refined is not None:
-                correction = corner_shift(self.S @ H, self.S @ refined, img.shape[:2])
+                correction = corner_shift(self.S @ before, self.S @ refined, img.shape[:2])
                 H = refined
                 self.since_refine = 0
                 self.count("reanchored" if anchored else "refined")
@@ -367,7 +374,7 @@ class MosaicStage(Stage):
         if P is not None:
             if on == "keyframe" and self.key is not None and self.key[2] is not None:
                 fixed = (self.key[2] @ np.linalg.inv(self.key[1]) @ H, P)
-            elif on == "canvas" and self.P0 is not None:
+            elif self.P0 is not None:  # the canvas, or a keyframe without its own rectifier: frame 0's level view
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
@@ -381,6 +388,27 @@ class MosaicStage(Stage):
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
             return None
         return refined
+
+    def _levelled(self, H: np.ndarray, P: np.ndarray, P0: np.ndarray, shape: tuple[int, int]
+                  ) -> tuple[np.ndarray, float]:
+        """The first frame the gyro reaches after its mounting was estimated (frame 0's rectifier ``P0`` comes
+        with it): its placement ``H`` chained without the gyro holds the chain's tilt error, which the gyro
+        would then keep for the rest of the flight. It is replaced by the nearest placement the gyro allows,
+        ``P0^-1 A P`` with ``A`` the scale and translation (as model ``attitude`` fits them; least squares over
+        a grid of the frame's points) between the frame's level view and where ``H`` puts it in frame 0's. From
+        now on frame 0's level view is known (``P0``). Returns the placement and how far it moved the corners (canvas pixels)."""
+        assert self.S is not None
+        h, w = shape
+        grid = np.stack(np.meshgrid(np.linspace(0, w, 5), np.linspace(0, h, 5)), -1).reshape(1, -1, 2)
+        src = cv2.perspectiveTransform(grid, P)[0]
+        dst = cv2.perspectiveTransform(grid, P0 @ H)[0]
+        levelled = np.linalg.inv(P0) @ fit_least_squares("scale_translation", src, dst) @ P
+        levelled /= levelled[2, 2]
+        self.P0 = P0
+        shift = corner_shift(self.S @ H, self.S @ levelled, shape)
+        self.count("onset_levelled")
+        self.counters["onset_levelled_px"] = round(shift)
+        return levelled, shift
 
     def _prepared(self, cfg: RegisterConfig) -> Prepared:
         """The last canvas view (``_canvas_view``) prepared for registration with ``cfg``, once per view."""

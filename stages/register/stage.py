@@ -5,7 +5,8 @@ the rest of the chain).
 With a gyro (``focal_px``) whose mounting is not given (``imu_to_camera`` empty) and frames that carry their
 attitude log's samples, the mounting, convention and clock offset are estimated from the first frames
 (``stages.register.handeye``): until the fit is confident the frames are registered without the gyro, after
-it with the gyro as the fit reads it. Every instance registers those first pairs itself (``observe``), so the
+it with the gyro as the fit reads it, each such registration carrying frame 0's rectifier as the fit reads frame 0's
+log window (``first_rectifier``: the mosaic levels the flight with it). Every instance registers those first pairs itself (``observe``), so the
 estimate, and the seq it is adopted at, are the same for any number of instances.
 
 Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
@@ -133,6 +134,8 @@ class RegisterStage(Stage):
         self.fit: handeye.Mounting | None = None
         self.candidate: handeye.Mounting | None = None  # the last fit, if confident: the next must agree
         self.fit_seq = -1                           # the first seq registered with the fit
+        self.first: Window | None = None            # the first frame's log window (estimating) ...
+        self.first_rect: np.ndarray | None = None   # ... and its rectifier, read by the fit once adopted
 
     @classmethod
     def memory(cls, params: RegisterParams) -> int | None:
@@ -164,6 +167,8 @@ class RegisterStage(Stage):
             R = self.mount @ R if self.params.attitude_frame == "world_to_camera" else R @ self.mount.T
             q = [float(v) for v in rotation_quaternion(R)]
         refs = list(reversed(self.history))
+        if not refs:  # the flight's frame 0 (the mosaic's): kept so the fit can read its attitude once adopted
+            self.first = window
         self.history.append((seq, cur, q, frame.stamp_ns, window))
         free = None
         if window is not None and self.fit is None and len(self.pairs) < FIT_PAIRS:
@@ -210,6 +215,9 @@ class RegisterStage(Stage):
                 self.history = deque(((s_, g, self._camera(st, w) if w is not None else q, st, w)
                                       for s_, g, q, st, w in self.history), maxlen=self.history.maxlen)
                 self.reports["gyro"] = fit.report(seq + 1)
+                if self.first is not None:
+                    self.first_rect = rectifier(np.asarray(self._camera(0, self.first)), self.params.focal_px,
+                                                cur.grey.shape)
             else:  # the latest attempt, and why the gyro is not used yet
                 self.reports["gyro"] = dict(fit.report(-1) if fit else {"adopted_seq": -1, "pairs": n}, why=why)
                 if n + FIT_EVERY > FIT_PAIRS:
@@ -290,5 +298,7 @@ class RegisterStage(Stage):
         return _registration(seq, stamp, ref_seq, res.H, "failed" if reason else "ok", reason,
                              "attitude" if rectifier is not None else self.cfg.model,
                              rectifier=None if rectifier is None else matrix_list(rectifier),
+                             **({} if rectifier is None or self.first_rect is None else
+                                {"first_rectifier": matrix_list(self.first_rect)}),
                              inliers=res.inliers, blocks=res.blocks, residual=res.residual,
                              confidence=res.confidence, search_points=res.search_points)
