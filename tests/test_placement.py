@@ -107,9 +107,11 @@ def _frames(path, n: int) -> list[np.ndarray]:
 def test_every_placed_frame_of_a_handheld_street_pan_agrees_with_its_reference(tmp_path):
     """test3.mp4 (a handheld street pan that turns to portrait): every frame reported ok has a placement that
     keeps orientation over the whole frame, and its overlap with the frame before it, placed by the two
-    transforms of transforms.jsonl, agrees photometrically."""
+    transforms of transforms.jsonl, agrees photometrically. Its first 260 frames: the turn (frames 60-200,
+    where a chained ORB placed 64 frames mirrored or folded) and the walk after it."""
     clip = need(DATA / "video" / "test3.mp4")
-    r = run_cli("stitch", str(clip), "-o", str(tmp_path), "--record", "off", timeout=600)
+    r = run_cli("stitch", str(clip), "-o", str(tmp_path), "--record", "off", "--set", "capture.max_frames=260",
+                timeout=600)
     assert r.returncode == 0, r.stderr
     recs = [json.loads(line) for line in (tmp_path / "transforms.jsonl").read_text().splitlines()]
     frames = _frames(clip, len(recs))

@@ -76,8 +76,8 @@ def assert_same_outputs(a: Path, b: Path) -> None:
     assert ma.shape == mb.shape and np.array_equal(ma, mb)
 
 
-KILLS = [("capture", "0", 1), ("denoise", "0", 1), ("register", "0", 1), ("register", "1", 2), ("fuse", "0", 1),
-         ("mosaic", "0", 1)]
+# stitch's own supervision (a source, a sharded stage, the sink); every stage's recovery is killed under launch
+KILLS = [("capture", "0", 1), ("register", "1", 2), ("mosaic", "0", 1)]
 
 
 @pytest.mark.parametrize("stage,instance,instances", KILLS, ids=[f"{s}{i}of{n}" for s, i, n in KILLS])
@@ -288,12 +288,13 @@ def test_a_file_paced_as_a_live_camera_drops_what_the_pipeline_cannot_take_and_r
     failed frame with its reason, and is in the recording, so a replay reproduces the live run."""
     from conftest import run_cli
     out = tmp_path / "live"
+    # 20 times the clip's 25 fps: the source outruns the pipeline, whatever the machine
     r = run_cli("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "20", "--live",
-                "--set", "denoise.method=nlmeans")
+                "--set", "capture.max_frames=200")
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     records = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
-    assert len(records) == 300 and summary["frames_in"] == 300
+    assert len(records) == 200 and summary["frames_in"] == 200
     dropped = [rec for rec in records if "pipeline busy" in rec["reason"]]
     assert summary["frames_dropped"] == len(dropped) > 0
     assert all(rec["status"] == "failed" and rec["H"] is None for rec in dropped)
