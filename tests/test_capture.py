@@ -13,7 +13,7 @@ import pytest
 from conftest import ROOT, SAMPLE, run_cli
 from pipeline.recording import read
 from schemas import Attitude, Frame, decode
-from stages.capture import attitude
+from stages.capture import attitude, sources
 from stages.capture.simulate import Flight, FlightConfig
 from stages.denoise import core as denoise
 
@@ -43,6 +43,8 @@ def test_simulate_writes_frames_that_are_the_map_seen_through_the_written_homogr
     t, q = attitude.read_csv(tmp_path / "attitude.csv")
     assert len(t) > 12 * 200 / 25 - 2 and np.allclose(np.linalg.norm(q, axis=1), 1)
     assert np.allclose(attitude.at(t, q, gt[5]["stamp_ns"])[0], gt[5]["q"], atol=1e-6)
+    # the folder is a source of its frames (stitch DIR), not of the map beside them
+    assert [f.source for f in sources.frames(str(tmp_path), 25.0)] == [Path(g["file"]).name for g in gt]
 
 
 def test_the_wing_beat_moves_and_blurs_the_view():

@@ -1,7 +1,7 @@
 """Frame sources. Each yields ``RawFrame``s in input order; an unreadable item is yielded with ``image=None``
 and a reason, so it keeps its seq and is reported instead of silently vanishing.
 
-Source specs: an image folder (sorted by name), a video file, ``camera:N`` (an OpenCV device, live),
+Source specs: an image folder (sorted by name; a simulated flight's folder: its frames), a video file, ``camera:N`` (an OpenCV device, live),
 ``synthetic:key=value,...`` (the flight simulator; attitude included) and an MCAP recording (handled by the
 capture stage, which re-publishes its recorded capture messages)."""
 from __future__ import annotations
@@ -36,6 +36,10 @@ class RawFrame:
 
 
 def folder_files(path: Path) -> list[Path]:
+    """A folder's images sorted by name; of a folder ``flapstitch simulate`` wrote, those of its ``frames/``
+    (beside them lies the map the flight was flown over, map.png, which is no frame)."""
+    if (path / "flight.json").is_file() and (path / "frames").is_dir():
+        path = path / "frames"
     files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         inner = _image_folder_inside(path)
