@@ -380,6 +380,9 @@ COMMANDS = {"stitch": cmd_stitch, "replay": cmd_replay, "ab": cmd_ab, "inspect":
 
 def main(argv: list[str] | None = None) -> int:
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID: every thread's stack to stderr
+    # ffmpeg's own complaints about a cut or junk video would precede the one-line error; what cannot be
+    # read is reported (a frame's reason, or that error) anyway
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     a = build_parser().parse_args(argv)
     try:
         return COMMANDS[a.command](a)

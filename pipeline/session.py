@@ -37,6 +37,10 @@ def make_config(mode: str, *, connect: list[str] | None = None, listen: list[str
     if conf.get_json("queries_default_timeout") in ("null", None):
         # a restarted stage fetches publication caches of hundreds of frames: under load that takes long
         conf.insert_json5("queries_default_timeout", "60000")
+    for endpoint in (connect or []) + (listen or []):
+        protocol, sep, address = endpoint.partition("/")
+        if not (sep and protocol and address):
+            raise UserError(f"endpoint {endpoint!r}: give <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:

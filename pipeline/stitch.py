@@ -25,7 +25,7 @@ from pipeline.progress import Progress
 from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
 from pipeline.tap import Tap
-from pipeline.view import start_view, stop_view
+from pipeline.view import check_listen, start_view, stop_view
 from schemas import DecodeError, EndOfStream, StageStatus, decode, peek
 
 @dataclass
@@ -355,6 +355,8 @@ def stitch(source: str, out: str, sets: list[str] | None, *, run: str = "stitch"
                 values[node.name].setdefault("adjust", True)
     check_instances(instances or {}, graph)
     expected = preflight(values, graph)
+    if view:
+        check_listen(view)  # before the output folder is touched: a typo must not cost an earlier run
     prepare_dir(out, force, keep=(Path(source),))
     ns = Namespace(run, "main")
     return run_pipeline(values, out_dir, graph=graph, ns=ns, label="stitch", expected=expected, record=record,

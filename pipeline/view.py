@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -316,10 +317,21 @@ def serve(connect: str, listen: str, run: str | None = None, foxglove_port: int 
     return 0
 
 
+def check_listen(text: str) -> tuple[str, int]:
+    """``parse_listen``, and the port free there now (before a run starts, not in the view's log)."""
+    host, port = parse_listen(text)
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise UserError(f"--view {text}: cannot listen there ({exc.strerror}); pick another port") from None
+    return host, port
+
+
 def start_view(endpoint: str, run: str | None, listen: str, log: Path | None) -> subprocess.Popen:
     """Start ``flapstitch view`` as a child process on a router endpoint (for ``stitch``/``launch --view``);
     ``run`` None: every run (a ground station serving flight after flight)."""
-    parse_listen(listen)
+    check_listen(listen)
     cmd = [sys.executable, "-m", "pipeline.cli", "view", "--connect", endpoint, "--listen", listen] + \
         (["--run", run] if run else [])
     proc, fh = spawn(cmd, log)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -215,9 +216,30 @@ def test_force_replaces_the_earlier_runs_outputs(tmp_path):
     r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3",
                 "--set", "register.block=100000")  # fails in preflight: nothing is touched
     assert r.returncode == 2 and (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic"
+    with socket.socket() as busy:  # a typo in --view, or its port taken: refused before anything is touched
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        for view, words in (("127.0.0.1:notaport", "give HOST:PORT"),
+                            (f"127.0.0.1:{busy.getsockname()[1]}", "cannot listen there")):
+            one_line_error(run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--view", view), words)
+    assert (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic" and sorted(os.listdir(out)) == \
+        ["mosaic.png", "notes.txt"]
     r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3")
     assert r.returncode == 0, r.stderr
     assert cv2.imread(str(out / "mosaic.png")) is not None and (out / "notes.txt").read_text() == "mine"
+
+
+def test_sources_without_frames_and_bad_endpoints_are_one_line(tmp_path):
+    """An empty or junk video or recording is no run of 0 frames that exits 0; an endpoint that is no
+    <protocol>/<address> is no traceback."""
+    (tmp_path / "zero.mjpeg").write_bytes(b"")
+    (tmp_path / "text.mjpeg").write_text("not a video\n" * 20)
+    (tmp_path / "zero.mcap").write_bytes(b"")
+    for name in ("zero.mjpeg", "text.mjpeg", "zero.mcap"):
+        one_line_error(run_cli("stitch", str(tmp_path / name), "-o", str(tmp_path / f"out-{name}")), "holds no frames")
+        assert not (tmp_path / f"out-{name}").exists()
+    one_line_error(run_cli("router", "--listen", "bogus", timeout=60), "give <protocol>/<address>")
+    one_line_error(run_cli("status", "--connect", "garbage", timeout=60), "give <protocol>/<address>")
 
 
 def test_inspect_into_a_closed_pipe_is_quiet(tmp_path):

@@ -195,15 +195,16 @@ def count(spec: str) -> int | None:
     if kind in ("camera", "mcap"):
         return None
     cap = open_video(spec)
+    counted = False
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         if n <= 0 and os.path.getsize(spec) < 64 << 20:  # raw streams (MJPEG) have no count: grab them
-            n = 0
+            n, counted = 0, True
             while cap.grab():
                 n += 1
     finally:
         cap.release()
-    return n if n > 0 else None
+    return n if n > 0 or counted else None
 
 
 def first_size(spec: str, max_side: int = 0) -> tuple[int, int] | None:

@@ -63,6 +63,9 @@ class CaptureStage(Stage):
         n = sources.count(params.source)
         if sources.check(params.source) == "mcap":
             n = sum(1 for m in messages(params.source) if m.topic.endswith("/capture/frame"))
+        if n == 0:
+            raise ValueError(f"{params.source} holds no frames (empty, cut before its first frame, or not a "
+                             "video or recording of capture frames): check the file")
         return min(n, params.max_frames) if (n is not None and params.max_frames) else n
 
     @classmethod
