@@ -137,8 +137,11 @@ def test_attitude_layouts_and_interpolation(tmp_path):
     assert inside and np.allclose(mid, [math.cos(math.pi / 8), 0, 0, math.sin(math.pi / 8)])
     assert attitude.at(t, q, 5000)[1] is False
     (tmp_path / "bad.csv").write_text("t_ns,qw\n1,2\n")
-    with pytest.raises(attitude.AttitudeError, match="five columns"):
+    with pytest.raises(attitude.AttitudeError, match="line 2: 2 columns where it needs five columns"):
         attitude.read_csv(tmp_path / "bad.csv")
+    (tmp_path / "nan.csv").write_text("0,1,0,0,0\n1000,nan,0,0,0\n")
+    with pytest.raises(attitude.AttitudeError, match="line 2: .* is not five finite numbers"):
+        attitude.read_csv(tmp_path / "nan.csv")
 
 
 @pytest.mark.parametrize("method", denoise.METHODS)
@@ -172,7 +175,8 @@ def test_none_is_the_identity_and_unknown_methods_are_named(sample_frames):
 
 
 @pytest.mark.parametrize("source, words", [("camera:7", "camera:7"), ("synthetic:speed=fast", "not a number"),
-                                           ("camera:x", "device number")])
+                                           ("camera:x", "device number"), ("synthetic:fps=0", "fps=0.0 is outside"),
+                                           ("synthetic:seed=1.5", "not a whole number")])
 def test_bad_sources_give_one_line(tmp_path, source, words):
     r = run_cli("stitch", source, "-o", str(tmp_path / "o"))
     assert r.returncode != 0 and words in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

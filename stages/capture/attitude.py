@@ -9,6 +9,7 @@ Quaternions come out as (w, x, y, z), unit length, with consecutive samples on t
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +32,15 @@ def read_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     paper = any("q_s" in c for c in header) or (header and header[0].startswith("time (ms)"))
     has_header = not _is_number(rows[0][0])
     body = rows[1:] if has_header else rows
-    try:
-        data = np.array([[float(c) for c in r[:5]] for r in body], float)
-    except ValueError as exc:
-        raise AttitudeError(f"attitude file {path}: not a number ({exc})") from None
-    if data.ndim != 2 or data.shape[1] != 5 or len(data) < 1:
-        raise AttitudeError(f"attitude file {path} needs five columns: t_ns,qw,qx,qy,qz or "
-                            "Time (ms), q_i, q_j, q_k, q_s")
+    for n, r in enumerate(body, 2 if has_header else 1):
+        if len(r) < 5:
+            raise AttitudeError(f"attitude file {path}, line {n}: {len(r)} columns where it needs five columns: "
+                                "t_ns,qw,qx,qy,qz or Time (ms), q_i, q_j, q_k, q_s")
+        if not all(_is_number(c) and math.isfinite(float(c)) for c in r[:5]):
+            raise AttitudeError(f"attitude file {path}, line {n}: {','.join(r[:5])!r} is not five finite numbers")
+    data = np.array([[float(c) for c in r[:5]] for r in body], float).reshape(-1, 5)
+    if not len(data):
+        raise AttitudeError(f"attitude file {path} holds a header and no samples")
     if paper:
         t = np.rint(data[:, 0] * 1e6).astype(np.int64)
         q = data[:, [4, 1, 2, 3]]

@@ -81,8 +81,24 @@ def parse_spec(spec: str) -> tuple[FlightConfig, str]:
         try:
             changes[key] = value if types[key] == "str" else (int(value) if types[key] == "int" else float(value))
         except ValueError:
-            raise ValueError(f"synthetic source: {key}={value!r} is not a number") from None
-    return replace(cfg, **changes), map_path
+            kind = "a whole number" if types[key] == "int" else "a number"
+            raise ValueError(f"synthetic source: {key}={value!r} is not {kind}") from None
+    cfg = replace(cfg, **changes)
+    for key, (low, high) in LIMITS.items():
+        v = getattr(cfg, key)
+        if not low <= v <= high:  # also false for nan
+            raise ValueError(f"synthetic source: {key}={v} is outside {low:g}..{high:g}")
+    return cfg, map_path
+
+
+LIMITS: dict[str, tuple[float, float]] = {  # what a flight can be (the rest: any value)
+    "frames": (1, 1_000_000), "width": (32, 4096), "height": (32, 4096), "fps": (0.1, 1000.0),
+    "fov_deg": (1.0, 170.0), "altitude": (1.0, 1e6), "speed": (0.0, 1e6), "turn_rate_deg": (0.0, 3600.0),
+    "flap_hz": (0.0, 1000.0), "exposure_s": (0.0, 10.0), "blur_samples": (1, 64), "noise": (0.0, 255.0),
+    "vignetting": (0.0, 1.0), "flicker": (0.0, 1.0), "jpeg_quality": (0, 100), "attitude_hz": (0.1, 100_000.0),
+    "gyro_noise_deg": (0.0, 180.0), "tilt_deg": (0.0, 89.0), "climb": (-0.9, 100.0), "water": (0.0, 1.0),
+    "map_size": (64, 16384),
+}
 
 
 def procedural_map(size: int, seed: int) -> np.ndarray:
