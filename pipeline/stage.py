@@ -38,6 +38,8 @@ from pipeline.transport import StreamSubscriber, stream_publisher
 from schemas import DecodeError, EndOfStream, ErrorReport, FrameTiming, StageStatus, decode, encode, peek
 from schemas.messages import Message
 
+LIVE_WINDOW = 8  # a live source drops a frame the last stage is this many behind (0.32 s at 25 fps): bounded lag
+
 Output = tuple[str, Message]
 
 
@@ -642,7 +644,7 @@ class StageRunner:
                 t0 = time.perf_counter()
             if paced and main:
                 if self.live:  # a live source never waits: it drops, once
-                    if seq - self._sink_seq > self.window:
+                    if seq - self._sink_seq > LIVE_WINDOW:
                         out = (out[0], self.adapter.dropped(out[1]))
                 else:
                     waited = time.perf_counter()
