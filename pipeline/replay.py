@@ -268,6 +268,9 @@ def replay(file: str, out: str, *, from_stage: str | None = None, rate: str = "m
         raise UserError(f"--rate {rate}: give a positive factor (1 = recorded speed) or max")
     if verify and record == "off":
         raise UserError("--verify compares the new recording with the old one: give --record full or lean")
+    if record != "off" and Path(file).resolve() == Path(out).expanduser().resolve() / "recording.mcap":
+        raise UserError(f"-o {out}: the replay would record over {file}, which it reads; give another folder "
+                        "(or --record off)")
     rec = read(file)
     graph = recorded_graph(rec, graph_file)
     order = graph.names  # the sources first

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -224,6 +225,11 @@ def test_force_replaces_the_earlier_runs_outputs(tmp_path):
             one_line_error(run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--view", view), words)
     assert (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic" and sorted(os.listdir(out)) == \
         ["mosaic.png", "notes.txt"]
+    recording = out / "recording.mcap"  # replayed into its own folder: it would record over what it reads
+    shutil.copy(ROOT / "recordings" / "airplane01-120.mcap", recording)
+    one_line_error(run_cli("replay", str(recording), "-o", str(out), "--force"), "would record over")
+    assert recording.read_bytes() == (ROOT / "recordings" / "airplane01-120.mcap").read_bytes()
+    recording.unlink()
     r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3")
     assert r.returncode == 0, r.stderr
     assert cv2.imread(str(out / "mosaic.png")) is not None and (out / "notes.txt").read_text() == "mine"
