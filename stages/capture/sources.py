@@ -1,9 +1,9 @@
 """Frame sources. Each yields ``RawFrame``s in input order; an unreadable item is yielded with ``image=None``
 and a reason, so it keeps its seq and is reported instead of silently vanishing.
 
-Source specs: an image folder (sorted by name; a simulated flight's folder: its frames), a video file, ``camera:N`` (an OpenCV device, live),
-``synthetic:key=value,...`` (the flight simulator; attitude included) and an MCAP recording (handled by the
-capture stage, which re-publishes its recorded capture messages)."""
+Source specs: an image folder (sorted by name; a simulated flight's folder: its frames), a video file,
+``camera:N`` (an OpenCV device, live), ``synthetic:key=value,...`` (the flight simulator; attitude included)
+and an MCAP recording (handled by the capture stage, which re-publishes its recorded capture messages)."""
 from __future__ import annotations
 
 import os

@@ -396,7 +396,8 @@ class MosaicStage(Stage):
         would then keep for the rest of the flight. It is replaced by the nearest placement the gyro allows,
         ``P0^-1 A P`` with ``A`` the scale and translation (as model ``attitude`` fits them; least squares over
         a grid of the frame's points) between the frame's level view and where ``H`` puts it in frame 0's. From
-        now on frame 0's level view is known (``P0``). Returns the placement and how far it moved the corners (canvas pixels)."""
+        now on frame 0's level view is known (``P0``). Returns the placement and how far it moved the corners
+        (canvas pixels)."""
         assert self.S is not None
         h, w = shape
         grid = np.stack(np.meshgrid(np.linspace(0, w, 5), np.linspace(0, h, 5)), -1).reshape(1, -1, 2)

@@ -5,9 +5,10 @@ the rest of the chain).
 With a gyro (``focal_px``) whose mounting is not given (``imu_to_camera`` empty) and frames that carry their
 attitude log's samples, the mounting, convention and clock offset are estimated from the first frames
 (``stages.register.handeye``): until the fit is confident the frames are registered without the gyro, after
-it with the gyro as the fit reads it, each such registration carrying frame 0's rectifier as the fit reads frame 0's
-log window (``first_rectifier``: the mosaic levels the flight with it). Every instance registers those first pairs itself (``observe``), so the
-estimate, and the seq it is adopted at, are the same for any number of instances.
+it with the gyro as the fit reads it, each such registration carrying frame 0's rectifier as the fit reads
+frame 0's log window (``first_rectifier``: the mosaic levels the flight with it). Every instance registers those
+first pairs itself (``observe``), so the estimate, and the seq it is adopted at, are the same for any number of
+instances.
 
 Instances share the work round-robin by seq; each keeps the recent frames so it can compute any pair."""
 from __future__ import annotations
