@@ -63,8 +63,8 @@ def _accumulate(acc: np.ndarray, ws: np.ndarray, p: np.ndarray, w: np.ndarray) -
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's on-disk cache) the tile kernel now, not at the first repaint (``_accumulate``,
-    typed, is compiled or loaded when the module is)."""
+    """Compile (or load from numba's on-disk cache) the tile kernel now, not at the first repaint
+    (``_accumulate``, typed, is compiled or loaded when the module is)."""
     unpack_pixels(pack_pixels(np.zeros((2, 2, 1), np.uint8)), (2, 2, 1))
 
 
