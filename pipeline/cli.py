@@ -225,6 +225,10 @@ def cmd_stitch(a: argparse.Namespace) -> int:
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
           f"= {summary['fps']:.1f} fps")
+    outside = sum(st.get("counters", {}).get("attitude_outside_log", 0) for st in summary.get("stages", {}).values())
+    if outside:  # a log in another time unit, or on another clock, reaches no frame: said, not only counted
+        print(f"note: {outside} of {summary['frames_in']} frames lie outside the attitude log's time span and carry "
+              "no attitude; check the log's time unit (t_ns: nanoseconds) and capture.attitude_offset_ms")
     print(f"mosaic: {out / 'mosaic.png'}")
     return 0
 

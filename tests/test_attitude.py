@@ -104,3 +104,6 @@ def test_frames_outside_the_attitude_log_carry_no_attitude(tmp_path):
     whole = run_stage(CaptureStage, {"source": "synthetic:frames=20,seed=2,roll_deg=3"}).of("frame")
     assert all(np.allclose(a.attitude, b.attitude, atol=1e-6) for a, b in zip(frames[10:], whole[10:]))
     assert out.counters["attitude_outside_log"] == 10
+    # stitched, the console says so, with what to check (a log in ms under a t_ns header reaches no frame)
+    r = run_cli("stitch", str(sim / "frames"), "-o", str(tmp_path / "out"), "--record", "off", "--attitude", str(late))
+    assert r.returncode == 0 and "note: 10 of 20 frames lie outside the attitude log's time span" in r.stdout, r.stdout
