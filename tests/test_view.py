@@ -142,8 +142,9 @@ async def _foxglove_topics(url: str, wanted: set[str], timeout: float,
                     break
                 if msg.type == aiohttp.WSMsgType.TEXT:
                     m = json.loads(msg.data)
-                    if m.get("op") == "advertise":
-                        subs = [{"id": c["id"], "channelId": c["id"]} for c in m["channels"] if c["topic"] in wanted]
+                    if m.get("op") == "advertise":  # a channel made as the client connects may come twice
+                        subs = [{"id": c["id"], "channelId": c["id"]} for c in m["channels"]
+                                if c["topic"] in wanted and c["id"] not in topics]
                         topics.update({c["id"]: c["topic"] for c in m["channels"]})
                         channels.update({c["topic"]: c for c in m["channels"]})
                         if subs:
