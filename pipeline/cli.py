@@ -86,8 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "per variant")
     for v in VARIANTS:
         p.add_argument(f"--{v}", nargs="*", metavar="K=V",
-                       help=f"variant {v}: stage.param=value, stage.impl=module:Class, graph=FILE (none: as "
-                            "recorded)" if v == "a" else argparse.SUPPRESS)
+                       help={"a": "variant a: stage.param=value, stage.impl=module:Class, graph=FILE (none: as "
+                                  "recorded)",
+                             "b": f"variant b, and so on up to --{VARIANTS[-1]}"}.get(v, argparse.SUPPRESS))
     p.add_argument("--sweep", action="append", default=[], metavar="STAGE.PARAM=V1,V2,...",
                    help="one variant per value, e.g. register.search=full,diamond,arps")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds without progress before a variant "
@@ -165,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="output folder, e.g. deploy/secure/certs (what deploy/secure/*.json5 name)")
     p.add_argument("--address", action="append", help="IP address the router certificates name (repeatable; "
                    "default 127.0.0.1 and the link test's 10.200.0.1, 10.200.0.2)")
+    _force(p, "replace an existing CA and its certificates")
 
     p = sub.add_parser("launch", help="start and supervise what a launch file lists")
     p.add_argument("file", help="launch file (TOML), e.g. deploy/ground.toml")
@@ -196,8 +198,10 @@ def _instances(items: list[str]) -> dict[str, int]:
     out = {}
     for item in items:
         name, _, n = item.partition("=")
-        if not n.isdigit() or int(n) < 1:
+        if not name or not n.isdigit():
             raise UserError(f"--instances {item!r} is not of the form stage=N (e.g. register=2)")
+        if int(n) < 1:
+            raise UserError(f"--instances {item!r}: a stage runs as at least 1 instance")
         out[name] = int(n)
     return out
 
@@ -217,6 +221,9 @@ def _rate(text: str) -> float | None:
 
 def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
+    if a.fps is not None and not Path(a.source).is_dir():
+        raise UserError(f"--fps stamps an image folder's photos; {a.source} carries its own timing (use --rate "
+                        "to play it faster or slower, or --set capture.fps for a video without a frame rate)")
     sets = list(a.set) + ([f"capture.fps={a.fps}"] if a.fps is not None else []) + \
         ([f"capture.attitude={a.attitude}"] if a.attitude else [])
     summary = stitch(a.source, a.out, sets, run=a.run, record=a.record, instances=_instances(a.instances),
@@ -230,6 +237,8 @@ def cmd_stitch(a: argparse.Namespace) -> int:
         print(f"note: {outside} of {summary['frames_in']} frames lie outside the attitude log's time span and carry "
               "no attitude; check the log's time unit (t_ns: nanoseconds) and capture.attitude_offset_ms")
     print(f"mosaic: {out / 'mosaic.png'}")
+    if summary["frames_in"] and not summary["frames_placed"]:
+        raise RunFailed(f"no frame of {a.source} could be placed; the reasons are in {out / 'transforms.jsonl'}")
     return 0
 
 
@@ -303,6 +312,8 @@ def cmd_ab(a: argparse.Namespace) -> int:
     for name, v in report["variants"].items():
         print(f"{name}: {v['label']}: {v['outcome']}, placed {v['frames_placed']}/{report['frames']}, "
               f"NCC neighbours {v['ncc_neighbours']}")
+    if report["partial"]:
+        print(f"note: {report['partial']}; the comparison covers what it holds")
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0 if all(v["outcome"] == "complete" for v in report["variants"].values()) else 1
 
@@ -330,7 +341,10 @@ def cmd_motion(a: argparse.Namespace) -> int:
 
 def cmd_register(a: argparse.Namespace) -> int:
     from stages.register.tools import register
-    print(json.dumps(register(a.a, a.b, _register_values(a.set))))
+    res = register(a.a, a.b, _register_values(a.set))
+    print(json.dumps(res))
+    if res["status"] == "failed":  # a script must not take a failed pair for a transform
+        raise RunFailed(f"{a.b} could not be registered onto {a.a}: {res['reason']}")
     return 0
 
 
@@ -356,7 +370,7 @@ def cmd_router(a: argparse.Namespace) -> int:
 
 def cmd_certs(a: argparse.Namespace) -> int:
     from pipeline.certs import make_certs
-    files = make_certs(a.dir, a.address)
+    files = make_certs(a.dir, a.address, force=a.force)
     print(f"wrote {', '.join(f.name for f in files)} to {a.dir}")
     return 0
 

@@ -33,7 +33,7 @@ def parse_sets(items: list[str] | None, stages: list[str]) -> dict[str, dict[str
     """Group ``stage.name=value`` items by stage; unknown stages and malformed items are UserErrors."""
     out: dict[str, dict[str, Any]] = {}
     for item in items or []:
-        key, sep, value = item.partition("=")
+        key, sep, value = (part.strip() for part in item.partition("="))
         stage, dot, name = key.partition(".")
         if not sep or not dot or not name:
             raise UserError(f"--set {item!r} is not of the form stage.name=value (e.g. register.block=16)")

@@ -101,6 +101,11 @@ def plan(sets: list[str] | None, overrides: dict[str, dict[str, Any]], graph: Gr
     for stage in graph.names:
         values.setdefault(stage, {})
     for stage, vals in overrides.items():
+        for key, value in vals.items():
+            given = values[stage].get(key, value)
+            if given != value:  # e.g. --set capture.source=B beside the command's own source A
+                raise UserError(f"--set {stage}.{key}={given}: the command sets it itself ({value}); give it as "
+                                "the command's argument instead")
         values.setdefault(stage, {}).update(vals)
     for node in graph.nodes:
         resolve(node.name, node.cls.Params, values.get(node.name, {}))

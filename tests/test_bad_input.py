@@ -115,9 +115,9 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--fps", "0"], "capture.fps must be a finite number > 0"),
-    (["--fps", "nan"], "capture.fps must be a finite number > 0"),
-    (["--fps", "inf"], "capture.fps must be a finite number > 0"),
+    (["--set", "capture.fps=0"], "capture.fps must be a finite number > 0"),
+    (["--set", "capture.fps=nan"], "capture.fps must be a finite number > 0"),
+    (["--set", "capture.fps=inf"], "capture.fps must be a finite number > 0"),
     (["--set", "register.block=100000"], "register.block=100000 leaves 0 blocks in the source's 320x240 frames"),
     (["--set", "register.range=200"], "register.range=200 with register.block=16 searches beyond"),
     (["--set", "mosaic.scale=0.00001"], "mosaic.scale=1e-05 draws the 320x240 frames"),
@@ -260,3 +260,38 @@ def test_inspect_into_a_closed_pipe_is_quiet(tmp_path):
                             text=True)
     out, err = proc.communicate(timeout=60)
     assert out.startswith(str(tmp_path / "many.mcap")) and err == "", err
+
+
+def test_a_failed_pair_and_a_run_that_places_nothing_exit_1(tmp_path, sample_frames):
+    """A script must not take a failed registration or an empty map for success: exit 1, the reason given."""
+    good, flat = tmp_path / "a.png", tmp_path / "flat.png"
+    cv2.imwrite(str(good), sample_frames[0])
+    cv2.imwrite(str(flat), np.full_like(sample_frames[0], 128))
+    r = run_cli("register", str(good), str(flat))
+    assert r.returncode == 1 and json.loads(r.stdout)["status"] == "failed", (r.stdout, r.stderr)
+    assert "could not be registered onto" in r.stderr and "Traceback" not in r.stderr
+    narrow = tmp_path / "narrow"
+    narrow.mkdir()
+    for i in range(3):  # every frame narrower than a frame may be: each fails, so nothing is placed
+        cv2.imwrite(str(narrow / f"f{i}.png"), sample_frames[i][:, :10])
+    r = run_cli("stitch", str(narrow), "-o", str(tmp_path / "out"), "--record", "off")
+    assert r.returncode == 1 and "placed 0/3 frames" in r.stdout, (r.stdout, r.stderr)
+    assert "no frame of" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_settings_a_command_would_ignore_are_refused(tmp_path):
+    """--fps on a video, --set of what the command sets itself, and --set of a stage a replay does not run
+    again would each be silently ignored: one line instead, before anything starts."""
+    other = tmp_path / "other.mjpeg"
+    one_line_error(run_cli("stitch", str(SAMPLE), "-o", str(tmp_path / "a"), "--fps", "5"), "carries its own timing")
+    one_line_error(run_cli("stitch", str(SAMPLE), "-o", str(tmp_path / "b"), "--set", f"capture.source={other}"),
+                   "the command sets it itself")
+    rec = ROOT / "recordings" / "airplane01-120.mcap"
+    one_line_error(run_cli("replay", str(rec), "-o", str(tmp_path / "c"), "--set", "capture.max_frames=10"),
+                   "to change capture, stitch the source again")
+    one_line_error(run_cli("replay", str(rec), "-o", str(tmp_path / "d"), "--from", "mosaic",
+                           "--set", "register.search=full"), "replay --from register")
+    for name in "abcd":
+        assert not (tmp_path / name).exists()
+    from pipeline.params import parse_sets
+    assert parse_sets(["register.block = 8"], ["register"]) == {"register": {"block": 8}}
