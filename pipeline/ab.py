@@ -29,8 +29,8 @@ from pipeline.params import parse_value, resolve, to_json
 from pipeline.processes import Child, Supervisor, stage_command, tail
 from pipeline.recorder import Recorder
 from pipeline.recording import Recording, read
-from pipeline.replay import WINDOW, FEED_DEPTH, missing_inputs, namespace_of, recorded_graph, stage_values, \
-    upstream_messages
+from pipeline.replay import WINDOW, FEED_DEPTH, missing_inputs, namespace_of, partial, promised, recorded_graph, \
+    stage_values, upstream_messages
 from pipeline.session import declare_barrier, free_tcp_port, open_session
 from pipeline.stitch import Watch, write_json
 from pipeline.tap import Tap
@@ -242,7 +242,8 @@ def ab(file: str, out: str, given: dict[str, list[str]], sweep: list[str], *, fo
                 v.sup.stop_all()
             stack.close()  # the barrier, the tap (it hands over everything it got), the recorder, the router
     wall = time.monotonic() - t0
-    report = write_report(out_dir, rec, ns, variants, upstream, n, wall)
+    report = write_report(out_dir, rec, ns, variants, upstream, n, wall,
+                          partial(rec, n, promised(rec, ns, base, upstream)))
     write_json(out_dir / "report.json", report)
     return report
 

@@ -147,8 +147,9 @@ def _stats(xs: list[float | None]) -> dict[str, float | None]:
             "end": xs[-1]}
 
 
-def write_report(out: Path, rec: Recording, ns, variants, upstream: list[str], n: int, wall: float
-                 ) -> dict[str, Any]:
+def write_report(out: Path, rec: Recording, ns, variants, upstream: list[str], n: int, wall: float,
+                 partial: str | None = None) -> dict[str, Any]:
+    """report.md and its pictures; ``partial``: why the recording covers less than its run (None: all of it)."""
     new = read(out / "recording.mcap")
     source = next(nd for nd in variants[0].graph.sources)
     frames = _frames(rec, ns.key(source.name, source.cls.stream_output),
@@ -156,7 +157,8 @@ def write_report(out: Path, rec: Recording, ns, variants, upstream: list[str], n
     shape = next((f.shape[:2] for f in frames if f is not None), (1, 1))
     truth = truth_of(rec, n)
     doc: dict[str, Any] = {"recording": str(rec.path), "frames": n, "replayed_from": variants[0].stages[:1],
-                           "upstream_replayed": upstream, "wall_s": round(wall, 1), "variants": {}}
+                           "upstream_replayed": upstream, "wall_s": round(wall, 1), "partial": partial,
+                           "variants": {}}
     placements, mosaics, errors, times = {}, {}, {}, {}
     for v in variants:
         H, failed, total = _placements(out / v.name)
@@ -241,11 +243,18 @@ def _time_plots(out: Path, times: dict[str, dict[str, list[float | None]]], orde
         doc["pictures"].append("times.png")
 
 
+def _cell(value: float | None) -> str:
+    return "-" if value is None else str(value)  # no pair that far apart was placed
+
+
 def _markdown(doc: dict[str, Any]) -> str:
     vs = doc["variants"]
     lines = [f"# A/B: {doc['recording']}", "",
              f"{doc['frames']} frames; recorded outputs of {', '.join(doc['upstream_replayed'])} re-published into "
-             f"every variant; wall {doc['wall_s']} s (all variants at once).", "",
+             f"every variant; wall {doc['wall_s']} s (all variants at once).", ""]
+    if doc["partial"]:
+        lines += [f"**Incomplete**: {doc['partial']}; the comparison covers what it holds.", ""]
+    lines += [
              "| variant | settings | outcome | placed | failed (by reason) | search points/block | NCC neighbours | "
              "NCC gap 30 | map | corner error median / p95 / end px |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in vs.items():
@@ -254,7 +263,8 @@ def _markdown(doc: dict[str, Any]) -> str:
         err = f"{ce['median']} / {ce['p95']} / {ce['end']}" if ce else "(no ground truth)"
         size = "x".join(map(str, e["map_size"])) if e["map_size"] else "-"
         lines.append(f"| {name} | {e['label']} | {e['outcome']} | {e['frames_placed']} | {failed} | "
-                     f"{e['search_points_per_block']} | {e['ncc_neighbours']} | {e['ncc_gap30']} | {size} | {err} |")
+                     f"{e['search_points_per_block']} | {_cell(e['ncc_neighbours'])} | {_cell(e['ncc_gap30'])} | {size} | "
+                     f"{err} |")
     lines += ["", "ms per frame (p50 / p95), per stage instance:", "", "| variant | " + " | ".join(
         sorted({k for e in vs.values() for k in e["ms_per_frame"]})) + " |"]
     cols = sorted({k for e in vs.values() for k in e["ms_per_frame"]})

@@ -34,9 +34,14 @@ def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
     path.chmod(0o600)
 
 
-def make_certs(folder: str, addresses: list[str] | None = None, days: int = VALID_DAYS) -> list[Path]:
-    """Write the CA and one certificate per identity into ``folder``; returns the files written."""
+def make_certs(folder: str, addresses: list[str] | None = None, days: int = VALID_DAYS, *,
+               force: bool = False) -> list[Path]:
+    """Write the CA and one certificate per identity into ``folder``; returns the files written. An existing
+    CA is replaced only with ``force``: every router and viewer that trusts it would be locked out."""
     out = Path(folder)
+    if (out / "ca.pem").exists() and not force:
+        raise UserError(f"{folder} already holds a CA (ca.pem); --force makes a new one, after which every "
+                        "certificate made from the old one must be copied again")
     try:
         ips = [ipaddress.ip_address(a) for a in (addresses or DEFAULT_ADDRESSES)]
     except ValueError as exc:

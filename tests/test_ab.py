@@ -62,6 +62,7 @@ def test_ab_writes_the_report_and_pictures_and_reports_the_crashing_variant(ab_r
     assert "b_vs" not in b and "placement_shift_vs_a_px" in b
     md = (out / "report.md").read_text()
     assert "| a | register.search=full | complete | 120 |" in md and "crashed" in md
+    assert report["partial"] is None and "incomplete" not in md and "incomplete" not in r.stdout
     for pic in report["pictures"]:
         assert cv2.imread(str(out / pic)) is not None, pic
     assert {"mosaics.png", "diff_a_b.png", "frames.png", "times.png"} <= set(report["pictures"])

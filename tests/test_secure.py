@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import threading
 import time
@@ -42,7 +43,7 @@ def profile(tmp_path_factory) -> dict:
             "tls_port": int(ports["7447"])}
 
 
-def test_shipped_configs_load_and_certs_name_their_identities(profile):
+def test_shipped_configs_load_and_certs_name_their_identities(profile, tmp_path):
     for p in sorted(SECURE.glob("*.json5")):
         zenoh.Config.from_file(str(p))  # what zenohd -c reads, with the same parser
     from cryptography import x509
@@ -50,6 +51,13 @@ def test_shipped_configs_load_and_certs_name_their_identities(profile):
         cert = x509.load_pem_x509_certificate((profile["dir"] / "certs" / f"{name}.pem").read_bytes())
         assert cert.subject.get_attributes_for_oid(x509.NameOID.COMMON_NAME)[0].value == name
     assert run_cli("certs", "/proc/no/such").returncode == 2
+    ca = (profile["dir"] / "certs" / "ca.pem").read_bytes()
+    again = run_cli("certs", str(profile["dir"] / "certs"))  # would lock out whatever trusts the CA
+    assert again.returncode == 2 and "already holds a CA" in again.stderr, again.stderr
+    assert (profile["dir"] / "certs" / "ca.pem").read_bytes() == ca
+    copy = tmp_path / "certs"
+    shutil.copytree(profile["dir"] / "certs", copy)
+    assert run_cli("certs", str(copy), "--force").returncode == 0 and (copy / "ca.pem").read_bytes() != ca
 
 
 def _client(profile: dict, endpoint: str, tls: dict | None = None, user: str | None = None,

@@ -56,6 +56,17 @@ def test_a_recording_cut_short_fails_verify_unless_partial_is_allowed(lean, tmp_
     assert r.returncode == 0 and verdict(r)[0].endswith("all identical"), r.stdout
 
 
+def test_ab_of_a_recording_cut_short_says_so(tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = SHIPPED.read_bytes()
+    cut.write_bytes(data[: len(data) * 4 // 5])
+    r = run_cli("ab", str(cut), "-o", str(tmp_path / "ab"), "--a", "--b", "register.search=tss")
+    assert r.returncode == 0, r.stdout + r.stderr
+    n = json.loads((tmp_path / "ab" / "report.json").read_text())["frames"]
+    assert 0 < n < 120 and f"note: replayed {n} frames of an incomplete recording" in r.stdout, r.stdout
+    assert "**Incomplete**: replayed" in (tmp_path / "ab" / "report.md").read_text()
+
+
 def test_bytes_overwritten_mid_file_fail_verify_with_the_promised_count(lean, tmp_path):
     bad = tmp_path / "bad.mcap"
     data = bytearray(lean.read_bytes())
