@@ -48,7 +48,7 @@ from pipeline.processes import Child, Supervisor, stage_command, stop_on_signals
 from pipeline.recorder import Recorder
 from pipeline.session import open_when_up
 from pipeline.tap import Tap
-from pipeline.view import start_view, stop_view
+from pipeline.view import check_listen, start_view, stop_view
 from pipeline.graph import Graph, Node, lean_skip, load as load_graph, parse as parse_graph
 
 SECTIONS = {"pipeline", "router", "stages", "graph"}
@@ -413,6 +413,8 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr, view: str | Non
 
 def launch(file: str, sets: list[str] | None, view: str | None = None) -> int:
     plan = load_plan(file, sets)
+    if view:
+        check_listen(view)  # before the router and the stages start, not after
     stop = threading.Event()
     stop_on_signals(stop)
     return supervise(plan, stop, view=view)

@@ -330,8 +330,8 @@ def check_listen(text: str) -> tuple[str, int]:
 
 def start_view(endpoint: str, run: str | None, listen: str, log: Path | None) -> subprocess.Popen:
     """Start ``flapstitch view`` as a child process on a router endpoint (for ``stitch``/``launch --view``);
-    ``run`` None: every run (a ground station serving flight after flight)."""
-    check_listen(listen)
+    ``run`` None: every run (a ground station serving flight after flight); the callers ``check_listen``
+    first, before anything of theirs starts."""
     cmd = [sys.executable, "-m", "pipeline.cli", "view", "--connect", endpoint, "--listen", listen] + \
         (["--run", run] if run else [])
     proc, fh = spawn(cmd, log)

@@ -223,6 +223,7 @@ def test_force_replaces_the_earlier_runs_outputs(tmp_path):
         for view, words in (("127.0.0.1:notaport", "give HOST:PORT"),
                             (f"127.0.0.1:{busy.getsockname()[1]}", "cannot listen there")):
             one_line_error(run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--view", view), words)
+            one_line_error(run_cli("launch", str(ROOT / "deploy" / "ground.toml"), "--view", view, timeout=60), words)
     assert (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic" and sorted(os.listdir(out)) == \
         ["mosaic.png", "notes.txt"]
     recording = out / "recording.mcap"  # replayed into its own folder: it would record over what it reads
