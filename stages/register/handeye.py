@@ -15,7 +15,6 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from stages.geometry import intrinsics
 from stages.register.core import rotation_quaternion
@@ -185,6 +184,7 @@ def estimate(pairs: list[tuple[int, int, np.ndarray]], log_t: np.ndarray, log_q:
     beat half or a whole period later. Pairs whose camera turned less than ``min_angle_deg`` carry no axis,
     and pairs whose log lookups leave the log at some offset searched, are left out. None when fewer than
     8 pairs remain. Vectorised over pairs and mountings (quaternions throughout): milliseconds per fit."""
+    from scipy.optimize import minimize_scalar  # here, not at the top: its import costs every start 0.4 s
     A = [visual_rotation(H, focal_px, shape) for _, _, H in pairs]
     reach = int(round((max_offset_ms + beyond_ms) * 1e6))
     keep = [i for i, a in enumerate(A) if np.degrees(np.linalg.norm(rotvec(a))) >= min_angle_deg and
