@@ -32,12 +32,14 @@ def summary(path: str) -> dict[str, Any]:
     rec = read(path)
     topics: dict[str, Any] = {}
     for topic, msgs in sorted(rec.topics().items()):
-        t = [m.log_time for m in msgs]
+        per_frame = topic.endswith(PER_FRAME) and not topic.endswith("/foxglove")
+        # a stream's rate is its frames' (capture stamps, the publish time); anything else's, as it was logged
+        t = [m.publish_time if per_frame else m.log_time for m in msgs]
         span = (max(t) - min(t)) / 1e9 if len(t) > 1 else 0.0
         info: dict[str, Any] = {"schema": msgs[0].schema, "encoding": msgs[0].encoding, "messages": len(msgs),
                                 "bytes": sum(len(m.data) for m in msgs),
                                 "rate_hz": round((len(msgs) - 1) / span, 2) if span > 0 else None}
-        if topic.endswith(PER_FRAME) and not topic.endswith("/foxglove"):
+        if per_frame:
             gaps = _gaps(msgs)
             info["seq_range"] = [min(m.sequence for m in msgs), max(m.sequence for m in msgs)]
             info["seq_gaps"] = len(gaps)

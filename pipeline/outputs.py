@@ -45,7 +45,12 @@ def prepare_dir(out: str, force: bool, keep: tuple[Path, ...] = (), outputs: tup
             if path.resolve() in kept:
                 continue
             try:
-                if path.is_dir() and not path.is_symlink():
+                if name == "logs" and path.is_dir() and not path.is_symlink():  # the runs' logs, not a user's notes
+                    for log in path.glob("*.log"):
+                        log.unlink()
+                    if not any(path.iterdir()):
+                        path.rmdir()
+                elif path.is_dir() and not path.is_symlink():
                     shutil.rmtree(path)
                 elif path.exists() or path.is_symlink():
                     path.unlink()

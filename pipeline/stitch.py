@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -249,8 +250,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
             # in reverse: the progress line, the stages, the barrier, the tap (it hands over everything it got),
             # the recorder, the view, the router
             stack.close()
-            if state.is_dir() and not any(state.iterdir()):
-                state.rmdir()
+            shutil.rmtree(state, ignore_errors=True)  # checkpoints serve restarts within this run only
             summary = write_summary()
             signal.signal(signal.SIGINT, signal.default_int_handler)
     return summary

@@ -214,6 +214,9 @@ def test_force_replaces_the_earlier_runs_outputs(tmp_path):
     out.mkdir()
     (out / "mosaic.png").write_bytes(b"an earlier run's mosaic")
     (out / "notes.txt").write_text("mine")
+    (out / "logs").mkdir()
+    (out / "logs" / "flight-notes.txt").write_text("mine too")
+    (out / "logs" / "mosaic-0.log").write_text("an earlier run's log")
     r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3",
                 "--set", "register.block=100000")  # fails in preflight: nothing is touched
     assert r.returncode == 2 and (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic"
@@ -225,7 +228,7 @@ def test_force_replaces_the_earlier_runs_outputs(tmp_path):
             one_line_error(run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--view", view), words)
             one_line_error(run_cli("launch", str(ROOT / "deploy" / "ground.toml"), "--view", view, timeout=60), words)
     assert (out / "mosaic.png").read_bytes() == b"an earlier run's mosaic" and sorted(os.listdir(out)) == \
-        ["mosaic.png", "notes.txt"]
+        ["logs", "mosaic.png", "notes.txt"]
     recording = out / "recording.mcap"  # replayed into its own folder: it would record over what it reads
     shutil.copy(ROOT / "recordings" / "airplane01-120.mcap", recording)
     one_line_error(run_cli("replay", str(recording), "-o", str(out), "--force"), "would record over")
@@ -234,6 +237,8 @@ def test_force_replaces_the_earlier_runs_outputs(tmp_path):
     r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--force", "--set", "capture.max_frames=3")
     assert r.returncode == 0, r.stderr
     assert cv2.imread(str(out / "mosaic.png")) is not None and (out / "notes.txt").read_text() == "mine"
+    assert (out / "logs" / "flight-notes.txt").read_text() == "mine too"
+    assert (out / "logs" / "mosaic-0.log").read_text() != "an earlier run's log"
 
 
 def test_sources_without_frames_and_bad_endpoints_are_one_line(tmp_path):

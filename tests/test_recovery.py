@@ -268,6 +268,8 @@ def test_an_interrupted_paced_run_leaves_the_map_of_every_frame_placed(tmp_path,
     while left := processes_of(out):
         assert time.monotonic() < deadline, f"stage processes outlived the run: {left}"
         time.sleep(0.5)
+    if how == "ctrl-c":  # the checkpoints served restarts within the run: nothing of them is left behind
+        assert not (out / ".state").exists()
 
 
 def processes_of(out: Path) -> list[str]:

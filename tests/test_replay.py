@@ -138,6 +138,7 @@ def test_a_recording_cut_by_sigkill_is_inspected_and_replayed(tmp_path):
     frames = info["topics"]["fs/stitch/main/capture/frame"]["messages"]
     placed = info["topics"].get("fs/stitch/main/mosaic/update", {"messages": 0})["messages"]
     assert frames > 0 and placed < 120  # killed mid-run (capture may run a window ahead of the mosaic)
+    assert info["topics"]["fs/stitch/main/capture/frame"]["rate_hz"] == 25.0  # the clip's, not the recorder's
     assert "fs/stitch/main/mosaic/eos" not in info["topics"]
     human = run_cli("inspect", str(mcap))
     assert "INCOMPLETE" in human.stdout and "recovered" in human.stdout
