@@ -56,11 +56,12 @@ def recorded_graph(rec: Recording, file: str | None) -> Graph:
 def namespace_of(rec: Recording, variant: str | None, graph: Graph) -> Namespace:
     sources = {n.name for n in graph.sources}
     found = {(p[0], p[1]) for m in rec.messages if (p := _parse_topic(m.topic, graph)) and p[2] in sources}
+    held = sorted({f[1] for f in found})
     if variant:
         found = {f for f in found if f[1] == variant}
     if not found:
         raise UserError(f"{rec.path} holds no messages of {', '.join(sorted(sources))}"
-                        + (f" of variant {variant}" if variant else "")
+                        + (f" of variant {variant} (it holds {', '.join(held) or 'none'})" if variant else "")
                         + (f" (reading stopped early: {rec.stopped})" if rec.stopped else ""))
     if len(found) > 1:
         raise UserError(f"{rec.path} holds several pipelines ({', '.join(sorted('/'.join(f) for f in found))}); "

@@ -31,9 +31,12 @@ class CaptureParams(msgspec.Struct, forbid_unknown_fields=True):
     attitude_frame: Literal["world_to_body", "body_to_world"] = "world_to_body"  # the source's convention
 
     def __post_init__(self) -> None:
-        if not 0 < self.fps < math.inf or not 1 <= self.jpeg_quality <= 100 or self.max_frames < 0:
-            raise ValueError("capture.fps must be a finite number > 0, capture.jpeg_quality in 1..100, "
-                             "capture.max_frames >= 0")
+        if not 0 < self.fps < math.inf:
+            raise ValueError(f"capture.fps={self.fps:g}: the frame rate must be a finite number > 0")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"capture.jpeg_quality={self.jpeg_quality}: give a quality in 1..100")
+        if self.max_frames < 0:
+            raise ValueError(f"capture.max_frames={self.max_frames}: give a count >= 0 (0: every frame)")
         if not abs(self.attitude_offset_ms) <= 10_000:
             raise ValueError(f"capture.attitude_offset_ms={self.attitude_offset_ms:g}: give the gyro clock's "
                              "offset in milliseconds, within +-10000")

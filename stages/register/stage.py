@@ -70,7 +70,10 @@ class RegisterParams(CoreParams, forbid_unknown_fields=True):
             raise ValueError("register.fallback must be >= 0")
         if self.imu_to_camera:
             parse_rotation(self.imu_to_camera)
-        if self.model == "attitude" and self.focal_px <= 0:
+        if not 0 <= self.focal_px < 1e6:
+            raise ValueError(f"register.focal_px={self.focal_px:g}: give the camera's focal length in pixels "
+                             "(> 0), or 0 if it is unknown")
+        if self.model == "attitude" and self.focal_px == 0:
             raise ValueError("register.model=attitude needs the camera's focal length: set register.focal_px")
 
 
