@@ -9,8 +9,9 @@ thread). Rules: plain averaging; the naive max-absolute DWT (db2, 3 levels: appr
 detail coefficient the larger in magnitude); Li, Manjunath & Mitra 1995's DWT rule (activity = largest
 magnitude in a 3x3 window, binary choice, 3x3 majority as consistency verification) over wavelets and
 levels; Burt & Kolczynski 1993's Laplacian-pyramid rule (salience = local energy, match measure 0.75:
-select below, weighted average above); the project's stationary wavelet fusion (``fuse.method=wavelet``);
-and region fusion (``fuse.method=region``) over its settings. Wavelet and pyramid rules fuse the luminance
+select below, weighted average above); the project's wavelet fusion (``fuse.method=wavelet``: its default
+decimated transform, and the stationary one) over wavelets, levels and match thresholds, also with one source
+shifted by a fraction of a pixel (a misregistration); and region fusion (``fuse.method=region``) over its settings. Wavelet and pyramid rules fuse the luminance
 and average the chroma, as ``stages.fuse.core.wavelet`` does. Finally the fuse stage is timed inside the
 pipeline on test3.mp4 (640x480, every frame fused with its predecessor).
 
@@ -186,7 +187,9 @@ HEADLINE: dict[str, Rule] = {
     "naive max-abs DWT (db2, 3 levels)": naive_dwt,
     "Li et al. DWT (sym4, 5 levels)": lambda a, b: li_dwt(a, b, "sym4", 5),
     "Laplacian pyramid, Burt & Kolczynski (4 levels)": laplacian_pyramid,
-    "stationary wavelet (fuse.method=wavelet)": project("wavelet"),
+    "wavelet (fuse.method=wavelet: DWT db2, 4 levels, match 0.75)": project("wavelet"),
+    "stationary wavelet (fuse.method=wavelet fuse.transform=swt fuse.wavelet=haar fuse.level=3 fuse.match=0)":
+        project("wavelet", transform="swt", wavelet_name="haar", level=3, match=0.0),
     CHOSEN: project("region"),
 }
 
@@ -220,7 +223,7 @@ def summary_rows(results: dict[str, dict], truth: dict) -> list[str]:
 
 
 def per_pair_rows(names: list[str], results: dict[str, dict], truth: dict) -> list[str]:
-    short = ["average", "naive DWT", "Li DWT", "Laplacian", "SWT", "region", "original"]
+    short = ["average", "naive DWT", "Li DWT", "Laplacian", "wavelet", "SWT", "region", "original"]
     rows = ["| pair | " + " | ".join(short) + " |", "|---" * (len(short) + 1) + "|"]
     cols = [r["q"] for r in results.values()] + [truth["q"]]
     for i, name in enumerate(names):
@@ -236,6 +239,13 @@ def sweep_rows(data: list) -> list[str]:
             rows.append(f"| Li et al. DWT | {wavelet}, {level} levels | {r['q'].mean():.4f} | {r['q'].min():.4f} | "
                         f"{r['rmse'].mean():.2f} | {r['ms']:.1f} |")
             print(rows[-1], file=sys.stderr)
+    for wavelet in ("haar", "db2", "sym4"):
+        for level in (3, 4, 5):
+            for match in (0.0, 0.75):
+                r = score(project("wavelet", transform="dwt", wavelet_name=wavelet, level=level, match=match), data)
+                rows.append(f"| fuse.method=wavelet (DWT) | {wavelet}, {level} levels, match {match:g} | "
+                            f"{r['q'].mean():.4f} | {r['q'].min():.4f} | {r['rmse'].mean():.2f} | {r['ms']:.1f} |")
+                print(rows[-1], file=sys.stderr)
     for levels in (3, 4, 5):
         r = score(lambda a, b, lv=levels: laplacian_pyramid(a, b, lv), data)
         rows.append(f"| Laplacian pyramid | {levels} levels | {r['q'].mean():.4f} | {r['q'].min():.4f} | "
@@ -246,6 +256,25 @@ def sweep_rows(data: list) -> list[str]:
         rows.append(f"| region | activity {activity}, consistency {consistency}, feather {feather:g} | "
                     f"{r['q'].mean():.4f} | {r['q'].min():.4f} | {r['rmse'].mean():.2f} | {r['ms']:.1f} |")
         print(rows[-1], file=sys.stderr)
+    return rows
+
+
+def shifted_rows(data: list, shifts: tuple[float, ...] = (0.35, 0.7)) -> list[str]:
+    """The headline rules when the second source is misregistered by a sub-pixel shift (x by ``shift``, y by
+    half of it), as neighbouring video frames are: the rules that select coefficients may alias."""
+    rows = ["| rule | shift px | mean Q^AB/F | min | beats averaging | beats naive DWT | RMSE vs original |",
+            "|---|---|---|---|---|---|---|"]
+    for shift in shifts:
+        M = np.float32([[1, 0, shift], [0, 1, shift / 2]])
+        moved = [(n, t, a, cv2.warpAffine(b, M, b.shape[1::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+                 for n, t, a, b in data]
+        res = {name: score(rule, moved) for name, rule in HEADLINE.items() if not name.startswith("Li et al.")}
+        avg, naive = res["average"]["q"], res["naive max-abs DWT (db2, 3 levels)"]["q"]
+        for name, r in res.items():
+            rows.append(f"| {name} | {shift:g} | {r['q'].mean():.4f} | {r['q'].min():.4f} | "
+                        f"{int((r['q'] > avg).sum())}/{len(avg)} | {int((r['q'] > naive).sum())}/{len(avg)} | "
+                        f"{r['rmse'].mean():.2f} |")
+            print(rows[-1], file=sys.stderr)
     return rows
 
 
@@ -282,7 +311,8 @@ def stage_rows(frames: int = 60) -> list[str]:
     for label, params in (("fuse.method=region", FuseParams(method="region")),
                           ("fuse.method=region fuse.sharper=0", FuseParams(method="region", sharper=0)),
                           ("fuse.method=average", FuseParams(method="average")),
-                          ("fuse.method=wavelet", FuseParams(method="wavelet"))):
+                          ("fuse.method=wavelet", FuseParams(method="wavelet")),
+                          ("fuse.method=wavelet fuse.transform=swt", FuseParams(method="wavelet", transform="swt"))):
         stage, cpu, fused = FuseStage(params, Quiet()), [], 0
         for seq, m in enumerate(msgs):
             t = time.thread_time()
@@ -300,7 +330,8 @@ def pipeline_rows(frames: int = 200) -> list[str]:
     clip = DATA / "video" / "test3.mp4"
     rows = ["| fuse settings | frames fused | fuse ms p50 | fuse ms p95 | fuse stage fps (1000 / p50) | "
             "pipeline fps | stream fps |", "|---|---|---|---|---|---|---|"]
-    for sets in (["fuse.method=none"], ["fuse.method=region"], ["fuse.method=region", "fuse.sharper=0"]):
+    for sets in (["fuse.method=none"], ["fuse.method=region"], ["fuse.method=region", "fuse.sharper=0"],
+                 ["fuse.method=wavelet"]):
         with tempfile.TemporaryDirectory() as tmp:
             cmd = [sys.executable, "-m", "pipeline.cli", "stitch", str(clip), "-o", tmp, "--force",
                    "--set", f"capture.max_frames={frames}"]
@@ -357,6 +388,8 @@ def main() -> None:
     lines += per_pair_rows([d[0] for d in data], results, truth)
     lines += ["", "### Wavelet, level and window", ""]
     lines += [] if a.smoke else sweep_rows(data)
+    lines += ["", "### One source misregistered by a fraction of a pixel", ""]
+    lines += shifted_rows(data, (0.35,) if a.smoke else (0.35, 0.7))
     lines += ["", "### The fuse stage's work per 640x480 frame (test3.mp4, 60 frames, real registrations)", ""]
     lines += stage_rows(4 if a.smoke else 60)
     if not a.no_pipeline:

@@ -14,8 +14,10 @@ from the source with the highest local activity (mean absolute coefficient in a 
 sharpness), and the choice map is made consistent by a 3x3 majority filter. For a pair, where the two
 sources' local details agree (Burt & Kolczynski 1993 match measure above ``match``) they are averaged with
 activity weights instead of selected: neighbouring video frames mostly agree, and selecting there only
-adds noise. By default the transform is the stationary wavelet transform (Rockinger 1997), which does not
-alias when the registration is off by a fraction of a pixel. The quality measures are the
+adds noise. By default the transform is the decimated one (db2, 4 levels, ``match`` 0.75: chosen by
+bench/fusion.py, 20 multi-focus pairs, also with one source shifted 0.35 and 0.7 px); the stationary wavelet
+transform (Rockinger 1997), which does not alias under a sub-pixel misregistration, scores a little higher
+(Q^AB/F 0.756 against 0.743) at seven times the CPU (150 against 22 ms per 640x480 pair). The quality measures are the
 edge-preservation metric Q^AB/F of Xydeas & Petrovic 2000, spatial frequency (Eskicioglu & Fisher 1995)
 and entropy.
 """
@@ -174,7 +176,7 @@ def wavelet(images: list[np.ndarray], masks: list[np.ndarray], sharpness: list[f
 
 
 def fuse(images: list[np.ndarray], masks: list[np.ndarray], method: str, sharpness: list[float] | None = None,
-         *, wavelet_name: str = "haar", level: int = 3, transform: str = "swt", match: float = 0.0,
+         *, wavelet_name: str = "db2", level: int = 4, transform: str = "dwt", match: float = 0.75,
          window: int = 5, consistency: int = 15, feather: float = 1.0) -> np.ndarray:
     """Fuse images[0] with its aligned neighbours images[1:] by ``method``; the options' defaults here are the
     only ones (the fuse stage's parameters take theirs from them)."""
