@@ -5,14 +5,23 @@ per frame. Phases nest (a keyframe's settle includes its repaint); the stage tot
 mosaic's keyframe work (``_keyframe_job``) runs on its own thread: the totals give the calling (main)
 thread's CPU, which bounds the stage's rate, and the whole process's (every thread).
 
+The stage runs with the configuration the recording holds for it (a folder of photos sets ``mosaic.adjust``),
+but no output folder; ``--set stage.key=value`` changes it. ``--profile N`` also prints cProfile's N functions of
+most own time, of the calling thread only (``--set mosaic.keyframe_lag=0`` puts the keyframe work on it too).
+
 Without ``--recording`` the clip is stitched first with ``--record full`` (``--frames`` frames).
 
 Usage: .venv/bin/python bench/stage_phases.py [--recording FILE.mcap | --clip FILE] [--frames N] [--smoke]
+       [--set mosaic.key=value] [--profile N]
 """
 from __future__ import annotations
 
 import argparse
+import cProfile
 import functools
+import io
+import json
+import pstats
 import os
 import subprocess
 import sys
@@ -62,7 +71,24 @@ def _timed(where: dict, calls: dict, label: str, f):
     return g
 
 
-def phases(rec: recording.Recording, stage: str) -> list[str]:
+def recorded_params(rec: recording.Recording, stage: str, changes: list[str]) -> dict:
+    """The stage's configuration as recorded (instance 0), without its output folder, with ``changes``
+    (``stage.key=value``, the value JSON or a plain string) applied."""
+    conf = rec.configs().get(f"{stage}/0")
+    params = json.loads(conf["config"]) if conf else {}
+    params.pop("output_dir", None)
+    for change in changes:
+        key, _, value = change.partition("=")
+        name, _, field = key.partition(".")
+        if name == stage:
+            try:
+                params[field] = json.loads(value)
+            except json.JSONDecodeError:
+                params[field] = value
+    return params
+
+
+def phases(rec: recording.Recording, stage: str, changes: list[str] = (), profile: int = 0) -> list[str]:
     import importlib
     topic, targets = PHASES[stage]
     mod, name = CLASSES[stage]
@@ -78,19 +104,29 @@ def phases(rec: recording.Recording, stage: str) -> list[str]:
         label = f"{owner + '.' if owner else ''}{fn}".replace("MosaicStage.", "")
         undo.append((holder, fn, getattr(holder, fn)))
         setattr(holder, fn, _timed(spent, calls, label, getattr(holder, fn)))
+    params = recorded_params(rec, stage, list(changes))
+    prof = cProfile.Profile() if profile else None
     try:
-        t0, p0 = time.thread_time(), time.process_time()
-        run_stage(cls, {}, msgs)
-        total, whole = time.thread_time() - t0, time.process_time() - p0
+        if prof is not None:
+            prof.enable()
+        t0, p0, w0 = time.thread_time(), time.process_time(), time.perf_counter()
+        run_stage(cls, params, msgs)
+        total, whole, wall = time.thread_time() - t0, time.process_time() - p0, time.perf_counter() - w0
     finally:
+        if prof is not None:
+            prof.disable()
         for holder, fn, f in undo:
             setattr(holder, fn, f)
     n = max(len(msgs), 1)
     lines = [f"### {stage}: {len(msgs)} frames, {1000 * total / n:.2f} CPU ms per frame on the main thread, "
-             f"{1000 * whole / n:.2f} in all threads (load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", "",
-             "| phase | ms per frame | calls | ms per call |", "|---|---|---|---|"]
+             f"{1000 * whole / n:.2f} in all threads, {1000 * wall / n:.1f} wall (load {os.getloadavg()[0]:.1f} on "
+             f"{os.cpu_count()} cores)", "", "| phase | ms per frame | calls | ms per call |", "|---|---|---|---|"]
     for label, v in sorted(spent.items(), key=lambda kv: -kv[1]):
         lines.append(f"| {label} | {1000 * v / n:.2f} | {calls[label]} | {1000 * v / calls[label]:.1f} |")
+    if prof is not None:
+        out = io.StringIO()
+        pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(profile)
+        lines += ["", "```", out.getvalue().strip(), "```"]
     return lines
 
 
@@ -100,6 +136,9 @@ def main() -> None:
     ap.add_argument("--clip", default=str(DATA / "video" / "airplane01.mjpeg"), help="else: this clip, stitched")
     ap.add_argument("--frames", type=int, default=300, help="frames of the clip to stitch (default 300)")
     ap.add_argument("--stage", action="append", choices=sorted(PHASES), help="default: mosaic and register")
+    ap.add_argument("--set", dest="changes", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                    help="change the recorded configuration")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile's N functions of most own time")
     ap.add_argument("--smoke", action="store_true", help="that it runs: 30 frames of the sample clip")
     a = ap.parse_args()
     if a.smoke:
@@ -115,7 +154,7 @@ def main() -> None:
         rec = recording.read(path)
         print(f"# CPU per phase, in-process, {Path(a.recording or a.clip).name}\n")
         for stage in a.stage or ["mosaic", "register"]:
-            print("\n".join(phases(rec, stage)) + "\n", flush=True)
+            print("\n".join(phases(rec, stage, a.changes, a.profile)) + "\n", flush=True)
 
 
 if __name__ == "__main__":

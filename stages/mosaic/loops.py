@@ -87,9 +87,13 @@ def relation_points(M: np.ndarray, shape: tuple[int, int], n: int = 4) -> tuple[
     return pi[inside], pj[inside]
 
 
+def small_shape(shape: tuple[int, int], width: int = 480) -> tuple[int, int]:
+    """The size (rows, cols) of ``small_grey`` of a frame of ``shape``."""
+    return shape if shape[1] <= width else (round(shape[0] * width / shape[1]), width)
+
+
 def small_grey(grey: np.ndarray, width: int = 480) -> np.ndarray:
     """A keyframe's grey pixels at most ``width`` wide (what block registration works at)."""
     if grey.shape[1] <= width:
         return grey
-    h = round(grey.shape[0] * width / grey.shape[1])
-    return cv2.resize(grey, (width, h), interpolation=cv2.INTER_AREA)
+    return cv2.resize(grey, small_shape(grey.shape[:2], width)[::-1], interpolation=cv2.INTER_AREA)

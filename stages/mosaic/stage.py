@@ -142,6 +142,8 @@ class MosaicStage(Stage):
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
+        # two keyframes' blocks, started from their keypoint fit: no keypoints again (at half the resolution)
+        self.loop_cfg = RegisterConfig(coarse_range=0, features=False)
         self.graph: PoseGraph | None = None           # keyframe graph (refine=keyframe)
         self.key_node = -1                            # the current keyframe's node
         self.key_seq: list[int] = []                  # node -> its frame's seq
@@ -296,7 +298,7 @@ class MosaicStage(Stage):
             if keyframe:
                 self.key = (g, H, P)
                 self.count("keyframes")
-                revision = self._add_keyframe(seq, img, H, ready, pre, seed)
+                revision = self._add_keyframe(seq, cur, H, ready, pre, seed)
             else:
                 node = self.key_node
                 assert self.graph is not None
@@ -541,13 +543,15 @@ class MosaicStage(Stage):
         return out
 
     # ---- the keyframe graph -----------------------------------------------------------------------
-    def _add_keyframe(self, seq: int, img: np.ndarray, H: np.ndarray, ready: np.ndarray, pre: np.ndarray,
+    def _add_keyframe(self, seq: int, cur: Prepared, H: np.ndarray, ready: np.ndarray, pre: np.ndarray,
                       seed: int) -> MosaicRevision | None:
-        """Frame ``seq`` (placed at ``H``) becomes a node: tied to the previous keyframe by its registration
-        and to every earlier keyframe it overlaps by keypoint matches; then the affected part is solved."""
+        """Frame ``seq`` (its grey pixels prepared for refinement, ``cur``; placed at ``H``) becomes a node: tied
+        to the previous keyframe by its registration and to every earlier keyframe it overlaps by keypoint
+        matches; then the affected part is solved."""
         p: MosaicParams = self.params
         assert self.S is not None and self.shape is not None
-        shape = img.shape[:2]
+        pixels = cur.grey
+        shape = pixels.shape[:2]
         if self.graph is None:
             level = self.P0 is not None and p.frame == "level"
             K = intrinsics(p.focal_px, shape) if p.focal_px > 0 else None
@@ -557,11 +561,13 @@ class MosaicStage(Stage):
         node = g.add_node(H)
         self.key_node = node
         self.key_seq.append(seq)
-        self.key_grey.append(loops.small_grey(grey(img)))
+        # the blocks' working size: the refinement's working frame is that already
+        small = loops.small_shape(shape)
+        self.key_grey.append(cur.work if cur.work is not None and cur.work.shape == small else loops.small_grey(pixels))
         self.key_points.append((np.empty((0, 2), np.float32), np.empty((0, 128), np.uint8)))
         self.undescribed.add(node)  # described when a loop first needs it (``_keypoints``)
-        if self.key_grey[-1].shape[1] < img.shape[1]:
-            self.key_full[node] = grey(img)
+        if self.key_grey[-1].shape[1] < shape[1]:
+            self.key_full[node] = pixels
         if self.submaps:  # the previous keyframe's submap is complete
             self.submaps[-1].freeze()
         sub = TiledCanvas(channels=self.canvas.channels if self.canvas else 3, tile=p.tile)
@@ -598,13 +604,14 @@ class MosaicStage(Stage):
         assert g is not None and shape is not None
         counts: dict[str, int] = {}
         span = set(range(max(0, node - p.window), node + 1))
+        cur = prepare(self.key_grey[node], self.loop_cfg) if near else None  # once for all its loop pairs
         for m in near:
             found = loops.shared_points(self._keypoints(m), self._keypoints(node), np.linalg.inv(g.H[m]) @ H,
                                         shape[1])
             if found is None:
                 counts["loop_unmatched"] = counts.get("loop_unmatched", 0) + 1
                 continue
-            pts = self._loop_blocks(m, node, found[2], seed)  # blocks are more precise than keypoints
+            pts = self._loop_blocks(m, cur, found[2], seed)  # blocks are more precise than keypoints
             if pts is None:
                 counts["loop_keypoint_edges"] = counts.get("loop_keypoint_edges", 0) + 1
             g.add_edge(Edge(m, node, *(found[:2] if pts is None else pts), "loop",
@@ -634,19 +641,21 @@ class MosaicStage(Stage):
             self.graph.add_view(work.node, M)
         return self._moved(report, self.last_seq, self.last_stamp)
 
-    def _loop_blocks(self, m: int, n: int, M: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Keyframes ``m`` and ``n`` registered by blocks, starting from their keypoint homography ``M`` (n
-        pixels -> m pixels), as point pairs; None if the blocks do not confirm it."""
+    def _loop_blocks(self, m: int, cur: Prepared, M: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Keyframe ``m`` and a new keyframe (its grey pixels ``cur``, prepared with ``loop_cfg``) registered
+        by blocks, starting from their keypoint homography ``M`` (new pixels -> m pixels), as point pairs;
+        None if the blocks do not confirm it. Keypoints are not tried again when the blocks fail: ``M`` is
+        their answer already, from twice the resolution."""
         assert self.shape is not None
-        ref, cur = self.key_grey[m], self.key_grey[n]
-        D = np.diag([self.shape[1] / cur.shape[1], self.shape[0] / cur.shape[0], 1.0])  # stored -> frame px
+        ref = self.key_grey[m]
+        D = np.diag([self.shape[1] / ref.shape[1], self.shape[0] / ref.shape[0], 1.0])  # stored -> frame px
         Ms = np.linalg.inv(D) @ M @ D
-        size = cur.shape[::-1]
+        size = cur.grey.shape[::-1]
         view = cv2.warpPerspective(ref, Ms, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         valid = cv2.warpPerspective(np.ones_like(ref), Ms, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         if valid.mean() < self.params.loop_overlap:
             return None
-        res = register_pair(view, cur, self.refine_cfg, seed=seed, ref_valid=valid)
+        res = register_pair(view, cur, self.loop_cfg, seed=seed, ref_valid=valid)
         if res.status != "ok":
             return None
         pts = loops.relation_points(M @ D @ res.H @ np.linalg.inv(D), self.shape)
