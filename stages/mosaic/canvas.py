@@ -107,10 +107,11 @@ class TiledCanvas:
         x1, y1 = np.ceil(c.max(0)).astype(int)
         return int(x0), int(y0), int(x1), int(y1)
 
-    def warp(self, img: np.ndarray, weight: np.ndarray, H: np.ndarray, only: set[Key] | None = None):
-        """Warp an image and its weight map into their canvas bounding box (cut to the tiles ``only``, if
-        given, or None when it misses them): (x0, y0, patch, wpatch)."""
-        x0, y0, x1, y1 = self.footprint(H, img.shape[:2])
+    def patch_box(self, H: np.ndarray, shape: tuple[int, int], only: set[Key] | None = None
+                  ) -> tuple[int, int, int, int] | None:
+        """The canvas box that ``warp`` fills with an image of ``shape`` through ``H`` (cut to the tiles ``only``,
+        if given; None when it misses them), and that ``add`` then grows the painted box by."""
+        x0, y0, x1, y1 = self.footprint(H, shape)
         if only is not None:
             t = self.tile
             keys = self.tile_keys((x0, y0, x1, y1)) & only
@@ -118,6 +119,15 @@ class TiledCanvas:
                 return None
             x0, y0 = max(x0, min(k[1] for k in keys) * t), max(y0, min(k[0] for k in keys) * t)
             x1, y1 = min(x1, (max(k[1] for k in keys) + 1) * t), min(y1, (max(k[0] for k in keys) + 1) * t)
+        return x0, y0, x1, y1
+
+    def warp(self, img: np.ndarray, weight: np.ndarray, H: np.ndarray, only: set[Key] | None = None):
+        """Warp an image and its weight map into their canvas bounding box (cut to the tiles ``only``, if
+        given, or None when it misses them): (x0, y0, patch, wpatch)."""
+        box = self.patch_box(H, img.shape[:2], only)
+        if box is None:
+            return None
+        x0, y0, x1, y1 = box
         T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64) @ H
         size = (x1 - x0, y1 - y0)
         patch = cv2.warpPerspective(img, T, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -293,6 +303,10 @@ class TiledCanvas:
         ws = np.minimum(self.wsum.pop(key), 6e4).astype(np.float16)  # float16's range; 6e4 frames deep
         del self.acc[key], self.touched[key]
         self.frozen[key] = (pack_pixels(pix), pack_weights(ws))
+
+    def grow(self, box: tuple[int, int, int, int]) -> None:
+        """Count ``box`` as painted (a paste that is yet to be made: the box stays as if it were made now)."""
+        self._grow(*box)
 
     def _grow(self, x0: int, y0: int, x1: int, y1: int) -> None:
         b = self.box

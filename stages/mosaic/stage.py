@@ -36,7 +36,7 @@ from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Literal
+from typing import Iterable, Iterator, Literal
 
 import cv2
 import msgspec
@@ -62,6 +62,7 @@ from stages.register.core import (Prepared, RegisterConfig, held_top, motion_pro
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
 SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
 SUBMAP_CACHE_BYTES = 96 << 20  # complete submaps kept decoded for repaints (the most recently used first)
+ADDITIVE = ("overwrite", "average", "hat", "feather")  # blends that paint each pixel on its own
 
 
 @dataclass
@@ -161,6 +162,7 @@ class MosaicStage(Stage):
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
+        self.stale: set[tuple[int, int]] = set()      # canvas tiles to paint again before it is read (_repaint)
         self.last_view: tuple[tuple, tuple[np.ndarray, np.ndarray], dict[RegisterConfig, Prepared]] | None = None
         warm_up(self.refine_cfg)
         canvas.warm_up()
@@ -330,6 +332,7 @@ class MosaicStage(Stage):
         if self.canvas is None or self.canvas.box is None:
             return None
         assert self.S is not None
+        self._flush()
         h, w = shape
         Hc = self.S @ H
         key = (self.canvas.version, Hc.tobytes(), (h, w))
@@ -468,7 +471,7 @@ class MosaicStage(Stage):
         unpainted does not darken the edge)."""
         p: MosaicParams = self.params
         assert self.canvas is not None
-        additive = p.blend in ("overwrite", "average", "hat", "feather")  # each pixel on its own: warp only ``only``
+        additive = p.blend in ADDITIVE  # each pixel on its own: warp only ``only``
         warped = self.canvas.warp(img, self._weight(img.shape[:2]) if weight is None else weight, Hc,
                                   only if additive else None)
         if warped is None:
@@ -500,6 +503,7 @@ class MosaicStage(Stage):
 
     def _preview(self, seq: int, stamp: int) -> MosaicPreview:
         assert self.canvas is not None and self.S is not None
+        self._flush()
         self._gauges()
         img, r = self.canvas.thumbnail(self.params.preview_width)
         # at most preview_width wide and twice that high: a flight up or down the map makes a tall canvas
@@ -530,6 +534,7 @@ class MosaicStage(Stage):
         if self.graph is not None:
             before = list(self.canvas.box) if self.canvas is not None and self.canvas.box else None
             self._refresh(0.0)  # the files describe one map: every keyframe painted where it is placed
+            self._flush()
             assert self.canvas is not None and self.canvas.box is not None
             if list(self.canvas.box) != before:
                 # the repaint grew the canvas: a live view learns the final map's extent (mosaic.png's origin)
@@ -725,19 +730,53 @@ class MosaicStage(Stage):
 
     def _repaint(self, tiles: set[tuple[int, int]]) -> None:
         """Paint ``tiles`` again from the keyframes' submaps at their current placements (in node order); a
-        keyframe painted whole is then painted where it is placed."""
+        keyframe painted whole is then painted where it is placed.
+
+        In a survey (``adjust``; an additive blend) the painting waits until the canvas is next read
+        (``_flush``: a refinement on the canvas, a preview, the end): each new photo's solve moves the window's
+        keyframes again and the end solves the whole graph, so most repaints would be painted over unseen
+        (the Brighton survey: 12 repaints of 553 tiles, then all 56 again at the end). What a repaint decides,
+        which keyframes count as painted where and the canvas box, is settled now, as if it painted; a photo
+        pasted meanwhile onto a waiting tile is painted again with it, from its keyframe's submap. A map saved
+        at a checkpoint shows the waiting tiles as they were."""
+        assert self.canvas is not None and self.graph is not None
+        if not (self.params.adjust and self.params.blend in ADDITIVE):
+            self._paint(tiles)
+            return
+        self.stale |= tiles
+        for k, Hc, size, whole in self._under(tiles):
+            box = self.canvas.patch_box(Hc, size, tiles)
+            if box is not None:
+                self.canvas.grow(box)
+            if whole:
+                self.painted[k] = self.graph.H[k]
+
+    def _flush(self) -> None:
+        """Paint the tiles whose repaint waits (``_repaint``), at the keyframes' current placements."""
+        if self.stale:
+            tiles, self.stale = self.stale, set()
+            self._paint(tiles)
+
+    def _paint(self, tiles: set[tuple[int, int]]) -> None:
+        """``_repaint``'s painting: ``tiles`` cleared and painted again from the submaps."""
         assert self.canvas is not None and self.graph is not None
         self.canvas.clear(tiles)
-        for k, sub in enumerate(self.submaps):
-            Hc, size = self._submap_on_canvas(k, self.graph.H[k])
-            old, _ = self._submap_on_canvas(k, self.painted[k])
-            under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
-            if not under & tiles:
-                continue
+        for k, Hc, _, whole in self._under(tiles):
             img, wgt = self._submap_pixels(k)
             self._blend(img, Hc, tiles, weight=wgt)
-            if under | self.canvas.tile_keys(self.canvas.footprint(old, size)) <= tiles:
+            if whole:
                 self.painted[k] = self.graph.H[k]
+
+    def _under(self, tiles: set[tuple[int, int]]) -> Iterator[tuple[int, np.ndarray, tuple[int, int], bool]]:
+        """The keyframes (in node order) whose submap, where placed now, lies on ``tiles``: (node, its pixels ->
+        canvas pixels, its size, whether ``tiles`` hold all of it, where it is placed and where it is painted)."""
+        assert self.canvas is not None and self.graph is not None
+        for k in range(len(self.submaps)):
+            Hc, size = self._submap_on_canvas(k, self.graph.H[k])
+            under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
+            if under & tiles:
+                old, _ = self._submap_on_canvas(k, self.painted[k])
+                yield k, Hc, size, under | self.canvas.tile_keys(self.canvas.footprint(old, size)) <= tiles
 
     def _submap_pixels(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe ``k``'s submap as weighted pixels (pixels times weight) and weights, as ``_blend`` takes
