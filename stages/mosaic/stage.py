@@ -152,6 +152,8 @@ class MosaicStage(Stage):
         self.undescribed: set[int] = set()            # the nodes not described yet
         self.key_grey: list[np.ndarray] = []          # node -> grey pixels at most 480 wide (for blocks)
         self.key_full: dict[int, np.ndarray] = {}     # node -> its full grey while not described (if wider)
+        self.key_future: dict[int, Future] = {}       # node -> its keypoints, being described (a survey)
+        self.describer: ThreadPoolExecutor | None = None  # a survey's descriptions: one more worker thread
         self.work: KeyframeWork | None = None         # the newest keyframe's graph work, while not taken in
         self.pool: ThreadPoolExecutor | None = None   # its one worker thread
         self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its canvas-ready pixels
@@ -177,15 +179,18 @@ class MosaicStage(Stage):
         last canvas view's preparation (a cache too)."""
         if self.work is not None and self.work.future is not None:  # the keyframe work's result, not applied
             self.work.result, self.work.future = self.work.future.result(), None
+        for k in list(self.key_future):  # the worker is idle now: nothing else reads them
+            self._keypoints(k)
         state = super().snapshot()
         state["decoded"] = OrderedDict()
         state["last_view"] = None
-        state["pool"] = None
+        state["pool"] = state["describer"] = None
         return state
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        for pool in (self.pool, self.describer):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
 
     def save(self, ended: str) -> None:
         """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop)."""
@@ -242,6 +247,13 @@ class MosaicStage(Stage):
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
         g = grey(img)
         cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
+        # a survey's every photo becomes a keyframe its loops will need described: that starts now, beside the
+        # rest (``describe`` is a pure function of the pixels: when it runs changes nothing)
+        described = None
+        if p.adjust and p.refine == "keyframe":
+            if self.describer is None:
+                self.describer = ThreadPoolExecutor(1, thread_name_prefix="mosaic-describe")
+            described = self.describer.submit(loops.describe, g)
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
             refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
@@ -300,7 +312,7 @@ class MosaicStage(Stage):
             if keyframe:
                 self.key = (g, H, P)
                 self.count("keyframes")
-                revision = self._add_keyframe(seq, cur, H, ready, pre, seed)
+                revision = self._add_keyframe(seq, cur, H, ready, pre, seed, described)
             else:
                 node = self.key_node
                 assert self.graph is not None
@@ -549,10 +561,10 @@ class MosaicStage(Stage):
 
     # ---- the keyframe graph -----------------------------------------------------------------------
     def _add_keyframe(self, seq: int, cur: Prepared, H: np.ndarray, ready: np.ndarray, pre: np.ndarray,
-                      seed: int) -> MosaicRevision | None:
-        """Frame ``seq`` (its grey pixels prepared for refinement, ``cur``; placed at ``H``) becomes a node: tied
-        to the previous keyframe by its registration and to every earlier keyframe it overlaps by keypoint
-        matches; then the affected part is solved."""
+                      seed: int, described: Future | None = None) -> MosaicRevision | None:
+        """Frame ``seq`` (its grey pixels prepared for refinement, ``cur``; placed at ``H``; its keypoints being
+        described by ``described``, if given) becomes a node: tied to the previous keyframe by its registration
+        and to every earlier keyframe it overlaps by keypoint matches; then the affected part is solved."""
         p: MosaicParams = self.params
         assert self.S is not None and self.shape is not None
         pixels = cur.grey
@@ -571,7 +583,9 @@ class MosaicStage(Stage):
         self.key_grey.append(cur.work if cur.work is not None and cur.work.shape == small else loops.small_grey(pixels))
         self.key_points.append((np.empty((0, 2), np.float32), np.empty((0, 128), np.uint8)))
         self.undescribed.add(node)  # described when a loop first needs it (``_keypoints``)
-        if self.key_grey[-1].shape[1] < shape[1]:
+        if described is not None:
+            self.key_future[node] = described
+        elif self.key_grey[-1].shape[1] < shape[1]:
             self.key_full[node] = pixels
         if self.submaps:  # the previous keyframe's submap is complete
             self.submaps[-1].freeze()
@@ -627,9 +641,12 @@ class MosaicStage(Stage):
         return g.solve(sorted(span)), counts
 
     def _keypoints(self, k: int) -> loops.Keypoints:
-        """Keyframe ``k``'s keypoints, described the first time a loop needs them (a straight flight never)."""
+        """Keyframe ``k``'s keypoints, described the first time a loop needs them (a straight flight never), or
+        in a survey as the photo came (``key_future``)."""
         if k in self.undescribed:
-            self.key_points[k] = loops.describe(self.key_full.pop(k, self.key_grey[k]))
+            future = self.key_future.pop(k, None)
+            self.key_points[k] = future.result() if future is not None else \
+                loops.describe(self.key_full.pop(k, self.key_grey[k]))
             self.undescribed.discard(k)
         return self.key_points[k]
 
