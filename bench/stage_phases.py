@@ -43,8 +43,8 @@ from schemas import decode  # noqa: E402
 DATA = Path(os.environ.get("FLAPSTITCH_DATA", ROOT.parent / "shared" / "data"))
 PHASES = {  # stage -> (input topic suffix, [(module, owner or "", function)])
     "mosaic": ("fuse/frame", [("stages.mosaic.stage", "MosaicStage", f) for f in (
-        "_refine", "_paste", "_paste_local", "_add_keyframe", "_keyframe_job", "_settle", "_repaint", "_loop_blocks",
-        "_preview")]
+        "_refine", "_paste", "_paste_local", "_add_keyframe", "_keyframe_job", "_settle", "_repaint", "_paint",
+        "_loop_blocks", "_preview", "finish")]
         + [("stages.mosaic.stage", "", "register_pair"), ("stages.mosaic.graph", "PoseGraph", "solve"),
            ("stages.mosaic.canvas", "TiledCanvas", "_freeze"), ("stages.mosaic.loops", "", "describe"),
            ("stages.mosaic.loops", "", "shared_points"), ("stages.register.horizon", "", "ground_top"),
