@@ -101,6 +101,8 @@ def phases(rec: recording.Recording, stage: str, changes: list[str] = (), profil
     for module, owner, fn in targets:
         m = importlib.import_module(module)
         holder = getattr(m, owner) if owner else m
+        if not hasattr(holder, fn):  # another version of the code (a comparison with an older checkout)
+            continue
         label = f"{owner + '.' if owner else ''}{fn}".replace("MosaicStage.", "")
         undo.append((holder, fn, getattr(holder, fn)))
         setattr(holder, fn, _timed(spent, calls, label, getattr(holder, fn)))
