@@ -17,7 +17,10 @@ from stages.register.core import overlap_fraction
 Keypoints = tuple[np.ndarray, np.ndarray | None]  # Nx2 positions (frame pixels), NxD uint8 descriptors
 
 
-def describe(grey: np.ndarray, work_width: int = 1024, max_features: int = 2000, contrast: float = 0.01) -> Keypoints:
+DESCRIBE_WIDTH = 1024  # keyframes are described at most this wide
+
+
+def describe(grey: np.ndarray, work_width: int = DESCRIBE_WIDTH, max_features: int = 2000, contrast: float = 0.01) -> Keypoints:
     """SIFT keypoints of a keyframe (detected at most ``work_width`` wide; one per 64 pixels there, at most
     ``max_features``), in its full-resolution pixels. The contrast threshold is a quarter of SIFT's usual:
     a blurred, denoised video frame has few strong corners."""

@@ -143,7 +143,7 @@ class MosaicStage(Stage):
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
-        # two keyframes' blocks, started from their keypoint fit: no keypoints again (at half the resolution)
+        # two reduced keyframes' blocks, started from their keypoint fit: no keypoints again, at a coarser scale
         self.loop_cfg = RegisterConfig(coarse_range=0, features=False)
         self.graph: PoseGraph | None = None           # keyframe graph (refine=keyframe)
         self.key_node = -1                            # the current keyframe's node
@@ -623,14 +623,18 @@ class MosaicStage(Stage):
         assert g is not None and shape is not None
         counts: dict[str, int] = {}
         span = set(range(max(0, node - p.window), node + 1))
-        cur = prepare(self.key_grey[node], self.loop_cfg) if near else None  # once for all its loop pairs
+        # keyframes described at least twice as finely as the blocks see them (a survey's photos): the blocks
+        # detect no keypoints again (``loop_cfg``), the match's are better; others as a refinement does
+        fine = min(shape[1], loops.DESCRIBE_WIDTH) >= 2 * self.key_grey[node].shape[1]
+        cfg = self.loop_cfg if fine else self.refine_cfg
+        cur = prepare(self.key_grey[node], cfg) if near else None  # once for all its loop pairs
         for m in near:
             found = loops.shared_points(self._keypoints(m), self._keypoints(node), np.linalg.inv(g.H[m]) @ H,
                                         shape[1])
             if found is None:
                 counts["loop_unmatched"] = counts.get("loop_unmatched", 0) + 1
                 continue
-            pts = self._loop_blocks(m, cur, found[2], seed)  # blocks are more precise than keypoints
+            pts = self._loop_blocks(m, cur, cfg, found[2], seed)  # blocks are more precise than keypoints
             if pts is None:
                 counts["loop_keypoint_edges"] = counts.get("loop_keypoint_edges", 0) + 1
             g.add_edge(Edge(m, node, *(found[:2] if pts is None else pts), "loop",
@@ -663,11 +667,11 @@ class MosaicStage(Stage):
             self.graph.add_view(work.node, M)
         return self._moved(report, self.last_seq, self.last_stamp)
 
-    def _loop_blocks(self, m: int, cur: Prepared, M: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Keyframe ``m`` and a new keyframe (its grey pixels ``cur``, prepared with ``loop_cfg``) registered
-        by blocks, starting from their keypoint homography ``M`` (new pixels -> m pixels), as point pairs;
-        None if the blocks do not confirm it. Keypoints are not tried again when the blocks fail: ``M`` is
-        their answer already, from twice the resolution."""
+    def _loop_blocks(self, m: int, cur: Prepared, cfg: RegisterConfig, M: np.ndarray, seed: int
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Keyframe ``m`` and a new keyframe (its grey pixels ``cur``, prepared with ``cfg``) registered by
+        blocks, starting from their keypoint homography ``M`` (new pixels -> m pixels), as point pairs; None if
+        the blocks do not confirm it."""
         assert self.shape is not None
         ref = self.key_grey[m]
         D = np.diag([self.shape[1] / ref.shape[1], self.shape[0] / ref.shape[0], 1.0])  # stored -> frame px
@@ -677,7 +681,7 @@ class MosaicStage(Stage):
         valid = cv2.warpPerspective(np.ones_like(ref), Ms, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         if valid.mean() < self.params.loop_overlap:
             return None
-        res = register_pair(view, cur, self.loop_cfg, seed=seed, ref_valid=valid)
+        res = register_pair(view, cur, cfg, seed=seed, ref_valid=valid)
         if res.status != "ok":
             return None
         pts = loops.relation_points(M @ D @ res.H @ np.linalg.inv(D), self.shape)
