@@ -17,7 +17,10 @@ from stages.register.core import overlap_fraction
 Keypoints = tuple[np.ndarray, np.ndarray | None]  # Nx2 positions (frame pixels), NxD uint8 descriptors
 
 
-def describe(grey: np.ndarray, work_width: int = 1024, max_features: int = 2000, contrast: float = 0.01) -> Keypoints:
+DESCRIBE_WIDTH = 1024  # keyframes are described at most this wide
+
+
+def describe(grey: np.ndarray, work_width: int = DESCRIBE_WIDTH, max_features: int = 2000, contrast: float = 0.01) -> Keypoints:
     """SIFT keypoints of a keyframe (detected at most ``work_width`` wide; one per 64 pixels there, at most
     ``max_features``), in its full-resolution pixels. The contrast threshold is a quarter of SIFT's usual:
     a blurred, denoised video frame has few strong corners."""
@@ -87,9 +90,13 @@ def relation_points(M: np.ndarray, shape: tuple[int, int], n: int = 4) -> tuple[
     return pi[inside], pj[inside]
 
 
+def small_shape(shape: tuple[int, int], width: int = 480) -> tuple[int, int]:
+    """The size (rows, cols) of ``small_grey`` of a frame of ``shape``."""
+    return shape if shape[1] <= width else (round(shape[0] * width / shape[1]), width)
+
+
 def small_grey(grey: np.ndarray, width: int = 480) -> np.ndarray:
     """A keyframe's grey pixels at most ``width`` wide (what block registration works at)."""
     if grey.shape[1] <= width:
         return grey
-    h = round(grey.shape[0] * width / grey.shape[1])
-    return cv2.resize(grey, (width, h), interpolation=cv2.INTER_AREA)
+    return cv2.resize(grey, small_shape(grey.shape[:2], width)[::-1], interpolation=cv2.INTER_AREA)

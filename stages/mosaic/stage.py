@@ -36,7 +36,7 @@ from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Literal
+from typing import Iterable, Iterator, Literal
 
 import cv2
 import msgspec
@@ -62,6 +62,7 @@ from stages.register.core import (Prepared, RegisterConfig, held_top, motion_pro
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
 SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
 SUBMAP_CACHE_BYTES = 96 << 20  # complete submaps kept decoded for repaints (the most recently used first)
+ADDITIVE = ("overwrite", "average", "hat", "feather")  # blends that paint each pixel on its own
 
 
 @dataclass
@@ -142,6 +143,8 @@ class MosaicStage(Stage):
         self.P0: np.ndarray | None = None             # the first frame's gyro rectifier (model attitude)
         self.refine_cfg = RegisterConfig(coarse_range=0)   # small residual: no coarse search
         self.anchor_cfg = RegisterConfig()                 # after a failure: anything may have happened
+        # two reduced keyframes' blocks, started from their keypoint fit: no keypoints again, at a coarser scale
+        self.loop_cfg = RegisterConfig(coarse_range=0, features=False)
         self.graph: PoseGraph | None = None           # keyframe graph (refine=keyframe)
         self.key_node = -1                            # the current keyframe's node
         self.key_seq: list[int] = []                  # node -> its frame's seq
@@ -149,6 +152,8 @@ class MosaicStage(Stage):
         self.undescribed: set[int] = set()            # the nodes not described yet
         self.key_grey: list[np.ndarray] = []          # node -> grey pixels at most 480 wide (for blocks)
         self.key_full: dict[int, np.ndarray] = {}     # node -> its full grey while not described (if wider)
+        self.key_future: dict[int, Future] = {}       # node -> its keypoints, being described (a survey)
+        self.describer: ThreadPoolExecutor | None = None  # a survey's descriptions: one more worker thread
         self.work: KeyframeWork | None = None         # the newest keyframe's graph work, while not taken in
         self.pool: ThreadPoolExecutor | None = None   # its one worker thread
         self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its canvas-ready pixels
@@ -159,6 +164,7 @@ class MosaicStage(Stage):
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
+        self.stale: set[tuple[int, int]] = set()      # canvas tiles to paint again before it is read (_repaint)
         self.last_view: tuple[tuple, tuple[np.ndarray, np.ndarray], dict[RegisterConfig, Prepared]] | None = None
         warm_up(self.refine_cfg)
         canvas.warm_up()
@@ -173,15 +179,18 @@ class MosaicStage(Stage):
         last canvas view's preparation (a cache too)."""
         if self.work is not None and self.work.future is not None:  # the keyframe work's result, not applied
             self.work.result, self.work.future = self.work.future.result(), None
+        for k in list(self.key_future):  # the worker is idle now: nothing else reads them
+            self._keypoints(k)
         state = super().snapshot()
         state["decoded"] = OrderedDict()
         state["last_view"] = None
-        state["pool"] = None
+        state["pool"] = state["describer"] = None
         return state
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        for pool in (self.pool, self.describer):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
 
     def save(self, ended: str) -> None:
         """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop)."""
@@ -238,6 +247,13 @@ class MosaicStage(Stage):
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
         g = grey(img)
         cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
+        # a survey's every photo becomes a keyframe its loops will need described: that starts now, beside the
+        # rest (``describe`` is a pure function of the pixels: when it runs changes nothing)
+        described = None
+        if p.adjust and p.refine == "keyframe":
+            if self.describer is None:
+                self.describer = ThreadPoolExecutor(1, thread_name_prefix="mosaic-describe")
+            described = self.describer.submit(loops.describe, g)
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
             refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
@@ -296,7 +312,7 @@ class MosaicStage(Stage):
             if keyframe:
                 self.key = (g, H, P)
                 self.count("keyframes")
-                revision = self._add_keyframe(seq, img, H, ready, pre, seed)
+                revision = self._add_keyframe(seq, cur, H, ready, pre, seed, described)
             else:
                 node = self.key_node
                 assert self.graph is not None
@@ -328,6 +344,7 @@ class MosaicStage(Stage):
         if self.canvas is None or self.canvas.box is None:
             return None
         assert self.S is not None
+        self._flush()
         h, w = shape
         Hc = self.S @ H
         key = (self.canvas.version, Hc.tobytes(), (h, w))
@@ -466,7 +483,7 @@ class MosaicStage(Stage):
         unpainted does not darken the edge)."""
         p: MosaicParams = self.params
         assert self.canvas is not None
-        additive = p.blend in ("overwrite", "average", "hat", "feather")  # each pixel on its own: warp only ``only``
+        additive = p.blend in ADDITIVE  # each pixel on its own: warp only ``only``
         warped = self.canvas.warp(img, self._weight(img.shape[:2]) if weight is None else weight, Hc,
                                   only if additive else None)
         if warped is None:
@@ -498,6 +515,7 @@ class MosaicStage(Stage):
 
     def _preview(self, seq: int, stamp: int) -> MosaicPreview:
         assert self.canvas is not None and self.S is not None
+        self._flush()
         self._gauges()
         img, r = self.canvas.thumbnail(self.params.preview_width)
         # at most preview_width wide and twice that high: a flight up or down the map makes a tall canvas
@@ -528,6 +546,7 @@ class MosaicStage(Stage):
         if self.graph is not None:
             before = list(self.canvas.box) if self.canvas is not None and self.canvas.box else None
             self._refresh(0.0)  # the files describe one map: every keyframe painted where it is placed
+            self._flush()
             assert self.canvas is not None and self.canvas.box is not None
             if list(self.canvas.box) != before:
                 # the repaint grew the canvas: a live view learns the final map's extent (mosaic.png's origin)
@@ -541,13 +560,15 @@ class MosaicStage(Stage):
         return out
 
     # ---- the keyframe graph -----------------------------------------------------------------------
-    def _add_keyframe(self, seq: int, img: np.ndarray, H: np.ndarray, ready: np.ndarray, pre: np.ndarray,
-                      seed: int) -> MosaicRevision | None:
-        """Frame ``seq`` (placed at ``H``) becomes a node: tied to the previous keyframe by its registration
+    def _add_keyframe(self, seq: int, cur: Prepared, H: np.ndarray, ready: np.ndarray, pre: np.ndarray,
+                      seed: int, described: Future | None = None) -> MosaicRevision | None:
+        """Frame ``seq`` (its grey pixels prepared for refinement, ``cur``; placed at ``H``; its keypoints being
+        described by ``described``, if given) becomes a node: tied to the previous keyframe by its registration
         and to every earlier keyframe it overlaps by keypoint matches; then the affected part is solved."""
         p: MosaicParams = self.params
         assert self.S is not None and self.shape is not None
-        shape = img.shape[:2]
+        pixels = cur.grey
+        shape = pixels.shape[:2]
         if self.graph is None:
             level = self.P0 is not None and p.frame == "level"
             K = intrinsics(p.focal_px, shape) if p.focal_px > 0 else None
@@ -557,11 +578,15 @@ class MosaicStage(Stage):
         node = g.add_node(H)
         self.key_node = node
         self.key_seq.append(seq)
-        self.key_grey.append(loops.small_grey(grey(img)))
+        # the blocks' working size: the refinement's working frame is that already
+        small = loops.small_shape(shape)
+        self.key_grey.append(cur.work if cur.work is not None and cur.work.shape == small else loops.small_grey(pixels))
         self.key_points.append((np.empty((0, 2), np.float32), np.empty((0, 128), np.uint8)))
         self.undescribed.add(node)  # described when a loop first needs it (``_keypoints``)
-        if self.key_grey[-1].shape[1] < img.shape[1]:
-            self.key_full[node] = grey(img)
+        if described is not None:
+            self.key_future[node] = described
+        elif self.key_grey[-1].shape[1] < shape[1]:
+            self.key_full[node] = pixels
         if self.submaps:  # the previous keyframe's submap is complete
             self.submaps[-1].freeze()
         sub = TiledCanvas(channels=self.canvas.channels if self.canvas else 3, tile=p.tile)
@@ -598,13 +623,18 @@ class MosaicStage(Stage):
         assert g is not None and shape is not None
         counts: dict[str, int] = {}
         span = set(range(max(0, node - p.window), node + 1))
+        # keyframes described at least twice as finely as the blocks see them (a survey's photos): the blocks
+        # detect no keypoints again (``loop_cfg``), the match's are better; others as a refinement does
+        fine = min(shape[1], loops.DESCRIBE_WIDTH) >= 2 * self.key_grey[node].shape[1]
+        cfg = self.loop_cfg if fine else self.refine_cfg
+        cur = prepare(self.key_grey[node], cfg) if near else None  # once for all its loop pairs
         for m in near:
             found = loops.shared_points(self._keypoints(m), self._keypoints(node), np.linalg.inv(g.H[m]) @ H,
                                         shape[1])
             if found is None:
                 counts["loop_unmatched"] = counts.get("loop_unmatched", 0) + 1
                 continue
-            pts = self._loop_blocks(m, node, found[2], seed)  # blocks are more precise than keypoints
+            pts = self._loop_blocks(m, cur, cfg, found[2], seed)  # blocks are more precise than keypoints
             if pts is None:
                 counts["loop_keypoint_edges"] = counts.get("loop_keypoint_edges", 0) + 1
             g.add_edge(Edge(m, node, *(found[:2] if pts is None else pts), "loop",
@@ -615,9 +645,12 @@ class MosaicStage(Stage):
         return g.solve(sorted(span)), counts
 
     def _keypoints(self, k: int) -> loops.Keypoints:
-        """Keyframe ``k``'s keypoints, described the first time a loop needs them (a straight flight never)."""
+        """Keyframe ``k``'s keypoints, described the first time a loop needs them (a straight flight never), or
+        in a survey as the photo came (``key_future``)."""
         if k in self.undescribed:
-            self.key_points[k] = loops.describe(self.key_full.pop(k, self.key_grey[k]))
+            future = self.key_future.pop(k, None)
+            self.key_points[k] = future.result() if future is not None else \
+                loops.describe(self.key_full.pop(k, self.key_grey[k]))
             self.undescribed.discard(k)
         return self.key_points[k]
 
@@ -634,19 +667,21 @@ class MosaicStage(Stage):
             self.graph.add_view(work.node, M)
         return self._moved(report, self.last_seq, self.last_stamp)
 
-    def _loop_blocks(self, m: int, n: int, M: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Keyframes ``m`` and ``n`` registered by blocks, starting from their keypoint homography ``M`` (n
-        pixels -> m pixels), as point pairs; None if the blocks do not confirm it."""
+    def _loop_blocks(self, m: int, cur: Prepared, cfg: RegisterConfig, M: np.ndarray, seed: int
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Keyframe ``m`` and a new keyframe (its grey pixels ``cur``, prepared with ``cfg``) registered by
+        blocks, starting from their keypoint homography ``M`` (new pixels -> m pixels), as point pairs; None if
+        the blocks do not confirm it."""
         assert self.shape is not None
-        ref, cur = self.key_grey[m], self.key_grey[n]
-        D = np.diag([self.shape[1] / cur.shape[1], self.shape[0] / cur.shape[0], 1.0])  # stored -> frame px
+        ref = self.key_grey[m]
+        D = np.diag([self.shape[1] / ref.shape[1], self.shape[0] / ref.shape[0], 1.0])  # stored -> frame px
         Ms = np.linalg.inv(D) @ M @ D
-        size = cur.shape[::-1]
+        size = cur.grey.shape[::-1]
         view = cv2.warpPerspective(ref, Ms, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         valid = cv2.warpPerspective(np.ones_like(ref), Ms, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         if valid.mean() < self.params.loop_overlap:
             return None
-        res = register_pair(view, cur, self.refine_cfg, seed=seed, ref_valid=valid)
+        res = register_pair(view, cur, cfg, seed=seed, ref_valid=valid)
         if res.status != "ok":
             return None
         pts = loops.relation_points(M @ D @ res.H @ np.linalg.inv(D), self.shape)
@@ -716,19 +751,53 @@ class MosaicStage(Stage):
 
     def _repaint(self, tiles: set[tuple[int, int]]) -> None:
         """Paint ``tiles`` again from the keyframes' submaps at their current placements (in node order); a
-        keyframe painted whole is then painted where it is placed."""
+        keyframe painted whole is then painted where it is placed.
+
+        In a survey (``adjust``; an additive blend) the painting waits until the canvas is next read
+        (``_flush``: a refinement on the canvas, a preview, the end): each new photo's solve moves the window's
+        keyframes again and the end solves the whole graph, so most repaints would be painted over unseen
+        (the Brighton survey: 12 repaints of 553 tiles, then all 56 again at the end). What a repaint decides,
+        which keyframes count as painted where and the canvas box, is settled now, as if it painted; a photo
+        pasted meanwhile onto a waiting tile is painted again with it, from its keyframe's submap. A map saved
+        at a checkpoint shows the waiting tiles as they were."""
+        assert self.canvas is not None and self.graph is not None
+        if not (self.params.adjust and self.params.blend in ADDITIVE):
+            self._paint(tiles)
+            return
+        self.stale |= tiles
+        for k, Hc, size, whole in self._under(tiles):
+            box = self.canvas.patch_box(Hc, size, tiles)
+            if box is not None:
+                self.canvas.grow(box)
+            if whole:
+                self.painted[k] = self.graph.H[k]
+
+    def _flush(self) -> None:
+        """Paint the tiles whose repaint waits (``_repaint``), at the keyframes' current placements."""
+        if self.stale:
+            tiles, self.stale = self.stale, set()
+            self._paint(tiles)
+
+    def _paint(self, tiles: set[tuple[int, int]]) -> None:
+        """``_repaint``'s painting: ``tiles`` cleared and painted again from the submaps."""
         assert self.canvas is not None and self.graph is not None
         self.canvas.clear(tiles)
-        for k, sub in enumerate(self.submaps):
-            Hc, size = self._submap_on_canvas(k, self.graph.H[k])
-            old, _ = self._submap_on_canvas(k, self.painted[k])
-            under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
-            if not under & tiles:
-                continue
+        for k, Hc, _, whole in self._under(tiles):
             img, wgt = self._submap_pixels(k)
             self._blend(img, Hc, tiles, weight=wgt)
-            if under | self.canvas.tile_keys(self.canvas.footprint(old, size)) <= tiles:
+            if whole:
                 self.painted[k] = self.graph.H[k]
+
+    def _under(self, tiles: set[tuple[int, int]]) -> Iterator[tuple[int, np.ndarray, tuple[int, int], bool]]:
+        """The keyframes (in node order) whose submap, where placed now, lies on ``tiles``: (node, its pixels ->
+        canvas pixels, its size, whether ``tiles`` hold all of it, where it is placed and where it is painted)."""
+        assert self.canvas is not None and self.graph is not None
+        for k in range(len(self.submaps)):
+            Hc, size = self._submap_on_canvas(k, self.graph.H[k])
+            under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
+            if under & tiles:
+                old, _ = self._submap_on_canvas(k, self.painted[k])
+                yield k, Hc, size, under | self.canvas.tile_keys(self.canvas.footprint(old, size)) <= tiles
 
     def _submap_pixels(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe ``k``'s submap as weighted pixels (pixels times weight) and weights, as ``_blend`` takes
