@@ -11,8 +11,8 @@ magnitude in a 3x3 window, binary choice, 3x3 majority as consistency verificati
 levels; Burt & Kolczynski 1993's Laplacian-pyramid rule (salience = local energy, match measure 0.75:
 select below, weighted average above); the project's wavelet fusion (``fuse.method=wavelet``: its default
 decimated transform, and the stationary one) over wavelets, levels and match thresholds, also with one source
-shifted by a fraction of a pixel (a misregistration); and region fusion (``fuse.method=region``) over its settings. Wavelet and pyramid rules fuse the luminance
-and average the chroma, as ``stages.fuse.core.wavelet`` does. Finally the fuse stage is timed inside the
+shifted by a fraction of a pixel (a misregistration); and region fusion (``fuse.method=region``) over its
+settings. Wavelet and pyramid rules fuse the luminance and average the chroma, as ``stages.fuse.core.wavelet`` does. Finally the fuse stage is timed inside the
 pipeline on test3.mp4 (640x480, every frame fused with its predecessor).
 
 Prints markdown and writes it as the "Multi-focus fusion" section of bench/results/mosaic.md (the rest of

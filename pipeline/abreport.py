@@ -254,17 +254,16 @@ def _markdown(doc: dict[str, Any]) -> str:
              f"every variant; wall {doc['wall_s']} s (all variants at once).", ""]
     if doc["partial"]:
         lines += [f"**Incomplete**: {doc['partial']}; the comparison covers what it holds.", ""]
-    lines += [
-             "| variant | settings | outcome | placed | failed (by reason) | search points/block | NCC neighbours | "
-             "NCC gap 30 | map | corner error median / p95 / end px |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| variant | settings | outcome | placed | failed (by reason) | search points/block | NCC neighbours | "
+              "NCC gap 30 | map | corner error median / p95 / end px |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in vs.items():
         failed = ", ".join(f"{k}: {c}" for k, c in e["failed_by_reason"].items()) or "0"
         ce = e.get("corner_error_px")
         err = f"{ce['median']} / {ce['p95']} / {ce['end']}" if ce else "(no ground truth)"
         size = "x".join(map(str, e["map_size"])) if e["map_size"] else "-"
         lines.append(f"| {name} | {e['label']} | {e['outcome']} | {e['frames_placed']} | {failed} | "
-                     f"{e['search_points_per_block']} | {_cell(e['ncc_neighbours'])} | {_cell(e['ncc_gap30'])} | {size} | "
-                     f"{err} |")
+                     f"{e['search_points_per_block']} | {_cell(e['ncc_neighbours'])} | {_cell(e['ncc_gap30'])} | "
+                     f"{size} | {err} |")
     lines += ["", "ms per frame (p50 / p95), per stage instance:", "", "| variant | " + " | ".join(
         sorted({k for e in vs.values() for k in e["ms_per_frame"]})) + " |"]
     cols = sorted({k for e in vs.values() for k in e["ms_per_frame"]})

@@ -17,8 +17,8 @@ activity weights instead of selected: neighbouring video frames mostly agree, an
 adds noise. By default the transform is the decimated one (db2, 4 levels, ``match`` 0.75: chosen by
 bench/fusion.py, 20 multi-focus pairs, also with one source shifted 0.35 and 0.7 px); the stationary wavelet
 transform (Rockinger 1997), which does not alias under a sub-pixel misregistration, scores a little higher
-(Q^AB/F 0.756 against 0.743) at seven times the CPU (150 against 22 ms per 640x480 pair). The quality measures are the
-edge-preservation metric Q^AB/F of Xydeas & Petrovic 2000, spatial frequency (Eskicioglu & Fisher 1995)
+(Q^AB/F 0.756 against 0.743) at about seven times the CPU (the fuse stage: 225 against 22 ms per 640x480
+frame). The quality measures are the edge-preservation metric Q^AB/F of Xydeas & Petrovic 2000, spatial frequency (Eskicioglu & Fisher 1995)
 and entropy.
 """
 from __future__ import annotations
