@@ -5,13 +5,14 @@ import tracemalloc
 
 import numpy as np
 
-from stages.mosaic.canvas import TiledCanvas
+from stages.mosaic.canvas import TiledCanvas, warm_up
 
 
 def test_frozen_tiles_hold_no_more_memory_than_their_compressed_bytes():
     ramp = np.tile(np.linspace(1, 50, 256, dtype=np.float32), (256, 1))
     img = np.full((256, 256, 3), 90, np.uint8)
     img[::7] = 200  # something to compress, at a fraction of the raw 256 x 256 x 5 bytes
+    warm_up()  # numba's kernels are loaded at the first paste, as the mosaic stage does when it starts
     tracemalloc.start()
     try:
         before = tracemalloc.get_traced_memory()[0]

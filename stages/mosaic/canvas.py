@@ -6,6 +6,7 @@ kept as its blended 8-bit pixels and float16 weights (at most 60000), both compr
 the float32 working tile). Rendering a frozen tile gives exactly what it gave before; a revisit thaws it."""
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -47,12 +48,10 @@ def _running_sums(d: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(["void(float32[:, :, :], float32[:, :], uint8[:, :, :], float32[:, :])",
-       "void(float32[:, :, :], float32[:, :], float32[:, :, :], float32[:, :])"], cache=True, nogil=True)
-def _accumulate(acc: np.ndarray, ws: np.ndarray, p: np.ndarray, w: np.ndarray) -> None:
+def _accumulate_loops(acc: np.ndarray, ws: np.ndarray, p: np.ndarray, w: np.ndarray) -> None:
     """``acc += p * w[..., None]; ws += w`` (pixels in float32 times their weight, then added: the same
     roundings, so the same sums) in one pass instead of numpy's four with their temporaries: a frame's
-    part of a 256 x 256 colour tile in 0.2 CPU ms instead of 1.3."""
+    part of a 256 x 256 colour tile in 0.2 CPU ms instead of 1.3 (compiled by ``_accumulate``)."""
     h, wd, c = acc.shape
     for y in range(h):
         for x in range(wd):
@@ -62,10 +61,20 @@ def _accumulate(acc: np.ndarray, ws: np.ndarray, p: np.ndarray, w: np.ndarray) -
             ws[y, x] += wt
 
 
+@functools.cache
+def _accumulate():
+    """``_accumulate_loops`` compiled for both pixel types (uint8 frames, float32 submaps; any strides), or
+    loaded from numba's on-disk cache, at the first use and not at import: a process that only reads the
+    stage's parameters (the orchestrator loading the graph) is spared numba's start, 0.35 s."""
+    return njit(["void(float32[:, :, :], float32[:, :], uint8[:, :, :], float32[:, :])",
+                 "void(float32[:, :, :], float32[:, :], float32[:, :, :], float32[:, :])"],
+                cache=True, nogil=True)(_accumulate_loops)
+
+
 def warm_up() -> None:
-    """Compile (or load from numba's on-disk cache) the tile kernel now, not at the first repaint
-    (``_accumulate``, typed, is compiled or loaded when the module is)."""
+    """Compile (or load from numba's on-disk cache) the tile kernels now, not at the first paste."""
     unpack_pixels(pack_pixels(np.zeros((2, 2, 1), np.uint8)), (2, 2, 1))
+    _accumulate()
 
 
 def pack_weights(w: np.ndarray) -> bytes:
@@ -155,7 +164,7 @@ class TiledCanvas:
                 acc[ts][m] = patch[rs][m]
                 ws[ts][m] = 1.0
             else:
-                _accumulate(acc[ts], ws[ts], patch[rs], w)
+                _accumulate()(acc[ts], ws[ts], patch[rs], w)
         self._grow(x0, y0, x0 + pw, y0 + ph)
         self._pasted()
 
