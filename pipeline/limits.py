@@ -45,9 +45,15 @@ def check_sizes(params: dict[str, msgspec.Struct], size: tuple[int, int] | None)
             largest = max((b for b in range(4, min(ww, wh) + 1) if (ww // b) * (wh // b) >= reg.min_blocks),
                           default=0)
             at = f" (matched at {ww}x{wh})" if (ww, wh) != (w, h) else ""
+            if largest:
+                fix = f"give a block of at most {largest}"
+            elif at:  # the frames would do; the working width the register stage scales them to does not
+                fix = (f"register.work_width={reg.work_width} is too narrow for them: give a larger one (or 0: as "
+                       "they come)")
+            else:
+                fix = "the frames are too small"
             raise UserError(f"register.block={reg.block} leaves {blocks} blocks in the source's {w}x{h} frames{at}, "
-                            f"fewer than register.min_blocks={reg.min_blocks}; "
-                            + (f"give a block of at most {largest}" if largest else "the frames are too small"))
+                            f"fewer than register.min_blocks={reg.min_blocks}; {fix}")
         if reg.block + 2 * reg.range > min(ww, wh):
             raise UserError(f"register.range={reg.range} with register.block={reg.block} searches beyond the "
                             f"{ww}x{wh} frame; give a range of at most {max(1, (min(ww, wh) - reg.block) // 2)}")

@@ -120,6 +120,7 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
     (["--set", "capture.fps=inf"], "capture.fps=inf: the frame rate must be a finite number > 0"),
     (["--set", "capture.max_frames=-1"], "capture.max_frames=-1: give a count >= 0"),
     (["--set", "register.focal_px=-5"], "register.focal_px=-5: give the camera's focal length in pixels"),
+    (["--set", "register.work_width=10"], "register.work_width=10 is too narrow for them: give a larger one"),
     (["--set", "register.block=100000"], "register.block=100000 leaves 0 blocks in the source's 320x240 frames"),
     (["--set", "register.range=200"], "register.range=200 with register.block=16 searches beyond"),
     (["--set", "mosaic.scale=0.00001"], "mosaic.scale=1e-05 draws the 320x240 frames"),
