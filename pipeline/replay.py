@@ -283,7 +283,9 @@ def replay(file: str, out: str, *, from_stage: str | None = None, rate: str = "m
     ns = namespace_of(rec, variant, graph)
     i = order.index(from_stage)
     upstream, downstream = order[:i], order[i:]
-    for stage in sorted(set(parsed) - set(downstream), key=order.index):
+    ignored = [s for s in order if s in parsed and s not in downstream]
+    if ignored:
+        stage = ignored[0]
         hint = f"replay --from {stage}" if stage in rerun else "stitch the source again"
         raise UserError(f"--set {stage}.{next(iter(parsed[stage]))}: this replay re-publishes {stage}'s recorded "
                         f"messages and runs only {', '.join(downstream)}; to change {stage}, {hint}")
