@@ -219,5 +219,22 @@ def test_an_oblique_flight_with_a_horizon_is_placed_by_its_ground(tmp_path):
     H0 = np.reshape(recs[0]["H"], (3, 3))
     mosaic = cv2.imread(str(tmp_path / "mosaic.png"), cv2.IMREAD_COLOR)
     x0, y0 = int(round(H0[0, 2])), int(round(H0[1, 2]))
-    above = mosaic[max(0, y0): y0 + horizon, max(0, x0): x0 + w]
-    assert above.size and int(above.max()) == 0, f"{int((above.max(axis=2) > 0).sum())} sky pixels on the map"
+    top = y0 + horizon  # frame 0's horizon row in the mosaic (the map may begin below it: sky is not pasted)
+    above = mosaic[:max(0, top), max(0, x0): x0 + w]
+    assert int(above.max(initial=0)) == 0, f"{int((above.max(axis=2) > 0).sum())} sky pixels on the map"
+    assert int(mosaic[max(0, top):, max(0, x0): x0 + w].max()) > 0  # and frame 0's ground is painted
+
+
+def test_a_warp_beyond_the_horizon_line_is_refused_before_it_is_allocated():
+    """A placement whose frame reaches the map's horizon line has no bounded footprint: the canvas says so
+    (OversizePatch) rather than allocate it; one that magnifies past 128 Mpx likewise."""
+    from stages.mosaic.canvas import OversizePatch, TiledCanvas
+    c = TiledCanvas()
+    img, wgt = np.zeros((240, 320, 3), np.uint8), np.ones((240, 320), np.float32)
+    across = np.array([[1, 0, 0], [0, 1, 0], [0, -1 / 120, 1.0]])  # row 120 maps to infinity
+    with pytest.raises(OversizePatch, match="horizon"):
+        c.warp(img, wgt, across)
+    with pytest.raises(OversizePatch, match="Mpx"):
+        c.warp(img, wgt, np.diag([50.0, 50.0, 1.0]))
+    x0, y0, patch, _ = c.warp(img, wgt, np.diag([2.0, 2.0, 1.0]))
+    assert patch.shape == (480, 640, 3) and c.tiles() == 0

@@ -94,6 +94,14 @@ def unpack_weights(b: bytes, shape: tuple[int, ...]) -> np.ndarray:
     return np.frombuffer(zstandard.ZstdDecompressor().decompress(b), np.float16).reshape(shape).astype(np.float32)
 
 
+MAX_PATCH_PX = 1 << 27  # one warp's output: 128 Mpx (float32 colour and weight: 2 GiB)
+
+
+class OversizePatch(ValueError):
+    """A warp whose output box exceeds ``MAX_PATCH_PX``: a placement that stretches an image beyond any map
+    (near its horizon line), refused before it is allocated."""
+
+
 class TiledCanvas:
     """Weighted-average compositing onto ``tile`` x ``tile`` float32 tiles keyed by tile index."""
 
@@ -132,11 +140,18 @@ class TiledCanvas:
 
     def warp(self, img: np.ndarray, weight: np.ndarray, H: np.ndarray, only: set[Key] | None = None):
         """Warp an image and its weight map into their canvas bounding box (cut to the tiles ``only``, if
-        given, or None when it misses them): (x0, y0, patch, wpatch)."""
+        given, or None when it misses them): (x0, y0, patch, wpatch); ``OversizePatch`` if that box is
+        larger than ``MAX_PATCH_PX``."""
+        den = frame_corners(img.shape[:2]) @ H[2, :2] + H[2, 2]
+        if not (np.all(den > 0) or np.all(den < 0)):
+            raise OversizePatch("it reaches the map's horizon line (its footprint is unbounded)")
         box = self.patch_box(H, img.shape[:2], only)
         if box is None:
             return None
         x0, y0, x1, y1 = box
+        if (x1 - x0) * (y1 - y0) > MAX_PATCH_PX:
+            raise OversizePatch(f"its footprint is {(x1 - x0) * (y1 - y0) / 1e6:.0f} Mpx on the map (limit "
+                                f"{MAX_PATCH_PX / 1e6:.0f})")
         T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64) @ H
         size = (x1 - x0, y1 - y0)
         patch = cv2.warpPerspective(img, T, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)

@@ -296,7 +296,12 @@ class MosaicStage(Stage):
             assert self.graph is not None
             H = self.graph.H[node] @ np.linalg.inv(base) @ H
             H = H / H[2, 2]
-        ready, pre = self._paste(img, H)
+        try:
+            ready, pre = self._paste(img, H)
+        except canvas.OversizePatch as e:  # nothing was painted
+            self.count("rejected_placement")
+            yield "update", self._failed(seq, f.stamp_ns, f.source, f"placement cannot be painted: {e}")
+            return
         self.placed[seq] = H
         self.last, self.last_seq, self.last_stamp = H, seq, f.stamp_ns
         self.count("placed")
@@ -468,11 +473,26 @@ class MosaicStage(Stage):
             self.weights[(shape, top)] = w
         return self.weights[(shape, top)]
 
+    def _ground(self, ready: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows of canvas-ready ``ready`` that its weight paints (``_weight``; and the row above, so that
+        sampling near that edge reads what it read in the whole frame), their weights, and the translation
+        from their pixels to the frame's. A paste warps only these: the sky of an oblique view, or the far
+        ground cut from it, maps beyond the horizon, where its footprint is unbounded."""
+        w = self._weight(ready.shape[:2])
+        r0 = max(0, int(np.ceil(self.top * ready.shape[0])) - 1)
+        return ready[r0:], w[r0:], np.array([[1, 0, 0], [0, 1, r0], [0, 0, 1]], np.float64)
+
     def _paste_local(self, node: int, ready: np.ndarray, M: np.ndarray) -> None:
         """Accumulate canvas-ready ``ready`` into keyframe ``node``'s submap through ``M`` (its pixels -> the
         keyframe's canvas-ready pixels), weighted as on the canvas."""
         sub = self.submaps[node]
-        x0, y0, patch, wpatch = sub.warp(ready, self._weight(ready.shape[:2]), M)
+        img, w, T = self._ground(ready)
+        try:
+            x0, y0, patch, wpatch = sub.warp(img, w, M @ T)
+        except canvas.OversizePatch as e:  # on the canvas, not in its keyframe's submap: a repaint loses it
+            self.count("submap_unpainted")
+            self.ctx.log(f"a frame of keyframe {node} is not in its submap: {e}")
+            return
         sub.add(x0, y0, patch, wpatch, overwrite=self.params.blend == "overwrite")
 
     def _blend(self, img: np.ndarray, Hc: np.ndarray, only: set[tuple[int, int]] | None = None,
@@ -484,8 +504,11 @@ class MosaicStage(Stage):
         p: MosaicParams = self.params
         assert self.canvas is not None
         additive = p.blend in ADDITIVE  # each pixel on its own: warp only ``only``
-        warped = self.canvas.warp(img, self._weight(img.shape[:2]) if weight is None else weight, Hc,
-                                  only if additive else None)
+        if weight is None:
+            img, w, T = self._ground(img)
+            warped = self.canvas.warp(img, w, Hc @ T, only if additive else None)
+        else:
+            warped = self.canvas.warp(img, weight, Hc, only if additive else None)
         if warped is None:
             return
         x0, y0, patch, wpatch = warped
@@ -784,7 +807,11 @@ class MosaicStage(Stage):
         self.canvas.clear(tiles)
         for k, Hc, _, whole in self._under(tiles):
             img, wgt = self._submap_pixels(k)
-            self._blend(img, Hc, tiles, weight=wgt)
+            try:
+                self._blend(img, Hc, tiles, weight=wgt)
+            except canvas.OversizePatch as e:
+                self.count("repaint_skipped")
+                self.ctx.log(f"keyframe {k}'s submap is not painted again: {e}")
             if whole:
                 self.painted[k] = self.graph.H[k]
 
