@@ -62,9 +62,11 @@ def _imu_log(tmp_path, mount: str) -> str:
     return str(path)
 
 
-def _shift(a: np.ndarray, b: np.ndarray) -> float:
+def _shift(a: np.ndarray, b: np.ndarray, a0: np.ndarray, b0: np.ndarray) -> float:
+    """How far two placements put a frame's corners apart, each relative to its run's frame 0 (the mosaics'
+    origins may differ by a pixel's rounding)."""
     c = np.array([[0, 0, 1], [320, 0, 1], [320, 240, 1], [0, 240, 1]], float).T
-    pa, pb = a @ c, b @ c
+    pa, pb = np.linalg.solve(a0, a) @ c, np.linalg.solve(b0, b) @ c
     return float(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max())
 
 
@@ -75,7 +77,7 @@ def test_an_imu_mounted_with_its_own_axes_in_ros_convention_flies_like_the_camer
     imu, failed = _placements(tmp_path, "imu", *GYRO, "--attitude", log, "--set",
                               "capture.attitude_frame=body_to_world", "--set", "register.imu_to_camera=x=y,y=x,z=-z")
     assert not failed, failed
-    assert max(_shift(a, b) for a, b in zip(camera, imu)) < 0.5
+    assert max(_shift(a, b, camera[0], imu[0]) for a, b in zip(camera, imu)) < 0.5
     # convention and mounting not given: they are estimated from the images, and until the fit is sure the
     # gyro is not used. This flight is straight (no turn): the wing beat's rotation fits the mounting turned
     # 180 deg half a beat later about as well, so the gyro stays unused, and the flight is as without it

@@ -14,10 +14,12 @@ The loop matching and the solve of a keyframe run on a worker thread beside the 
 (placed on the keyframe where it was, moved with it once the solve is taken in at a seq fixed by the input), so
 a frame's update does not wait for them and the outputs do not depend on the thread's timing.
 For that each keyframe keeps a submap: its frames blended in its own pixels (weighted sums and weights, in
-frozen compressed tiles once the next keyframe starts), so a repaint composites the same frames, with the same
-weights, as the live pastes did, at the placements the revisions publish; at the end every keyframe that
-moved at all is painted again, so mosaic.png and transforms.jsonl describe the same map. A frame whose
-registration failed is not pasted; the next good frame is re-anchored against the canvas.
+frozen compressed tiles once the next keyframe starts; in the gyro's level map, in its level view's pixels:
+an oblique keyframe's own cannot hold the ground beyond its horizon line that a later frame sees), so a
+repaint composites the same frames, with the same weights, as the live pastes did, at the placements the
+revisions publish; at the end every keyframe that moved at all is painted again, so mosaic.png and
+transforms.jsonl describe the same map. A frame whose registration failed is not pasted; the next good frame
+is re-anchored against the canvas.
 
 Placements are in frame 0's pixels; the canvas sees them through ``S``. With the gyro (registrations that
 carry a rectifier) and ``frame=level``, ``S`` includes frame 0's rectifier: the mosaic is the ground as a
@@ -156,8 +158,8 @@ class MosaicStage(Stage):
         self.describer: ThreadPoolExecutor | None = None  # a survey's descriptions: one more worker thread
         self.work: KeyframeWork | None = None         # the newest keyframe's graph work, while not taken in
         self.pool: ThreadPoolExecutor | None = None   # its one worker thread
-        self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its canvas-ready pixels
-        self.key_pre: list[np.ndarray] = []           # node -> canvas-ready pixels -> frame pixels
+        self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its pixels (key_pre)
+        self.key_pre: list[np.ndarray] = []           # node -> its submap's pixels -> frame pixels
         self.painted: list[np.ndarray] = []           # node -> the placement its submap is painted at
         self.members: dict[int, list[int]] = {}       # node -> seqs placed relative to it
         self.relative: dict[int, tuple[int, np.ndarray]] = {}  # seq -> (node, frame pixels -> node pixels)
@@ -272,16 +274,21 @@ class MosaicStage(Stage):
         # an oblique view is placed by its ground part, sky never pasted (at full size: the prepared one's top
         # is the working-size frame's)
         top = cur.top if cur.work is g else horizon.ground_top(g)
-        # an oblique view's far ground, towards its horizon, may stretch without bound: keep the rows that hold
-        held = held_top(H, img.shape[:2], top=top)
-        problem = placement_problem(H, img.shape[:2], top=top if held < 0 else held)  # in frame 0's pixels: the gyro's level view may be wrong
+        # an oblique view's far ground, towards its horizon, may stretch without bound: keep the rows the map
+        # holds, judged where they are painted (the gyro's level map stretches frame 0's far ground too)
+        Hc = _in_front(self.S @ H, img.shape[:2])
+        held = held_top(Hc, img.shape[:2], top=top)
+        problem = placement_problem(Hc, img.shape[:2], top=top if held < 0 else held)
         self.top = max(held, 0.0) / img.shape[0]
         if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds
             self.count("rejected_placement")
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
             return
-        # a re-anchored placement was matched against the canvas itself: the flight's motion does not judge it
-        jump = "" if anchored else motion_problem(H, self._recent(), img.shape[:2])
+        # a re-anchored placement was matched against the canvas itself: the flight's motion does not judge it;
+        # in the gyro's level map the rotation is the gyro's, so the motion judged is what it does not explain
+        level = P is not None and self.P0 is not None and p.frame == "level"
+        jump = "" if anchored else motion_problem(self._view(H, P) if level else H, self._recent(level=level),
+                                                  img.shape[:2])
         if jump:
             self.count("rejected_motion")
             yield "update", self._failed(seq, f.stamp_ns, f.source, jump)
@@ -307,7 +314,7 @@ class MosaicStage(Stage):
         self.count("placed")
         self.record_at[seq] = len(self.records)
         self.records.append({"seq": seq, "source": f.source, "H": H, "status": "ok",
-                             "reason": "re-anchored on the canvas" if anchored else ""})
+                             "reason": "re-anchored on the canvas" if anchored else "", "P": P})
         assert self.canvas is not None and self.canvas.box is not None
         yield "update", MosaicUpdate(seq=seq, stamp_ns=f.stamp_ns, source=f.source, status="ok",
                                      H=matrix_list(H), correction_px=round(correction, 4),
@@ -335,10 +342,19 @@ class MosaicStage(Stage):
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
 
-    def _recent(self, n: int = 8) -> list[np.ndarray]:
-        """The last ``n`` + 1 placements (oldest first) among the last 64 records."""
-        out = [r["H"] for r in reversed(self.records[-64:]) if r["H"] is not None][: n + 1]
+    def _recent(self, n: int = 8, level: bool = False) -> list[np.ndarray]:
+        """The last ``n`` + 1 placements (oldest first) among the last 64 records; with ``level``, of the
+        frames with a gyro rectifier, as their level views (``_view``)."""
+        out = [self._view(r["H"], r["P"]) if level else r["H"] for r in reversed(self.records[-64:])
+               if r["H"] is not None and (r["P"] is not None or not level)][: n + 1]
         return out[::-1]
+
+    @staticmethod
+    def _view(H: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Placement ``H`` of a frame whose gyro rectifier is ``P`` as its level view's (level-view pixels ->
+        frame 0's pixels): between two of them the motion is the level views' scale and shift, the gyro's
+        rotation taken out."""
+        return H @ np.linalg.inv(P)
 
     # ---- drift correction -------------------------------------------------------------------------
     def _canvas_view(self, shape: tuple[int, int], H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -614,9 +630,14 @@ class MosaicStage(Stage):
             self.submaps[-1].freeze()
         sub = TiledCanvas(channels=self.canvas.channels if self.canvas else 3, tile=p.tile)
         self.submaps.append(sub)
-        self.key_pre.append(pre)
+        # in the gyro's level map a submap is the keyframe's level view: an oblique keyframe's own pixels
+        # cannot hold the ground its later frames see (beyond its horizon line), a level view holds any ground
+        P = self.key[2] if self.key is not None else None
+        level = g.model == "level" and P is not None
+        Q = np.linalg.inv(_in_front(P, shape)) @ pre if level else pre
+        self.key_pre.append(Q)
         self.painted.append(H / H[2, 2])
-        self._paste_local(node, ready, np.eye(3))
+        self._paste_local(node, ready, np.linalg.inv(Q) @ pre)
         self.members[node] = [seq]
         self.relative[seq] = (node, np.eye(3))
         if prev >= 0:
@@ -894,6 +915,14 @@ class MosaicStage(Stage):
                    + (f", the {len(worst)} worst outlined (up to {shifts[worst[0]]:.1f} px)" if worst else ""))
         pic = compare.side_by_side(a_img, img, earlier, placed, self.shape, worst, (f"A: {other}", label_b))
         _write_png(out / "compare.png", pic)
+
+
+def _in_front(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``H`` scaled (by -1 if need be: the same map) so that the middle of a frame's bottom row, the nearest
+    ground of any view, has a positive denominator: the placement checks read a negative one as beyond the
+    horizon. A gyro's level map can come out with all of them negative (its rectifier's sign is free)."""
+    h, w = shape
+    return H if w / 2 * H[2, 0] + h * H[2, 1] + H[2, 2] > 0 else -H
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
