@@ -145,10 +145,12 @@ def _hypotheses(model: str, src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -
     return H
 
 
-def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float = 1.5, iterations: int = 256,
-           seed: int = 0, weights: np.ndarray | None = None, confidence: float = 0.999) -> Fit | None:
+def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float | np.ndarray = 1.5,
+           iterations: int = 256, seed: int = 0, weights: np.ndarray | None = None, confidence: float = 0.999
+           ) -> Fit | None:
     """Robust fit of ``model`` (RANSAC, Fischler & Bolles 1981, with the adaptive sample count of Hartley &
-    Zisserman); None when there are too few correspondences or no consensus. Sampling is seeded, so the
+    Zisserman); None when there are too few correspondences or no consensus. ``threshold``: one for all, or
+    one per correspondence (points whose coordinates are magnified differently). Sampling is seeded, so the
     result is a pure function of the inputs."""
     m = MIN_POINTS[model]
     n = len(src)
