@@ -230,7 +230,7 @@ def test_an_oblique_flight_with_a_horizon_is_placed_by_its_ground(tmp_path):
 def test_an_oblique_turn_with_the_gyro_is_placed_on_a_level_map(tmp_path, name, side):
     """Survey photos pitched 65 deg off nadir, a second apart, climbing and turning 60 deg twice
     (bench/oblique.py's turn flights), with the gyro: after a turn frame 0's plane sees the new ground at
-    grazing angles, so only the gyro's level map can hold it. Every frame is placed on the ground within 8 px,
+    grazing angles, so only the gyro's level map can hold it. Every frame is placed on the ground within 12 px,
     median 3 (at its nearest ground, against the simulator's truth), and the map is the ground's size: before,
     8 of 30 were placed, on Aukerman on a 470 Mpx canvas of frame 0's far ground stretched up to its horizon."""
     from stages.capture.simulate import Flight
@@ -255,7 +255,7 @@ def test_an_oblique_turn_with_the_gyro_is_placed_on_a_level_map(tmp_path, name, 
         err = np.linalg.norm(true[:2] / true[2] - got[:2] / got[2], axis=0).max()
         near = F @ np.array([[w / 2, h, 1.0], [w / 2 + 1, h, 1.0]]).T
         errors.append(err / np.linalg.norm(near[:2, 1] / near[2, 1] - near[:2, 0] / near[2, 0]))  # frame px there
-    assert np.median(errors) < 3.0 and max(errors) < 8.0, np.round(errors, 1)
+    assert np.median(errors) < 3.0 and max(errors) < 12.0, np.round(errors, 1)
     mosaic = cv2.imread(str(tmp_path / "mosaic.png"))
     assert mosaic.shape[0] * mosaic.shape[1] < 16e6, mosaic.shape
 

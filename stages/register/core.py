@@ -784,12 +784,13 @@ def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: fl
                                    base=None if base is None else S @ base @ np.linalg.inv(S))
     unscale = np.diag([1 / s, 1 / s, 1.0])
     Wr, Wc = rectify[0] @ unscale, rectify[1] @ unscale
-    # the threshold holds in the frame's pixels: in the level view a point is magnified by the view's local
-    # scale there, which grows without bound towards an oblique view's horizon
+    # the threshold and the refit's residuals count in the frame's pixels: in the level view a point is
+    # magnified by the view's local scale there, which grows without bound towards an oblique view's horizon
     den = np.abs(dst @ Wr[2, :2] + Wr[2, 2])
     magnified = np.sqrt(abs(np.linalg.det(Wr)) / np.maximum(den, 1e-12) ** 3)
     fit = globalmotion.ransac("scale_translation", globalmotion.apply(Wc, src), globalmotion.apply(Wr, dst),
-                              threshold=cfg.threshold * magnified, iterations=cfg.iterations, seed=seed)
+                              threshold=cfg.threshold * magnified, iterations=cfg.iterations, seed=seed,
+                              fit_weights=1.0 / magnified ** 2)
     if fit is None:
         return None
     H = np.linalg.inv(Wr) @ fit.H @ Wc

@@ -146,12 +146,13 @@ def _hypotheses(model: str, src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -
 
 
 def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float | np.ndarray = 1.5,
-           iterations: int = 256, seed: int = 0, weights: np.ndarray | None = None, confidence: float = 0.999
-           ) -> Fit | None:
+           iterations: int = 256, seed: int = 0, weights: np.ndarray | None = None, confidence: float = 0.999,
+           fit_weights: np.ndarray | None = None) -> Fit | None:
     """Robust fit of ``model`` (RANSAC, Fischler & Bolles 1981, with the adaptive sample count of Hartley &
     Zisserman); None when there are too few correspondences or no consensus. ``threshold``: one for all, or
-    one per correspondence (points whose coordinates are magnified differently). Sampling is seeded, so the
-    result is a pure function of the inputs."""
+    one per correspondence (points whose coordinates are magnified differently); ``weights`` count in the
+    consensus and the least-squares refit, ``fit_weights`` (if given) in the refit instead. Sampling is
+    seeded, so the result is a pure function of the inputs."""
     m = MIN_POINTS[model]
     n = len(src)
     if n < max(m, 2):
@@ -182,6 +183,7 @@ def ransac(model: str, src: np.ndarray, dst: np.ndarray, *, threshold: float | n
                 break
     if best is None or best.sum() < max(m, 2):
         return None
+    w = w if fit_weights is None else np.asarray(fit_weights, float)
     H = fit_least_squares(model, src[best], dst[best], w[best])
     e = np.linalg.norm(apply(H, src) - dst, axis=1)
     for _ in range(2):  # refit while the refined model's consensus changes
