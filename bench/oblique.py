@@ -8,7 +8,9 @@ and real survey photos (Brighton, nadir) made oblique honestly: a camera rotated
 plane through exactly the homography K R K^-1, so each photo is re-viewed tilted and what the rotated camera
 would see beyond the photo is filled with a smooth sky. For every run: frames placed, and the mean NCC of
 neighbours 1 apart over the overlap their placements claim (``bench/accuracy.py``'s ``agreement``), and the
-reasons the pipeline gave for the frames it did not place (transforms.jsonl).
+reasons the pipeline gave for the frames it did not place (transforms.jsonl). The simulated flights are also
+stitched with the gyro (``register.model=attitude`` and the simulator's focal length: the gyro's level map),
+and their placements measured against the simulator's truth on each frame's nearest ground (``ground_errors``).
 
 Usage: .venv/bin/python bench/oblique.py [--smoke] [--out FILE]
 """
@@ -87,9 +89,32 @@ def tilted(img: np.ndarray, tilt_deg: float, fov_deg: float = 70.0) -> np.ndarra
     return np.where(inside[..., None], view, np.broadcast_to(sky, view.shape)).astype(np.uint8)
 
 
+def ground_errors(H: list, flight: Flight) -> np.ndarray:
+    """Per frame (NaN: not placed), the largest distance on the map between where its placement relative to
+    frame 0 and the truth put six points of its nearest ground (the bottom quarter's corners and middles), in
+    frame pixels there (the map's pixels per frame pixel at the bottom row's middle): an oblique frame's far
+    rows and sky have no meaningful error, and frame 0's pixels stretch grazing ground without bound."""
+    h, w = flight.cfg.height, flight.cfg.width
+    pts = np.array([[x, y, 1.0] for x in (0, w / 2, w) for y in (0.75 * h, h)]).T
+    near = np.array([[w / 2, h, 1.0], [w / 2 + 1, h, 1.0]]).T
+    if H[0] is None:
+        return np.full(len(H), np.nan)
+    F0, inv0 = flight.frame_to_map(0), np.linalg.inv(H[0])
+    out = []
+    for k, Hk in enumerate(H):
+        if Hk is None:
+            out.append(np.nan)
+            continue
+        F = flight.frame_to_map(k)
+        true, got, step = F @ pts, F0 @ inv0 @ Hk @ pts, F @ near
+        px = np.linalg.norm(step[:2, 1] / step[2, 1] - step[:2, 0] / step[2, 0])
+        out.append(float(np.linalg.norm(true[:2] / true[2] - got[:2] / got[2], axis=0).max() / px))
+    return np.array(out)
+
+
 def rows(smoke: bool, tmp: Path) -> list[str]:
-    out = ["| flight | method | placed | NCC 1 apart (pairs) | why frames were not placed | s |",
-           "|---|---|---|---|---|---|"]
+    out = ["| flight | method | placed | NCC 1 apart (pairs) | ground error px median / max | why frames were not placed "
+           "| s |", "|---|---|---|---|---|---|---|"]
     runs = [(label, spec, None) for label, spec in flights(smoke)]
     survey = DATA / "uav_brighton_beach" / "images"
     if survey.exists():
@@ -101,23 +126,31 @@ def rows(smoke: bool, tmp: Path) -> list[str]:
                 cv2.imwrite(str(folder / (p.stem + ".png")), tilted(cv2.imread(str(p), cv2.IMREAD_REDUCED_COLOR_4), tilt))
             runs.append((f"Brighton x{len(files)} tilted {tilt}", str(folder), None))
     for label, source, _ in runs:
+        flight = None
         if source.startswith("synthetic:"):
-            cfg, map_img = synthetic(source)
-            grey = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in Flight(cfg, map_img).frames()]
+            flight = Flight(*synthetic(source))
+            grey = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in flight.frames()]
         else:
             grey = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(Path(source).glob("*.png"))]
+        variants = [("flapstitch", [])]
+        if flight is not None:
+            focal = flight.cfg.width / 2 / np.tan(np.radians(flight.cfg.fov_deg) / 2)
+            variants.append(("flapstitch + gyro", ["register.model=attitude", f"register.focal_px={focal:.4f}"]))
+        results = []
+        for method, sets in variants:
+            t = time.perf_counter()
+            H, why = stitch(source, sets)
+            results.append((method, H, time.perf_counter() - t, why))
         t = time.perf_counter()
-        ours, why = stitch(source, [])
-        wall = time.perf_counter() - t
-        t = time.perf_counter()
-        base = chain(orb, grey)
-        t_orb = time.perf_counter() - t
-        for method, H, secs, reasons in (("flapstitch", ours, wall, why), ("chained ORB + RANSAC", base, t_orb, None)):
+        results.append(("chained ORB + RANSAC", chain(orb, grey), time.perf_counter() - t, None))
+        for method, H, secs, reasons in results:
             m, pairs, skipped = agreement(H, grey, 1)
             n_ok = sum(h is not None for h in H)
             text = "; ".join(f"{n}x {r}" for r, n in reasons.most_common(3)) if reasons else ""
+            e = ground_errors(H, flight) if flight is not None else np.full(1, np.nan)
+            err = f"{np.nanmedian(e):.2f} / {np.nanmax(e):.2f}" if np.isfinite(e).any() else "-"
             out.append(f"| {label} | {method} | {n_ok}/{len(H)} | {m:.3f} ({pairs}"
-                       + (f", {skipped} left out" if skipped else "") + f") | {text} | {secs:.1f} |")
+                       + (f", {skipped} left out" if skipped else "") + f") | {err} | {text} | {secs:.1f} |")
             print(out[-1], file=sys.stderr, flush=True)
     return out
 
@@ -135,7 +168,9 @@ def main() -> None:
              f"Run: `bench/oblique.py{' --smoke' if args.smoke else ''}`, {time.perf_counter() - t:.0f} s "
              "(wall times on a shared machine: 2 cores, other engineers' runs beside it).", "",
              "placed: frames with a placement; NCC: zero-mean NCC of the band-passed overlap of neighbours as "
-             "their placements put them (1 = identical; pairs claiming < 15 % overlap left out); s: the "
+             "their placements put them (1 = identical; pairs claiming < 15 % overlap left out); ground error: "
+             "against the simulator's truth, the largest distance of six points of each frame's nearest ground "
+             "(its bottom quarter) relative to frame 0, in frame pixels there (`ground_errors`); s: the "
              "pipeline's wall time (all stages), the baseline's compute time.", "", *table]
     report(lines, args.out)
 
