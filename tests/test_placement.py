@@ -244,9 +244,17 @@ def test_an_oblique_turn_with_the_gyro_is_placed_on_a_level_map(tmp_path, name, 
     assert r.returncode == 0, r.stderr[-2000:]
     recs = [json.loads(line) for line in (tmp_path / "transforms.jsonl").read_text().splitlines()]
     assert [x["reason"] for x in recs if x["status"] != "ok"] == []
-    flight = Flight(*synthetic(spec))
+    errors = _ground_errors(recs, Flight(*synthetic(spec)))
+    assert np.median(errors) < 3.0 and max(errors) < 12.0, np.round(errors, 1)
+    mosaic = cv2.imread(str(tmp_path / "mosaic.png"))
+    assert mosaic.shape[0] * mosaic.shape[1] < 16e6, mosaic.shape
+
+
+def _ground_errors(recs: list[dict], flight) -> list[float]:
+    """Each frame's placement relative to frame 0 against the simulator's truth: the largest error of six points
+    of its nearest ground (the bottom quarter), in frame pixels there."""
     h, w = SHAPE
-    ground = np.array([[x, y, 1.0] for x in (0, w / 2, w) for y in (0.75 * h, h)]).T  # the nearest ground
+    ground = np.array([[x, y, 1.0] for x in (0, w / 2, w) for y in (0.75 * h, h)]).T
     F0, H0 = flight.frame_to_map(0), np.reshape(recs[0]["H"], (3, 3))
     errors = []
     for k, rec in enumerate(recs):
@@ -254,10 +262,28 @@ def test_an_oblique_turn_with_the_gyro_is_placed_on_a_level_map(tmp_path, name, 
         true, got = F @ ground, F0 @ np.linalg.solve(H0, np.reshape(rec["H"], (3, 3))) @ ground
         err = np.linalg.norm(true[:2] / true[2] - got[:2] / got[2], axis=0).max()
         near = F @ np.array([[w / 2, h, 1.0], [w / 2 + 1, h, 1.0]]).T
-        errors.append(err / np.linalg.norm(near[:2, 1] / near[2, 1] - near[:2, 0] / near[2, 0]))  # frame px there
-    assert np.median(errors) < 3.0 and max(errors) < 12.0, np.round(errors, 1)
-    mosaic = cv2.imread(str(tmp_path / "mosaic.png"))
-    assert mosaic.shape[0] * mosaic.shape[1] < 16e6, mosaic.shape
+        errors.append(err / np.linalg.norm(near[:2, 1] / near[2, 1] - near[:2, 0] / near[2, 0]))
+    return errors
+
+
+def test_a_folder_of_oblique_photos_and_their_imu_log_is_placed_on_the_level_map(tmp_path):
+    """The user's way to the turn flight above: photos in a folder (a survey: every photo a keyframe, the graph
+    solved over all) and the IMU's log, its mounting given. The level map's graph weighs each point in frame
+    pixels: before, the far ground it magnifies decided the solve and the photos ended up to 6.6 px off."""
+    from stages.capture.simulate import Flight
+    from stages.capture.sources import synthetic
+    ortho = need(DATA / "maps" / "odm_aukerman_orthophoto_preview_1053x810.png")
+    spec = (f"synthetic:map={ortho},frames=30,fps=1,altitude=162,speed=73,fov_deg=70,roll_deg=2,pitch_deg=2,"
+            "exposure_s=0.002,water=0.12,climb=2,tilt_deg=65,legs=486/60/486/60,seed=65")
+    assert run_cli("simulate", spec, "-o", str(tmp_path / "sim")).returncode == 0
+    r = run_cli("stitch", str(tmp_path / "sim" / "frames"), "-o", str(tmp_path / "out"), "--record", "off",
+                "--fps", "1", "--attitude", str(tmp_path / "sim" / "attitude.csv"), "--set", "register.model=attitude",
+                "--set", "register.focal_px=228.5", "--set", "register.imu_to_camera=x=x,y=y,z=z")
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [json.loads(line) for line in (tmp_path / "out" / "transforms.jsonl").read_text().splitlines()]
+    assert [x["reason"] for x in recs if x["status"] != "ok"] == []
+    errors = _ground_errors(recs, Flight(*synthetic(spec)))
+    assert max(errors) < 5.0, np.round(errors, 1)
 
 
 def test_a_warp_beyond_the_horizon_line_is_refused_before_it_is_allocated():

@@ -265,6 +265,18 @@ class PoseGraph:
         """The solver of one solve: x, its residuals and the evaluations it took."""
         return levenberg_marquardt(residuals, jacobian, x0, max_nfev)
 
+    def _magnification(self, nodes: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Canvas pixels per frame pixel at points ``p`` of keyframes ``nodes`` where they are placed (the
+        square root of the area change there); infinite for a point beyond the frame's horizon in the canvas
+        (its denominator's sign not that of the frame's bottom middle, its nearest ground)."""
+        Hc = self.S @ np.stack([self.H[k] for k in nodes])
+        h, w = self.shape
+        den = np.einsum("nj,nj->n", Hc[:, 2, :2], p) + Hc[:, 2, 2]
+        near = Hc[:, 2, 0] * w / 2 + Hc[:, 2, 1] * h + Hc[:, 2, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            m = np.sqrt(np.abs(np.linalg.det(Hc)) / np.abs(den) ** 3)
+        return np.where(den * near > 0, m, np.inf)
+
     def problem(self, act: np.ndarray, ids: list[int]) -> tuple[Callable[[np.ndarray], np.ndarray],
                                                                   Callable[[np.ndarray], csr_matrix], np.ndarray]:
         """The least-squares problem of moving nodes ``act`` against edges ``ids``: residuals(x), their
@@ -280,6 +292,8 @@ class PoseGraph:
         owner = np.repeat(np.arange(len(ids)), count)
         scale = self.unit / (self.shape[1] / 2.0)  # canvas pixels per keyframe pixel
         weight = np.repeat([1.0 / (e.sigma * scale) for e in edges], count)[:, None]
+        if self.model == "level":  # the level canvas magnifies an oblique frame's far ground: count frame pixels
+            weight *= scale / np.maximum(self._magnification(ei, pi), self._magnification(ej, pj))[:, None]
         nodes = np.unique(np.concatenate([ei, ej, act]))
         si, sj = np.searchsorted(nodes, ei), np.searchsorted(nodes, ej)
         moving = np.searchsorted(nodes, act)
