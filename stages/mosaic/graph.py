@@ -46,7 +46,7 @@ import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix, diags
 from scipy.sparse.linalg import splu
 
-from stages.geometry import frame_corners
+from stages.geometry import denominators, frame_corners, in_front, local_scale
 
 
 @dataclass
@@ -269,13 +269,9 @@ class PoseGraph:
         """Canvas pixels per frame pixel at points ``p`` of keyframes ``nodes`` where they are placed (the
         square root of the area change there); infinite for a point beyond the frame's horizon in the canvas
         (its denominator's sign not that of the frame's bottom middle, its nearest ground)."""
-        Hc = self.S @ np.stack([self.H[k] for k in nodes])
-        h, w = self.shape
-        den = np.einsum("nj,nj->n", Hc[:, 2, :2], p) + Hc[:, 2, 2]
-        near = Hc[:, 2, 0] * w / 2 + Hc[:, 2, 1] * h + Hc[:, 2, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            m = np.sqrt(np.abs(np.linalg.det(Hc)) / np.abs(den) ** 3)
-        return np.where(den * near > 0, m, np.inf)
+        keys, at = np.unique(nodes, return_inverse=True)
+        Hc = np.stack([in_front(self.S @ self.H[k], self.shape) for k in keys])[at]
+        return np.where(denominators(Hc, p) > 0, local_scale(Hc, p), np.inf)
 
     def problem(self, act: np.ndarray, ids: list[int]) -> tuple[Callable[[np.ndarray], np.ndarray],
                                                                   Callable[[np.ndarray], csr_matrix], np.ndarray]:

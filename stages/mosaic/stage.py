@@ -48,7 +48,7 @@ from pipeline.params import default_of
 from pipeline.stage import Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message, MosaicRevision
-from stages.geometry import grey, intrinsics, matrix_list
+from stages.geometry import grey, in_front, intrinsics, matrix_list
 from stages.imagemsg import from_array, image_of
 from stages.mosaic import blend, canvas, compare, loops
 from stages.mosaic.blend import multiband
@@ -276,7 +276,7 @@ class MosaicStage(Stage):
         top = cur.top if cur.work is g else horizon.ground_top(g)
         # an oblique view's far ground, towards its horizon, may stretch without bound: keep the rows the map
         # holds, judged where they are painted (the gyro's level map stretches frame 0's far ground too)
-        Hc = _in_front(self.S @ H, img.shape[:2])
+        Hc = in_front(self.S @ H, img.shape[:2])
         held = held_top(Hc, img.shape[:2], top=top)
         problem = placement_problem(Hc, img.shape[:2], top=top if held < 0 else held)
         self.top = max(held, 0.0) / img.shape[0]
@@ -346,7 +346,7 @@ class MosaicStage(Stage):
         """The last ``n`` + 1 placements (oldest first) among the last 64 records; with ``level``, of the
         frames with a gyro rectifier, as their level views (``_view``)."""
         out = [self._view(r["H"], r["P"]) if level else r["H"] for r in reversed(self.records[-64:])
-               if r["H"] is not None and (r["P"] is not None or not level)][: n + 1]
+               if r["H"] is not None and (r.get("P") is not None or not level)][: n + 1]
         return out[::-1]
 
     @staticmethod
@@ -634,7 +634,7 @@ class MosaicStage(Stage):
         # cannot hold the ground its later frames see (beyond its horizon line), a level view holds any ground
         P = self.key[2] if self.key is not None else None
         level = g.model == "level" and P is not None
-        Q = np.linalg.inv(_in_front(P, shape)) @ pre if level else pre
+        Q = np.linalg.inv(in_front(P, shape)) @ pre if level else pre
         self.key_pre.append(Q)
         self.painted.append(H / H[2, 2])
         self._paste_local(node, ready, np.linalg.inv(Q) @ pre)
@@ -915,14 +915,6 @@ class MosaicStage(Stage):
                    + (f", the {len(worst)} worst outlined (up to {shifts[worst[0]]:.1f} px)" if worst else ""))
         pic = compare.side_by_side(a_img, img, earlier, placed, self.shape, worst, (f"A: {other}", label_b))
         _write_png(out / "compare.png", pic)
-
-
-def _in_front(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """``H`` scaled (by -1 if need be: the same map) so that the middle of a frame's bottom row, the nearest
-    ground of any view, has a positive denominator: the placement checks read a negative one as beyond the
-    horizon. A gyro's level map can come out with all of them negative (its rectifier's sign is free)."""
-    h, w = shape
-    return H if w / 2 * H[2, 0] + h * H[2, 1] + H[2, 2] > 0 else -H
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:

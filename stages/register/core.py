@@ -13,7 +13,7 @@ from typing import Callable, Literal
 import cv2
 import numpy as np
 
-from stages.geometry import frame_corners, intrinsics
+from stages.geometry import frame_corners, intrinsics, local_scale
 from stages.register import features, globalmotion, horizon
 from stages.register.blockmatch import block_motion, global_shift
 
@@ -786,8 +786,7 @@ def _fit(cfg: RegisterConfig, src: np.ndarray, dst: np.ndarray, seed: int, s: fl
     Wr, Wc = rectify[0] @ unscale, rectify[1] @ unscale
     # the threshold and the refit's residuals count in the frame's pixels: in the level view a point is
     # magnified by the view's local scale there, which grows without bound towards an oblique view's horizon
-    den = np.abs(dst @ Wr[2, :2] + Wr[2, 2])
-    magnified = np.sqrt(abs(np.linalg.det(Wr)) / np.maximum(den, 1e-12) ** 3)
+    magnified = local_scale(Wr, dst)
     fit = globalmotion.ransac("scale_translation", globalmotion.apply(Wc, src), globalmotion.apply(Wr, dst),
                               threshold=cfg.threshold * magnified, iterations=cfg.iterations, seed=seed,
                               fit_weights=1.0 / magnified ** 2)
