@@ -13,17 +13,21 @@ from pipeline.errors import UserError
 
 # parameters that mean nothing at zero or below (a threshold, a count of iterations or blocks, a size)
 POSITIVE = {"register": ("threshold", "iterations", "min_blocks", "max_blocks"),
-            "mosaic": ("preview_width", "bands")}
+            "mosaic": ("preview_width", "bands", "max_correction")}
+# parameters that are a fraction (of the blocks that agree, of a frame's area): from 0 to 1
+FRACTION = {"register": ("min_inlier_ratio", "min_overlap"), "mosaic": ("key_overlap",)}
 
 
 def check_finite(stage: str, params: msgspec.Struct) -> None:
     """A nan or infinite number is never a meaningful parameter value, nor zero or less where it must count
-    or measure something (POSITIVE)."""
+    or measure something (POSITIVE), nor one outside 0 to 1 where it is a fraction (FRACTION)."""
     for name, value in msgspec.structs.asdict(params).items():
         if isinstance(value, float) and not math.isfinite(value):
             raise UserError(f"{stage}.{name}={value}: give a finite number")
         if name in POSITIVE.get(stage, ()) and not value > 0:
             raise UserError(f"{stage}.{name}={value}: give a number > 0")
+        if name in FRACTION.get(stage, ()) and not 0 <= value <= 1:
+            raise UserError(f"{stage}.{name}={value}: give a fraction from 0 to 1")
 
 
 def _work_size(size: tuple[int, int], work_width: int) -> tuple[int, int]:

@@ -126,6 +126,11 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
     (["--set", "mosaic.scale=0.00001"], "mosaic.scale=1e-05 draws the 320x240 frames"),
     (["--set", "register.threshold=nan"], "register.threshold=nan: give a finite number"),
     (["--set", "register.iterations=0"], "register.iterations=0: give a number > 0"),
+    (["--set", "register.min_inlier_ratio=2"], "register.min_inlier_ratio=2.0: give a fraction from 0 to 1"),
+    (["--set", "register.min_overlap=5"], "register.min_overlap=5.0: give a fraction from 0 to 1"),
+    (["--set", "mosaic.key_overlap=3"], "mosaic.key_overlap=3.0: give a fraction from 0 to 1"),
+    (["--set", "mosaic.max_correction=-5"], "mosaic.max_correction=-5.0: give a number > 0"),
+    (["--set", "mosaic.key_turn=200"], "mosaic.key_turn must be in [0, 180] degrees"),
     (["--instances", "mosaic=2"], "mosaic is sequential"),
     (["--set", "capture.max_side=100"], "capture.max_side=100: give a long side of at least 256 px"),
     (["--set", "denoise.sigma=0"], "denoise.sigma, denoise.sigma_color, denoise.sigma_space and denoise.h must be > 0"),
@@ -255,6 +260,14 @@ def test_sources_without_frames_and_bad_endpoints_are_one_line(tmp_path):
         assert not (tmp_path / f"out-{name}").exists()
     one_line_error(run_cli("router", "--listen", "bogus", timeout=60), "give <protocol>/<address>")
     one_line_error(run_cli("status", "--connect", "garbage", timeout=60), "give <protocol>/<address>")
+
+
+def test_inspect_of_an_empty_or_tiny_file_says_what_it_is(tmp_path):
+    """A file with no recording in it is one line and exit 2, in words, not the parser's."""
+    (tmp_path / "zero.mcap").write_bytes(b"")
+    (tmp_path / "five.mcap").write_bytes(b"abcde")
+    one_line_error(run_cli("inspect", str(tmp_path / "zero.mcap"), timeout=60), "is empty (0 bytes)")
+    one_line_error(run_cli("inspect", str(tmp_path / "five.mcap"), timeout=60), "is not an MCAP file (5 bytes)")
 
 
 def test_inspect_into_a_closed_pipe_is_quiet(tmp_path):
