@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
+from pipeline.errors import UserError
 from pipeline.recording import Recorded, read
 
 PER_FRAME = ("/frame", "/attitude", "/registration", "/update")
@@ -53,6 +55,8 @@ def summary(path: str) -> dict[str, Any]:
 
 
 def inspect(path: str, as_json: bool = False) -> int:
+    if Path(path).is_file() and Path(path).stat().st_size == 0:
+        raise UserError(f"{path} is empty (0 bytes): nothing was recorded in it")
     s = summary(path)
     if as_json:
         print(json.dumps(s, indent=2))

@@ -15,7 +15,7 @@ from typing import Iterator
 from mcap.exceptions import EndOfFile, InvalidMagic
 from mcap.reader import make_reader
 from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import MAGIC_SIZE, StreamReader
 
 from pipeline.errors import UserError
 
@@ -73,6 +73,9 @@ def messages(path: str | Path, into: Recording | None = None) -> Iterator[Record
     p = Path(path)
     if not p.is_file():
         raise UserError(f"recording {path} does not exist")
+    size = p.stat().st_size
+    if 0 < size < MAGIC_SIZE:  # too short for the opening magic: the parser would name its own buffer
+        raise UserError(f"{path} is not an MCAP file ({size} bytes)")
     rec = into if into is not None else Recording(p)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
