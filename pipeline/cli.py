@@ -231,14 +231,14 @@ def cmd_stitch(a: argparse.Namespace) -> int:
     out = Path(a.out)
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
-          f"= {summary['fps']:.1f} fps")
+          f"({summary['fps']:.1f} frames in a second)")
     outside = sum(st.get("counters", {}).get("attitude_outside_log", 0) for st in summary.get("stages", {}).values())
     if outside:  # a log in another time unit, or on another clock, reaches no frame: said, not only counted
         print(f"note: {outside} of {summary['frames_in']} frames lie outside the attitude log's time span and carry "
               "no attitude; check the log's time unit (t_ns: nanoseconds) and capture.attitude_offset_ms")
-    print(f"mosaic: {out / 'mosaic.png'}")
     if summary["frames_in"] and not summary["frames_placed"]:
         raise RunFailed(f"no frame of {a.source} could be placed; the reasons are in {out / 'transforms.jsonl'}")
+    print(f"mosaic: {out / 'mosaic.png'}")
     return 0
 
 
