@@ -39,6 +39,15 @@ def in_front(H: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return H if denominators(H, np.array([w / 2, h])) > 0 else -H
 
 
+def turn_deg(H: np.ndarray, shape: tuple[int, int]) -> float:
+    """How far ``H`` turns a frame of ``shape`` (h, w) in its image plane at its centre, in degrees (0-180):
+    the angle between the frame's x axis there and where ``H`` takes it."""
+    h, w = shape[:2]
+    p = np.array([[[w / 2, h / 2], [w / 2 + 1, h / 2]]], np.float64)
+    d = np.diff(cv2.perspectiveTransform(p, H)[0], axis=0)[0]
+    return abs(float(np.degrees(np.arctan2(d[1], d[0]))))
+
+
 def matrix_list(M: np.ndarray, *, digits: int | None = None) -> list[float]:
     """``M`` row-major as a flat list of Python floats (a message's or a JSON file's form), rounded to
     ``digits`` when given."""

@@ -136,6 +136,46 @@ def test_every_placed_frame_of_a_handheld_street_pan_agrees_with_its_reference(t
     assert summary["rejected_implausible"].get("placement", 0) == chained
 
 
+def _orb_chain(frames: list[np.ndarray]) -> list[np.ndarray]:
+    """Placements of a chained ORB + RANSAC baseline (each frame on the one before it, onto frame 0)."""
+    orb, bf = cv2.ORB_create(2000), cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+    kd = [orb.detectAndCompute(f, None) for f in frames]
+    out = [np.eye(3)]
+    for (ka, da), (kb, db) in zip(kd, kd[1:]):
+        m = bf.match(da, db)
+        src = np.float32([kb[x.trainIdx].pt for x in m])
+        dst = np.float32([ka[x.queryIdx].pt for x in m])
+        H, _ = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+        out.append(out[-1] @ H)
+    return out
+
+
+def _neighbour_ncc(frames: list[np.ndarray], H: list[np.ndarray]) -> float:
+    vals = []
+    for i in range(len(H) - 1):
+        a, b = normalise_pair(frames[i], frames[i + 1])
+        vals.append(overlap_ncc(a, b, np.linalg.inv(H[i]) @ H[i + 1])[0])
+    return float(np.mean(vals))
+
+
+def test_a_camera_turning_on_the_spot_agrees_with_its_neighbours_as_well_as_an_orb_chain(tmp_path):
+    """rotate.mjpeg (a camera turning on the spot, far beyond a right angle): every frame placed, and neighbours
+    placed by transforms.jsonl agree at least as well as a chained ORB + RANSAC places them. Its frames keep
+    overlapping the first one, so before keyframes followed the turn (``mosaic.key_turn``) all were refined
+    against frame 0 at ever larger angles, and neighbours agreed less than ORB's (0.877 against 0.879)."""
+    clip = need(DATA / "video" / "rotate.mjpeg")
+    r = run_cli("stitch", str(clip), "-o", str(tmp_path), "--record", "off", timeout=600)
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(line) for line in (tmp_path / "transforms.jsonl").read_text().splitlines()]
+    frames = _frames(clip, len(recs))
+    assert all(rec["status"] == "ok" for rec in recs)
+    ours = _neighbour_ncc(frames, [np.reshape(rec["H"], (3, 3)) for rec in recs])
+    orb = _neighbour_ncc(frames, _orb_chain(frames))
+    assert ours >= orb, (ours, orb)
+    counters = json.loads((tmp_path / "summary.json").read_text())["stages"]["mosaic/0"]["counters"]
+    assert counters["keyframes"] >= 4
+
+
 def test_a_frame_of_another_place_is_failed_with_its_kind_and_counted(tmp_path, sample_frames):
     """Twelve airplane01 frames with a street frame in the middle: that frame fails with a reason, its
     rejection is counted by kind (rejected_<kind>, one per failed frame), and the frames after it are placed."""

@@ -48,7 +48,7 @@ from pipeline.params import default_of
 from pipeline.stage import Output, Stage
 from schemas import FusedFrame, MosaicPreview, MosaicUpdate
 from schemas.messages import Message, MosaicRevision
-from stages.geometry import grey, in_front, intrinsics, matrix_list
+from stages.geometry import grey, in_front, intrinsics, matrix_list, turn_deg
 from stages.imagemsg import from_array, image_of
 from stages.mosaic import blend, canvas, compare, loops
 from stages.mosaic.blend import multiband
@@ -93,6 +93,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     refine: Literal["keyframe", "canvas", "none"] = "keyframe"
     refine_every: int = 1
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
+    key_turn: float = 20.0          # deg; so does a frame turned further than this from it (0: never)
     max_correction: float = 25.0    # px; a larger correction is not trusted
     adjust: bool = False            # a survey: every frame a keyframe, the whole graph solved again at the end
     loop_overlap: float = 0.15      # keyframes whose footprints overlap this much are matched (graph edges)
@@ -113,6 +114,8 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
             raise ValueError("mosaic.refine_every must be >= 1 and mosaic.tile >= 32")
         if not 0 <= self.focal_px < 1e6:
             raise ValueError("mosaic.focal_px must be >= 0 (0: unknown)")
+        if not 0 <= self.key_turn <= 180:
+            raise ValueError("mosaic.key_turn must be in [0, 180] degrees (0: keyframes by overlap alone)")
         if self.keyframe_lag < 0:
             raise ValueError("mosaic.keyframe_lag must be >= 0 (0: each keyframe's solve before the next frame)")
         if min(self.window, self.loop_span, self.loop_gap) < 1 or self.loop_limit < 0 or self.revise_px < 0 \
@@ -293,8 +296,8 @@ class MosaicStage(Stage):
             self.count("rejected_motion")
             yield "update", self._failed(seq, f.stamp_ns, f.source, jump)
             return
-        keyframe = p.refine == "keyframe" and (self.key is None or anchored or p.adjust or overlap_fraction(
-            np.linalg.inv(self.key[1]) @ H, img.shape[:2]) < p.key_overlap)
+        keyframe = p.refine == "keyframe" and (self.key is None or anchored or p.adjust
+                                               or self._leaves_key(H, img.shape[:2]))
         if keyframe and self.work is not None:  # the graph must be solved first: H moves with the keyframe
             node, base = self.work.node, self.work.base
             revision = self._settle()
@@ -341,6 +344,19 @@ class MosaicStage(Stage):
                 yield "revision", revision
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
+
+    def _leaves_key(self, H: np.ndarray, shape: tuple[int, int]) -> bool:
+        """Whether the frame (of ``shape``) placed at ``H`` is to be the next keyframe: it overlaps the keyframe
+        less than ``key_overlap``, or it has turned more than ``key_turn`` from it. A frame is refined against the
+        keyframe seen through its placement, and that view degrades as the turn grows even while the overlap
+        stays: resampled at the angle, and the overlap a shrinking central patch from which the fit
+        extrapolates to the corners (with the true view, a turning flight's frame is refined 0.07 px off at
+        24 deg, 1.0 px at 29 deg, 2.7 px at 40 deg; bench/results/mosaic.md, 2026-12-21). A camera turning on
+        the spot (rotate.mjpeg) keeps one keyframe for its whole turn otherwise."""
+        assert self.key is not None
+        M = np.linalg.inv(self.key[1]) @ H
+        p: MosaicParams = self.params
+        return overlap_fraction(M, shape) < p.key_overlap or 0 < p.key_turn < turn_deg(M, shape)
 
     def _recent(self, n: int = 8, level: bool = False) -> list[np.ndarray]:
         """The last ``n`` + 1 placements (oldest first) among the last 64 records; with ``level``, of the
