@@ -63,7 +63,7 @@ from stages.register.core import (Prepared, RegisterConfig, held_top, motion_pro
 
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
 SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
-SUBMAP_CACHE_BYTES = 96 << 20  # complete submaps kept decoded for repaints (the most recently used first)
+SUBMAP_CACHE_BYTES = 384 << 20  # complete submaps kept decoded for repaints (the most recently used first)
 ADDITIVE = ("overwrite", "average", "hat", "feather")  # blends that paint each pixel on its own
 
 
