@@ -26,7 +26,7 @@ from pipeline.keys import Namespace, check_chunk, run_wildcard
 from pipeline.limits import check_finite
 from pipeline.outputs import prepare_dir
 from pipeline.params import parse_value, resolve, to_json
-from pipeline.processes import Child, Supervisor, stage_command, tail
+from pipeline.processes import Child, Supervisor, stage_command
 from pipeline.recorder import Recorder
 from pipeline.recording import Recording, read
 from pipeline.replay import WINDOW, FEED_DEPTH, missing_inputs, namespace_of, partial, promised, recorded_graph, \
@@ -227,7 +227,7 @@ def ab(file: str, out: str, given: dict[str, list[str]], sweep: list[str], *, fo
                     gave_up = v.sup.poll()
                     now = time.monotonic()
                     if gave_up:
-                        v.outcome = f"crashed: {gave_up[0].name}: {tail(gave_up[0].log, 1) or 'no output'}"
+                        v.outcome = f"crashed: {gave_up[0].name} {gave_up[0].why()}"
                         v.sup.stop_all()
                     elif v.watch.done.is_set():
                         v.outcome = "complete"
@@ -260,7 +260,7 @@ def _wait_up(router, ns: Namespace, variants: list[Variant], deadline: float) ->
                 continue
             gave_up = v.sup.poll()
             if gave_up:
-                v.outcome = f"crashed: {gave_up[0].name} cannot start: {tail(gave_up[0].log, 1) or 'no output'}"
+                v.outcome = f"crashed: {gave_up[0].name} cannot start: {gave_up[0].why()}"
                 v.sup.stop_all()
                 continue
             waiting |= not {f"{v.name}/{c.name}" for c in v.sup.children} <= alive

@@ -4,6 +4,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -109,6 +110,16 @@ def tail(path: Path, lines: int = 6) -> str:
     return "\n".join(text[-lines:])
 
 
+ERROR_LINE = re.compile(r"\b\w*(Error|Exception)\b|\berror:|Traceback")
+
+
+def last_error(path: Path | None) -> str:
+    """The last line of log ``path`` that reports an error (an exception's own line, an ``error:``), else its
+    last line; empty if there is no log."""
+    lines = tail(path, 200).splitlines() if path else []
+    return next((line for line in reversed(lines) if ERROR_LINE.search(line)), lines[-1] if lines else "")
+
+
 @dataclass
 class Child:
     """One supervised process: how to start it, the running process, and how often it was restarted. A
@@ -131,6 +142,11 @@ class Child:
             self.handle.close()
         again = ["--resume", "--restarts", str(self.restarts)] if self.restarts and self.is_stage else []
         self.proc, self.handle = spawn(self.cmd + again, self.log)
+
+    def why(self) -> str:
+        """Why the process stopped, in one line: its exit code and the last error its log reports."""
+        code = self.proc.returncode if self.proc else None
+        return f"exited with code {code}: {last_error(self.log) or 'no output'}"
 
     def stop(self) -> None:
         if self.proc and self.proc.poll() is None:
@@ -180,7 +196,7 @@ class Supervisor:
                 child.finished = True
                 gave_up.append(child)
                 self.say(f"{child.name} exited with code {code} after {child.restarts} restarts; giving up on it"
-                         + (f" (log: {child.log}: {tail(child.log, 1)})" if child.log else ""))
+                         + (f" (log: {child.log}: {last_error(child.log)})" if child.log else ""))
         return gave_up
 
     def restarts(self) -> dict[str, int]:

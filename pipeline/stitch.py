@@ -21,7 +21,7 @@ from pipeline.errors import RunFailed, UserError
 from pipeline.graph import Graph, lean_skip, load as load_graph
 from pipeline.keys import Namespace, run_wildcard
 from pipeline.params import parse_sets, resolve
-from pipeline.processes import Child, Supervisor, stage_command, tail
+from pipeline.processes import Child, Supervisor, stage_command
 from pipeline.progress import Progress
 from pipeline.recorder import Recorder
 from pipeline.session import declare_barrier, free_tcp_port, open_session
@@ -221,7 +221,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 gave_up = sup.poll()
                 if gave_up:
                     raise RunFailed(f"stage {gave_up[0].name} kept crashing ({gave_up[0].restarts} restarts): "
-                                    f"{tail(gave_up[0].log, 1) or 'no output'} (log: {gave_up[0].log})")
+                                    f"{gave_up[0].why()} (log: {gave_up[0].log})")
                 if feeder_error:
                     raise feeder_error[0]
                 now = time.monotonic()
@@ -270,8 +270,7 @@ def _wait_alive(router, ns: Namespace, instances: list[str], sup: Supervisor, de
     while missing:
         gave_up = sup.poll()
         if gave_up:
-            raise RunFailed(f"stage {gave_up[0].name} cannot start: {tail(gave_up[0].log, 1) or 'no output'} "
-                            f"(log: {gave_up[0].log})")
+            raise RunFailed(f"stage {gave_up[0].name} cannot start: {gave_up[0].why()} (log: {gave_up[0].log})")
         replies = router.liveliness().get(ns.liveliness_key("*", "*"), timeout=1.0)
         missing -= {"/".join(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
         if missing and time.monotonic() > deadline:
