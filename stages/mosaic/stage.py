@@ -297,7 +297,7 @@ class MosaicStage(Stage):
             yield "update", self._failed(seq, f.stamp_ns, f.source, jump)
             return
         keyframe = p.refine == "keyframe" and (self.key is None or anchored or p.adjust
-                                               or self._leaves_key(H, img.shape[:2]))
+                                               or self._leaves_key(H, img.shape[:2], turns=not constrained))
         if keyframe and self.work is not None:  # the graph must be solved first: H moves with the keyframe
             node, base = self.work.node, self.work.base
             revision = self._settle()
@@ -345,18 +345,21 @@ class MosaicStage(Stage):
         if self.params.preview_every and self.counters["placed"] % self.params.preview_every == 0:
             yield "preview", self._preview(seq, f.stamp_ns)
 
-    def _leaves_key(self, H: np.ndarray, shape: tuple[int, int]) -> bool:
+    def _leaves_key(self, H: np.ndarray, shape: tuple[int, int], turns: bool) -> bool:
         """Whether the frame (of ``shape``) placed at ``H`` is to be the next keyframe: it overlaps the keyframe
-        less than ``key_overlap``, or it has turned more than ``key_turn`` from it. A frame is refined against the
+        less than ``key_overlap``, or (``turns``: its refinement fits a homography, not the gyro's constrained
+        scale and shift) it has turned more than ``key_turn`` from it. A frame is refined against the
         keyframe seen through its placement, and that view degrades as the turn grows even while the overlap
         stays: resampled at the angle, and the overlap a shrinking central patch from which the fit
         extrapolates to the corners (with the true view, a turning flight's frame is refined 0.07 px off at
         24 deg, 1.0 px at 29 deg, 2.7 px at 40 deg; bench/results/mosaic.md, 2026-12-21). A camera turning on
-        the spot (rotate.mjpeg) keeps one keyframe for its whole turn otherwise."""
+        the spot (rotate.mjpeg) keeps one keyframe for its whole turn otherwise. With the gyro the blocks fit
+        only a scale and shift, nothing to extrapolate, and more keyframes only chain more edges (300-frame
+        flapping flights end 0.9-1.3 px off instead of 0.1-0.8)."""
         assert self.key is not None
         M = np.linalg.inv(self.key[1]) @ H
         p: MosaicParams = self.params
-        return overlap_fraction(M, shape) < p.key_overlap or 0 < p.key_turn < turn_deg(M, shape)
+        return overlap_fraction(M, shape) < p.key_overlap or (turns and 0 < p.key_turn < turn_deg(M, shape))
 
     def _recent(self, n: int = 8, level: bool = False) -> list[np.ndarray]:
         """The last ``n`` + 1 placements (oldest first) among the last 64 records; with ``level``, of the
