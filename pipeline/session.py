@@ -5,6 +5,7 @@ import json
 import socket
 import time
 from pathlib import Path
+from typing import Callable
 
 import zenoh
 
@@ -74,15 +75,17 @@ def open_session(mode: str = "client", *, connect: list[str] | None = None, list
         raise SessionUnavailable(f"cannot open a Zenoh {mode} session on {target}: {msg}") from None
 
 
-def open_when_up(mode: str, connect: list[str], say, stop=None, *, config_file: str | None = None
-                 ) -> zenoh.Session | None:
+def open_when_up(mode: str, connect: list[str], say, stop=None, *, config_file: str | None = None,
+                 alive: Callable[[], bool] | None = None) -> zenoh.Session | None:
     """Open a session to a router that may not be up yet: say once what it waits for, and keep trying
-    (None if ``stop`` is set first)."""
+    (None if ``stop`` is set first, or once ``alive`` says the router process waited for has exited)."""
     said = False
     while True:
         try:
             return open_session(mode, connect=connect, config_file=config_file)
         except SessionUnavailable:
+            if alive is not None and not alive():
+                return None
             if not said:
                 say(f"waiting for the router at {', '.join(connect)} (is it started?)")
                 said = True
