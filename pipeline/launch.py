@@ -224,14 +224,18 @@ def _beside(launch_file: Path, name: Any) -> str:
     return str(p)
 
 
+def _never_up(proc: subprocess.Popen) -> UserError:
+    return UserError(f"the router exited with code {proc.returncode} before it was up (its error is above)")
+
+
 def _wait_port(endpoint: str, proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    """Wait until the router accepts TCP connections on ``endpoint`` (tcp/host:port)."""
+    """Wait until something accepts TCP connections on ``endpoint`` (tcp/host:port), while the router lives."""
     host, _, port = endpoint.split("/", 1)[-1].rpartition(":")
     host = "127.0.0.1" if host in ("0.0.0.0", "[::]", "") else host.strip("[]")
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise UserError(f"the router exited with code {proc.returncode} (is the port in use?)")
+            raise _never_up(proc)
         try:
             with socket.create_connection((host, int(port)), timeout=0.5):
                 return
@@ -362,10 +366,15 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr, view: str | Non
             router = Child("router", plan.router, None)
             router.start()
             _wait_port(plan.connect, router.proc)
-            say(f"router up on {plan.connect}")
-        session = open_when_up("client", [plan.connect], say, stop, config_file=plan.zenoh_config)
+        # up once the launcher's session is open: a listener on plan.connect may be another program's
+        session = open_when_up("client", [plan.connect], say, stop, config_file=plan.zenoh_config,
+                               alive=(lambda: router.proc.poll() is None) if router else None)
+        if session is None and router and router.proc.poll() is not None:
+            raise _never_up(router.proc)
         if session is None:
             return 0
+        if router:
+            say(f"router up on {plan.connect}")
         if view:
             viewer = start_view(plan.connect, None if plan.serves else plan.run, view, None)
         if not plan.serves and plan.specs:

@@ -3,6 +3,7 @@ parameter errors, namespaces, the router command."""
 from __future__ import annotations
 
 import os
+import socket
 import sys
 import signal
 import subprocess
@@ -205,6 +206,66 @@ def test_router_reports_a_port_in_use_and_exits_cleanly_on_sigterm():
     finally:
         if first.poll() is None:
             first.kill()
+
+
+class Holder:
+    """A real program on a port: a listener socket that, with ``hang_up``, accepts and closes every connection at
+    once (a service that is no Zenoh router, refusing it quickly), else leaves them to the kernel's backlog."""
+
+    def __init__(self, hang_up: bool = False) -> None:
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        if hang_up:
+            threading.Thread(target=self._hang_up, daemon=True).start()
+
+    def _hang_up(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:  # closed
+                return
+            conn.close()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def processes_naming(text: str) -> list[str]:
+    """Command lines of the processes that mention ``text`` (a test's port: a router or stage left running)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cmd = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            found.append(cmd)
+    return found
+
+
+def test_launch_whose_router_dies_before_it_is_up_stops_waiting_and_exits_2(tmp_path):
+    """The router fails (a config it cannot read) while a program that is not a Zenoh router listens where the
+    stages would connect: the launcher watches the router process instead of waiting for that endpoint forever."""
+    holder = Holder(hang_up=True)
+    try:
+        (tmp_path / "router.json5").write_text("{ mode: router, listen: ")
+        (tmp_path / "ground.toml").write_text(f"""
+[pipeline]
+run = "t-dead"
+connect = "tcp/127.0.0.1:{holder.port}"
+[router]
+config = "router.json5"
+[stages.denoise]
+""")
+        t0 = time.monotonic()
+        r = run_cli("launch", str(tmp_path / "ground.toml"), timeout=30)
+    finally:
+        holder.close()
+    assert r.returncode == 2, r.stderr
+    assert "the router exited with code 2 before it was up" in r.stderr.splitlines()[-1], r.stderr
+    assert "Traceback" not in r.stderr and "started denoise" not in r.stderr, r.stderr
+    assert time.monotonic() - t0 < 15
+    assert not processes_naming(f":{holder.port}")
 
 
 def test_a_stage_killed_under_launch_is_restarted_and_the_run_completes(router, bus, tmp_path):
