@@ -30,6 +30,7 @@ A launch file::
 """
 from __future__ import annotations
 
+import errno
 import socket
 import subprocess
 import sys
@@ -46,6 +47,7 @@ from pipeline.keys import Namespace, check_chunk, run_wildcard
 from pipeline.params import parse_sets, resolve
 from pipeline.processes import Child, Supervisor, stage_command, stop_on_signals
 from pipeline.recorder import Recorder
+from pipeline.router import config_endpoints
 from pipeline.session import open_when_up
 from pipeline.tap import Tap
 from pipeline.view import check_listen, start_view, stop_view
@@ -80,6 +82,7 @@ class Plan:
     max_restarts: int
     input_variant: str | None = None
     router: list[str] | None = None
+    router_listen: list[str] = field(default_factory=list)  # its endpoints, as far as the file and its config say
     specs: list[StageSpec] = field(default_factory=list)
     log_dir: Path | None = None
     out: Path | None = None
@@ -159,11 +162,13 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
     if "router" in doc:
         r = _check_keys("router", doc["router"], ROUTER_KEYS)
         plan.router = [sys.executable, "-m", "pipeline.cli", "router"]
-        if "config" in r:
-            plan.router += ["--config", _beside(path, r["config"])]
-        listen = r.get("listen") or ([] if "config" in r else [connect.replace("127.0.0.1", "0.0.0.0")])
+        router_config = _beside(path, r["config"]) if "config" in r else None
+        if router_config:
+            plan.router += ["--config", router_config]
+        listen = r.get("listen") or ([] if router_config else [connect.replace("127.0.0.1", "0.0.0.0")])
         for ep in listen:
             plan.router += ["--listen", str(ep)]
+        plan.router_listen = [str(ep) for ep in listen] or config_endpoints(router_config)
     if "graph" in doc and "graph" in pipe:
         raise UserError(f"launch file {file}: give the graph once, as [graph] or as pipeline.graph")
     if "graph" in pipe:
@@ -222,6 +227,30 @@ def _beside(launch_file: Path, name: Any) -> str:
     if not p.is_file():
         raise UserError(f"{launch_file}: config file {p} does not exist")
     return str(p)
+
+
+def _check_free(endpoint: str) -> None:
+    """Fail in one line if something already listens on a TCP (or TLS) endpoint the router is to listen on
+    (the router would fail on it only after the launcher had taken that listener for its router). An address
+    this host does not have, or another protocol, is left to the router to report."""
+    protocol, _, address = endpoint.partition("/")
+    host, _, port = address.split("?")[0].split("#")[0].rpartition(":")
+    if protocol not in ("tcp", "tls") or not port.isdigit():
+        return
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host.strip("[]") or None, int(port),
+                                                          type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+    except OSError:
+        return
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT (a router just stopped) is not in use
+        try:
+            probe.bind(addr)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise UserError(f"the router cannot listen on {endpoint}: the port is already in use; stop what "
+                                "holds it (another launch or router?) or give the router another port, and "
+                                "pipeline.connect with it") from None
 
 
 def _never_up(proc: subprocess.Popen) -> UserError:
@@ -424,6 +453,8 @@ def launch(file: str, sets: list[str] | None, view: str | None = None) -> int:
     plan = load_plan(file, sets)
     if view:
         check_listen(view)  # before the router and the stages start, not after
+    for endpoint in plan.router_listen:
+        _check_free(endpoint)  # a busy port in one line now, not a router dying after the launcher waits for it
     stop = threading.Event()
     stop_on_signals(stop)
     return supervise(plan, stop, view=view)

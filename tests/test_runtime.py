@@ -243,6 +243,31 @@ def processes_naming(text: str) -> list[str]:
     return found
 
 
+@pytest.mark.parametrize("router_table", ["", 'config = "router.json5"'])
+def test_launch_whose_router_port_another_program_holds_says_so_in_one_line_and_exits_2(tmp_path, router_table):
+    """As `flapstitch router` does on a busy port, before anything starts; the port is held on 127.0.0.1, the
+    router is to listen on 0.0.0.0 (the shipped ground.toml on a PC where something else has 7447)."""
+    holder = Holder()
+    try:
+        (tmp_path / "router.json5").write_text(
+            f'{{ mode: "router", listen: {{ endpoints: ["tcp/0.0.0.0:{holder.port}"] }} }}')
+        (tmp_path / "ground.toml").write_text(f"""
+[pipeline]
+run = "t-busy"
+connect = "tcp/127.0.0.1:{holder.port}"
+[router]
+{router_table}
+[stages.denoise]
+""")
+        r = run_cli("launch", str(tmp_path / "ground.toml"), timeout=30)
+    finally:
+        holder.close()
+    assert r.returncode == 2, r.stderr
+    assert f"tcp/0.0.0.0:{holder.port}" in r.stderr and "already in use" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert not processes_naming(f":{holder.port}")
+
+
 def test_launch_whose_router_dies_before_it_is_up_stops_waiting_and_exits_2(tmp_path):
     """The router fails (a config it cannot read) while a program that is not a Zenoh router listens where the
     stages would connect: the launcher watches the router process instead of waiting for that endpoint forever."""
