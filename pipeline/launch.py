@@ -30,6 +30,7 @@ A launch file::
 """
 from __future__ import annotations
 
+import errno
 import socket
 import subprocess
 import sys
@@ -46,6 +47,7 @@ from pipeline.keys import Namespace, check_chunk, run_wildcard
 from pipeline.params import parse_sets, resolve
 from pipeline.processes import Child, Supervisor, stage_command, stop_on_signals
 from pipeline.recorder import Recorder
+from pipeline.router import config_endpoints
 from pipeline.session import open_when_up
 from pipeline.tap import Tap
 from pipeline.view import check_listen, start_view, stop_view
@@ -80,6 +82,7 @@ class Plan:
     max_restarts: int
     input_variant: str | None = None
     router: list[str] | None = None
+    router_listen: list[str] = field(default_factory=list)  # its endpoints, as far as the file and its config say
     specs: list[StageSpec] = field(default_factory=list)
     log_dir: Path | None = None
     out: Path | None = None
@@ -159,11 +162,13 @@ def load_plan(file: str, sets: list[str] | None) -> Plan:
     if "router" in doc:
         r = _check_keys("router", doc["router"], ROUTER_KEYS)
         plan.router = [sys.executable, "-m", "pipeline.cli", "router"]
-        if "config" in r:
-            plan.router += ["--config", _beside(path, r["config"])]
-        listen = r.get("listen") or ([] if "config" in r else [connect.replace("127.0.0.1", "0.0.0.0")])
+        router_config = _beside(path, r["config"]) if "config" in r else None
+        if router_config:
+            plan.router += ["--config", router_config]
+        listen = r.get("listen") or ([] if router_config else [connect.replace("127.0.0.1", "0.0.0.0")])
         for ep in listen:
             plan.router += ["--listen", str(ep)]
+        plan.router_listen = [str(ep) for ep in listen] or config_endpoints(router_config)
     if "graph" in doc and "graph" in pipe:
         raise UserError(f"launch file {file}: give the graph once, as [graph] or as pipeline.graph")
     if "graph" in pipe:
@@ -224,14 +229,42 @@ def _beside(launch_file: Path, name: Any) -> str:
     return str(p)
 
 
+def _check_free(endpoint: str) -> None:
+    """Fail in one line if something already listens on a TCP (or TLS) endpoint the router is to listen on
+    (the router would fail on it only after the launcher had taken that listener for its router). An address
+    this host does not have, or another protocol, is left to the router to report."""
+    protocol, _, address = endpoint.partition("/")
+    host, _, port = address.split("?")[0].split("#")[0].rpartition(":")
+    if protocol not in ("tcp", "tls") or not port.isdigit():
+        return
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host.strip("[]") or None, int(port),
+                                                          type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+    except OSError:
+        return
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT (a router just stopped) is not in use
+        try:
+            probe.bind(addr)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise UserError(f"the router cannot listen on {endpoint}: the port is already in use; stop what "
+                                "holds it (another launch or router?) or give the router another port, and "
+                                "pipeline.connect with it") from None
+
+
+def _never_up(proc: subprocess.Popen) -> UserError:
+    return UserError(f"the router exited with code {proc.returncode} before it was up (its error is above)")
+
+
 def _wait_port(endpoint: str, proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    """Wait until the router accepts TCP connections on ``endpoint`` (tcp/host:port)."""
+    """Wait until something accepts TCP connections on ``endpoint`` (tcp/host:port), while the router lives."""
     host, _, port = endpoint.split("/", 1)[-1].rpartition(":")
     host = "127.0.0.1" if host in ("0.0.0.0", "[::]", "") else host.strip("[]")
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise UserError(f"the router exited with code {proc.returncode} (is the port in use?)")
+            raise _never_up(proc)
         try:
             with socket.create_connection((host, int(port)), timeout=0.5):
                 return
@@ -362,10 +395,15 @@ def supervise(plan: Plan, stop: threading.Event, out=sys.stderr, view: str | Non
             router = Child("router", plan.router, None)
             router.start()
             _wait_port(plan.connect, router.proc)
-            say(f"router up on {plan.connect}")
-        session = open_when_up("client", [plan.connect], say, stop, config_file=plan.zenoh_config)
+        # up once the launcher's session is open: a listener on plan.connect may be another program's
+        session = open_when_up("client", [plan.connect], say, stop, config_file=plan.zenoh_config,
+                               alive=(lambda: router.proc.poll() is None) if router else None)
+        if session is None and router and router.proc.poll() is not None:
+            raise _never_up(router.proc)
         if session is None:
             return 0
+        if router:
+            say(f"router up on {plan.connect}")
         if view:
             viewer = start_view(plan.connect, None if plan.serves else plan.run, view, None)
         if not plan.serves and plan.specs:
@@ -415,6 +453,8 @@ def launch(file: str, sets: list[str] | None, view: str | None = None) -> int:
     plan = load_plan(file, sets)
     if view:
         check_listen(view)  # before the router and the stages start, not after
+    for endpoint in plan.router_listen:
+        _check_free(endpoint)  # a busy port in one line now, not a router dying after the launcher waits for it
     stop = threading.Event()
     stop_on_signals(stop)
     return supervise(plan, stop, view=view)
