@@ -65,6 +65,16 @@ def jpeg_damage(data: bytes) -> str | None:
     return None
 
 
+def jpeg_problem(data: bytes) -> str | None:
+    """Why a JPEG's bytes make no usable frame, checked before decoding: the size its header says
+    (``size_problem``) or libjpeg's warnings (``jpeg_damage``); None when there is nothing wrong."""
+    header = jpeg_size(data)
+    if header and (problem := size_problem(*header)):
+        return problem
+    damage = jpeg_damage(data)
+    return f"damaged JPEG: {damage}" if damage else None
+
+
 def _png_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) from a PNG's IHDR chunk, None if it is no PNG."""
     if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
@@ -109,10 +119,9 @@ def decode_scaled(data: bytes, *, max_side: int = 0) -> tuple[np.ndarray | None,
         return None, "empty file (0 bytes)", None
     is_jpeg = data[:2] == b"\xff\xd8"
     header = jpeg_size(data) if is_jpeg else _png_size(data)
-    if header and (problem := size_problem(*header)):
+    problem = jpeg_problem(data) if is_jpeg else size_problem(*header) if header else None
+    if problem:
         return None, problem, header
-    if is_jpeg and (damage := jpeg_damage(data)):
-        return None, f"damaged JPEG: {damage}", header
     r = reduction(*header, max_side) if header and is_jpeg else 1
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[r])  # as imread: EXIF orientation applied
