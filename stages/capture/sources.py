@@ -1,7 +1,8 @@
 """Frame sources. Each yields ``RawFrame``s in input order; an unreadable item is yielded with ``image=None``
 and a reason, so it keeps its seq and is reported instead of silently vanishing.
 
-Source specs: an image folder (sorted by name; a simulated flight's folder: its frames), a video file,
+Source specs: an image folder (sorted by name; a simulated flight's folder: its frames), a video file (a
+raw MJPEG stream's JPEGs each checked as a folder's photo is: ``read_mjpeg``),
 ``camera:N`` (an OpenCV device, live), ``synthetic:key=value,...`` (the flight simulator; attitude included)
 and an MCAP recording (handled by the capture stage, which re-publishes its recorded capture messages)."""
 from __future__ import annotations
@@ -14,7 +15,9 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from stages.imagemsg import decode_image, decode_scaled, jpeg_frame, reduction, shrink, size_problem
+from stages.capture import mjpeg
+from stages.imagemsg import decode_image, decode_scaled, jpeg_frame, jpeg_problem, jpeg_size, reduction, shrink, \
+    size_problem
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 VIDEO_SUFFIXES = {".mjpeg", ".mjpg", ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -115,6 +118,22 @@ def read_video(path: Path, fps: float) -> Iterator[RawFrame]:
         cap.release()
 
 
+def read_mjpeg(path: Path, fps: float) -> Iterator[RawFrame]:
+    """Frames of a raw MJPEG stream (``mjpeg.split``), named and stamped as ``read_video`` names and stamps a
+    video's: each JPEG checked as a folder's photo is (``jpeg_problem``: its header's size, libjpeg's
+    warnings), one that fails unreadable with its reason while the stream goes on; the clean ones decoded
+    by FFmpeg, as any video is (the same pixels)."""
+    with mjpeg.CheckedStream(path) as stream:
+        cap = cv2.VideoCapture(stream, cv2.CAP_FFMPEG, [])
+        rate = cap.get(cv2.CAP_PROP_FPS) or fps
+        try:
+            for i, (img, problem) in enumerate(stream.frames(cap)):
+                name = f"{path.name}#{i}"
+                yield RawFrame(name, int(round(i * 1e9 / rate)), img, f"{name}: {problem}" if problem else "")
+        finally:
+            cap.release()
+
+
 def read_camera(spec: str, stop) -> Iterator[RawFrame]:
     """Frames of a live camera (``camera:N``), stamped by the monotonic clock at capture."""
     import time
@@ -181,6 +200,8 @@ def check(spec: str) -> str:
         raise SourceError(f"source {spec} is a single image: give the folder that holds the frames")
     if path.suffix.lower() == ".mcap":
         return "mcap"
+    if mjpeg.is_mjpeg(path):
+        return "mjpeg"
     open_video(spec).release()
     return "video"
 
@@ -194,6 +215,8 @@ def count(spec: str) -> int | None:
         return synthetic(spec)[0].frames
     if kind in ("camera", "mcap"):
         return None
+    if kind == "mjpeg":
+        return sum(1 for _ in mjpeg.jpegs(Path(spec)))
     cap = open_video(spec)
     counted = False
     try:
@@ -220,6 +243,8 @@ def first_size(spec: str, max_side: int = 0) -> tuple[int, int] | None:
             img, _ = decode_image(f.read_bytes(), max_side=max_side) if os.access(f, os.R_OK) else (None, "")
             if img is not None:
                 return img.shape[1], img.shape[0]
+    elif kind == "mjpeg":
+        size = next((jpeg_size(j) for j in mjpeg.jpegs(Path(spec)) if not jpeg_problem(j)), None)
     elif kind == "video":
         cap = open_video(spec)
         ok, img = cap.read()
@@ -241,6 +266,8 @@ def frames(spec: str, fps: float, stop=None, *, max_side: int = 0) -> Iterator[R
         it = read_synthetic(spec)
     elif kind == "camera":
         it = read_camera(spec, stop)
+    elif kind == "mjpeg":
+        it = read_mjpeg(Path(spec), fps)
     else:
         it = read_video(Path(spec), fps)
     return halved(it, max_side) if max_side else it
