@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -112,6 +113,46 @@ def test_libjpeg_warnings_make_a_jpeg_unreadable(sample_frames, damage, words):
     assert decode_image(good)[0] is not None
     img, reason = decode_image(damage(good))
     assert img is None and words in reason
+
+
+def sample_jpegs(n: int) -> list[bytes]:
+    """The first ``n`` JPEGs of the bundled MJPEG sample, split at their start markers."""
+    data = SAMPLE.read_bytes()
+    starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", data)][: n + 1]
+    return [data[a:b] for a, b in zip(starts, starts[1:])]
+
+
+def test_damaged_and_cut_mjpeg_frames_are_unreadable_and_the_stream_goes_on(tmp_path):
+    """A video's frames are checked as a folder's photos are: a JPEG libjpeg warns about (300 bytes zeroed, as a
+    radio drop-out leaves it; a fake marker written into its scan) and the last frame of a stream cut mid-frame
+    are unreadable with their reason; each frame keeps its index, name and stamp, and the others come with
+    the very pixels FFmpeg decodes from the undamaged file."""
+    jpegs = sample_jpegs(16)
+    damaged = list(jpegs)
+    for i, patch in ((5, bytes(300)), (9, b"\xff\xc4\x00\x01\x12\x34")):
+        mid = len(jpegs[i]) // 2
+        damaged[i] = jpegs[i][:mid] + patch + jpegs[i][mid + len(patch):]
+    damaged[15] = jpegs[15][: len(jpegs[15]) // 2]
+    (tmp_path / "clean.mjpeg").write_bytes(b"".join(jpegs))
+    (tmp_path / "a.mjpeg").write_bytes(b"".join(damaged))
+    from stages.capture import sources
+    cap = cv2.VideoCapture(str(tmp_path / "clean.mjpeg"))
+    decoded = [cap.read()[1] for _ in jpegs]
+    got = list(sources.frames(str(tmp_path / "a.mjpeg"), 25.0))
+    assert [(f.source, f.stamp_ns) for f in got] == [(f"a.mjpeg#{i}", i * 40_000_000) for i in range(16)]
+    bad = {i: f.reason for i, f in enumerate(got) if f.image is None}
+    assert sorted(bad) == [5, 9, 15], bad
+    assert bad[5].startswith("a.mjpeg#5: damaged JPEG: Corrupt JPEG data") and "damaged JPEG: " in bad[9], bad
+    assert bad[15] == "a.mjpeg#15: damaged JPEG: Premature end of JPEG file"
+    assert all(np.array_equal(f.image, decoded[i]) for i, f in enumerate(got) if i not in bad)
+    assert sources.count(str(tmp_path / "a.mjpeg")) == 16
+    r = run_cli("stitch", str(tmp_path / "a.mjpeg"), "-o", str(tmp_path / "out"), "--record", "off")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert (summary["frames_in"], summary["frames_placed"], summary["frames_unreadable"]) == (16, 13, 3), summary
+    got = transforms(tmp_path / "out")
+    assert {n: (r["status"], r["reason"]) for n, r in got.items() if r["status"] != "ok"} == \
+        {f"a.mjpeg#{i}": ("failed", reason) for i, reason in bad.items()}
 
 
 @pytest.mark.parametrize("args, words", [

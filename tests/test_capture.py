@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -247,3 +248,27 @@ def test_frames_larger_than_max_side_are_halved_by_scaled_decoding(tmp_path, sam
     (frame,) = sources.frames(str(video), 25.0, max_side=800)
     assert frame.image.shape == (480, 640, 3) and frame.full_size == (1280, 960)
     assert sources.first_size(str(video), 800) == (640, 480)
+
+
+def test_an_mjpeg_stream_is_split_at_its_frames_not_at_markers_inside_them(tmp_path):
+    """An EXIF thumbnail is a whole JPEG (SOI to EOI) inside a frame's APP1, a scan holds 0xFF bytes stuffed as
+    FF00, and a stream dumped from an HTTP camera holds text between its frames: each frame is still one
+    JPEG, decoded as FFmpeg decodes the plain stream, and none is unreadable."""
+    from stages.capture import mjpeg
+    data = SAMPLE.read_bytes()
+    starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", data)][:7]
+    jpegs = [data[a:b] for a, b in zip(starts, starts[1:])]
+    assert all(b"\xff\x00" in j for j in jpegs)
+    thumb = cv2.imencode(".jpg", np.full((16, 16, 3), 90, np.uint8))[1].tobytes()
+    app1 = b"Exif\x00\x00" + thumb
+    first = jpegs[0][:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + jpegs[0][2:]
+    boundary = b"\r\n--frame\r\nContent-Type: image/jpeg\r\n\r\n"
+    (tmp_path / "plain.mjpeg").write_bytes(b"".join(jpegs))
+    cam = tmp_path / "cam.mjpg"
+    cam.write_bytes(first + boundary.join(jpegs[1:]) + boundary)
+    assert list(mjpeg.split(cam.read_bytes())) == [first, *jpegs[1:]]
+    cap = cv2.VideoCapture(str(tmp_path / "plain.mjpeg"))
+    got = list(sources.frames(str(cam), 25.0))
+    assert [f.source for f in got] == [f"cam.mjpg#{i}" for i in range(6)] and not any(f.reason for f in got)
+    assert all(np.array_equal(f.image, cap.read()[1]) for f in got)
+    assert sources.count(str(cam)) == 6 and sources.first_size(str(cam)) == (320, 240)
