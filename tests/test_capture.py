@@ -252,8 +252,8 @@ def test_frames_larger_than_max_side_are_halved_by_scaled_decoding(tmp_path, sam
 
 def test_an_mjpeg_stream_is_split_at_its_frames_not_at_markers_inside_them(tmp_path):
     """An EXIF thumbnail is a whole JPEG (SOI to EOI) inside a frame's APP1, a scan holds 0xFF bytes stuffed as
-    FF00, and a stream dumped from an HTTP camera holds text between its frames: each frame is still one
-    JPEG, decoded as FFmpeg decodes the plain stream, and none is unreadable."""
+    FF00, and a stream may hold text between its frames (an HTTP camera's multipart boundaries): each frame is
+    still one JPEG, decoded as FFmpeg decodes the plain stream, and none is unreadable."""
     from stages.capture import mjpeg
     data = SAMPLE.read_bytes()
     starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", data)][:7]
