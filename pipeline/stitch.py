@@ -208,6 +208,7 @@ def run_pipeline(values: dict[str, dict[str, Any]], out: Path, *, ns: Namespace,
                 cmd = stage_command(node.name, node=node, connect=endpoint, ns=ns, values=values.get(node.name, {}),
                                     wait_for=waiting, state_dir=state, rate=rate, live=live)
                 sup.start(Child(f"{node.name}/0", cmd, logs / f"{node.name}-0.log"))
+            write_summary()  # from the start: a run killed while its stages start up still says it was running
             _wait_alive(router, ns, waiting, sup, time.monotonic() + 120)
             if feed is not None:
                 def run_feed() -> None:
