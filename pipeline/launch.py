@@ -343,13 +343,15 @@ class Flight:
         return (f"{name} waits at seq {behind.counters.get('position', 0)} while the furthest stage is at {ahead}"
                 if ahead > behind.counters.get("position", 0) else f"every stage waits at seq {ahead} for input")
 
-    def write_summary(self, ended: str) -> None:
+    def write_summary(self, ended: str) -> dict[str, Any]:
+        """The run's summary as it stands (in ``summary.json`` too, with an output folder)."""
         from pipeline.stitch import summarise, write_json
         summary = summarise(self.watch, time.monotonic() - self.t0, self.sup, self.recorder)
         summary.update(run=self.run, ended=ended)
         if self.out:
             self.out.mkdir(parents=True, exist_ok=True)
             write_json(self.out / "summary.json", summary)
+        return summary
 
     def close(self, ended: str) -> None:
         self.sup.stop_all()
@@ -357,10 +359,10 @@ class Flight:
             tap.close()
         if self.recorder:
             self.recorder.close()
-        if self.out:
-            self.write_summary(ended)
+        summary = self.write_summary(ended)  # the last progress line may be seconds old: the end's counts
         restarts = self.sup.restarts()
-        self.say(f"run {self.run} ended: {ended}" + (f"; restarts: {restarts}" if restarts else ""))
+        self.say(f"run {self.run} ended: {ended}; placed {summary['frames_placed']}/{summary['frames_in']} frames"
+                 + (f"; restarts: {restarts}" if restarts else ""))
 
 
 def _runs_appearing(session, plan: Plan, known: set[str]) -> list[str]:

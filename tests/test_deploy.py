@@ -68,6 +68,8 @@ def test_one_ground_station_serves_two_flights_of_the_airborne_launch_file_in_a_
         _, ground_err = ground.communicate(timeout=60)
         assert ground.returncode == 0, ground_err
         assert re.search(r"started register/1", ground_err)
+        # each flight's end says its final count (the last progress line may be seconds older)
+        assert len(re.findall(r"ended: eos; placed 120/120 frames", ground_err)) == 2, ground_err
     finally:
         for proc in (ground, air):
             if proc is not None and proc.poll() is None:
