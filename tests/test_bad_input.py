@@ -307,8 +307,9 @@ def test_inspect_of_an_empty_or_tiny_file_says_what_it_is(tmp_path):
     """A file with no recording in it is one line and exit 2, in words, not the parser's."""
     (tmp_path / "zero.mcap").write_bytes(b"")
     (tmp_path / "five.mcap").write_bytes(b"abcde")
-    one_line_error(run_cli("inspect", str(tmp_path / "zero.mcap"), timeout=60), "is empty (0 bytes)")
-    one_line_error(run_cli("inspect", str(tmp_path / "five.mcap"), timeout=60), "is not an MCAP file (5 bytes)")
+    zero = one_line_error(run_cli("inspect", str(tmp_path / "zero.mcap"), timeout=60), "is empty (0 bytes)")
+    five = one_line_error(run_cli("inspect", str(tmp_path / "five.mcap"), timeout=60), "is not an MCAP file (5 bytes)")
+    assert "zero.mcap" in zero and "five.mcap" in five and "buffer" not in five
 
 
 def test_inspect_into_a_closed_pipe_is_quiet(tmp_path):
