@@ -17,6 +17,7 @@ from schemas import encode
 from stages.capture.stage import CaptureStage
 from stages.denoise.stage import DenoiseStage
 from stages.fuse.stage import FuseStage
+from stages.mosaic import stage as mosaic_stage
 from stages.mosaic.stage import MosaicStage
 from stages.register.stage import RegisterStage
 
@@ -35,16 +36,23 @@ def fused() -> list:
 
 
 def stitched(fused: list, **params) -> tuple[list[bytes], dict[int, np.ndarray], dict]:
-    """The mosaic stage's published messages (encoded), its final placements and counters."""
-    kept = []
+    """The mosaic stage's published messages (encoded) with the canvas's pixels at each preview, its final
+    placements and counters."""
+    kept, seen = [], []
 
     class Kept(MosaicStage):
         def __init__(self, *a, **k) -> None:
             super().__init__(*a, **k)
             kept.append(self)
 
-    out = run_stage(Kept, dict(params, preview_every=0, **LOOPS), [("frame", f) for f in fused])
-    return [encode(m) for _, m in out], dict(kept[0].placed), out.counters
+        def _preview(self, seq: int, stamp: int):
+            out = super()._preview(seq, stamp)
+            assert self.canvas is not None
+            seen.append(self.canvas.render().tobytes())
+            return out
+
+    out = run_stage(Kept, {"preview_every": 0, **LOOPS, **params}, [("frame", f) for f in fused])
+    return [encode(m) for _, m in out] + seen, dict(kept[0].placed), out.counters
 
 
 def corner_gap(A: dict[int, np.ndarray], B: dict[int, np.ndarray]) -> float:
@@ -66,16 +74,40 @@ def test_the_keyframe_work_beside_the_frames_ends_with_the_map_of_the_work_done_
     assert corner_gap(at_once, beside) < 0.05  # placed on the keyframe where it was, moved with it
 
 
-def test_a_slow_worker_changes_nothing(fused, monkeypatch):
-    fast, placed, _ = stitched(fused)
+@pytest.mark.parametrize("previews, solved_first", [(0, False), (5, False), (5, True)])
+def test_a_slow_worker_changes_nothing(fused, monkeypatch, previews, solved_first):
+    """The frames after a keyframe get far ahead of its solve: before it starts, or with the graph solved
+    but not yet taken in. With previews the canvas is painted (the tiles an earlier solve moved) meanwhile:
+    a lag longer than the keyframes' spacing takes each solve in at the next keyframe, whose solve starts then."""
+    params = {"preview_every": previews, "keyframe_lag": 30 if previews else 8}
+    fast, placed, _ = stitched(fused, **params)
     job = MosaicStage._keyframe_job
 
     def slow(self, *a, **k):
-        time.sleep(0.3)  # the frames after the keyframe get far ahead of its solve
+        if solved_first:
+            out = job(self, *a, **k)
+            time.sleep(0.3)
+            return out
+        time.sleep(0.3)
         return job(self, *a, **k)
 
     monkeypatch.setattr(MosaicStage, "_keyframe_job", slow)
-    slow_out, slow_placed, _ = stitched(fused)
+    slow_out, slow_placed, _ = stitched(fused, **params)
+    assert slow_out == fast
+    assert all(np.array_equal(placed[s], slow_placed[s]) for s in placed)
+
+
+def test_a_slow_painter_changes_nothing(fused, monkeypatch):
+    """The pastes run on their own thread beside the next frame; every reader of the canvas waits for them."""
+    fast, placed, _ = stitched(fused, preview_every=5)
+    paste = mosaic_stage._accumulate
+
+    def slow(*a, **k):
+        time.sleep(0.02)  # a frame's pastes end after the next frame has been registered
+        return paste(*a, **k)
+
+    monkeypatch.setattr(mosaic_stage, "_accumulate", slow)
+    slow_out, slow_placed, _ = stitched(fused, preview_every=5)
     assert slow_out == fast
     assert all(np.array_equal(placed[s], slow_placed[s]) for s in placed)
 

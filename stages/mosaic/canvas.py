@@ -138,20 +138,28 @@ class TiledCanvas:
             x1, y1 = min(x1, (max(k[1] for k in keys) + 1) * t), min(y1, (max(k[0] for k in keys) + 1) * t)
         return x0, y0, x1, y1
 
+    def check(self, H: np.ndarray, shape: tuple[int, int], only: set[Key] | None = None
+              ) -> tuple[int, int, int, int] | None:
+        """The box ``warp`` would fill with an image of ``shape`` through ``H`` (``patch_box``), or
+        ``OversizePatch`` if that warp is refused: before anything is allocated, so a paste made later (on
+        another thread) is known now to succeed."""
+        den = frame_corners(shape) @ H[2, :2] + H[2, 2]
+        if not (np.all(den > 0) or np.all(den < 0)):
+            raise OversizePatch("it reaches the map's horizon line (its footprint is unbounded)")
+        box = self.patch_box(H, shape, only)
+        if box is not None and (box[2] - box[0]) * (box[3] - box[1]) > MAX_PATCH_PX:
+            raise OversizePatch(f"its footprint is {(box[2] - box[0]) * (box[3] - box[1]) / 1e6:.0f} Mpx on the "
+                                f"map (limit {MAX_PATCH_PX / 1e6:.0f})")
+        return box
+
     def warp(self, img: np.ndarray, weight: np.ndarray, H: np.ndarray, only: set[Key] | None = None):
         """Warp an image and its weight map into their canvas bounding box (cut to the tiles ``only``, if
         given, or None when it misses them): (x0, y0, patch, wpatch); ``OversizePatch`` if that box is
-        larger than ``MAX_PATCH_PX``."""
-        den = frame_corners(img.shape[:2]) @ H[2, :2] + H[2, 2]
-        if not (np.all(den > 0) or np.all(den < 0)):
-            raise OversizePatch("it reaches the map's horizon line (its footprint is unbounded)")
-        box = self.patch_box(H, img.shape[:2], only)
+        larger than ``MAX_PATCH_PX`` (``check``)."""
+        box = self.check(H, img.shape[:2], only)
         if box is None:
             return None
         x0, y0, x1, y1 = box
-        if (x1 - x0) * (y1 - y0) > MAX_PATCH_PX:
-            raise OversizePatch(f"its footprint is {(x1 - x0) * (y1 - y0) / 1e6:.0f} Mpx on the map (limit "
-                                f"{MAX_PATCH_PX / 1e6:.0f})")
         T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64) @ H
         size = (x1 - x0, y1 - y0)
         patch = cv2.warpPerspective(img, T, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -159,9 +167,10 @@ class TiledCanvas:
         return x0, y0, patch, wpatch
 
     def add(self, x0: int, y0: int, patch: np.ndarray, wpatch: np.ndarray, overwrite: bool = False,
-            only: set[Key] | None = None, weighted: bool = False) -> None:
+            only: set[Key] | None = None, weighted: bool = False, grow: bool = True) -> None:
         """Accumulate a warped patch at canvas position (x0, y0) (into the tiles ``only``, if given);
-        ``weighted``: the patch is pixels times weight already (float32, a submap's)."""
+        ``weighted``: the patch is pixels times weight already (float32, a submap's); ``grow=False``: the
+        painted box was grown for it already (``grow``), by the thread that owns the box."""
         if patch.ndim == 2:
             patch = patch[..., None]
         ph, pw = wpatch.shape
@@ -180,7 +189,8 @@ class TiledCanvas:
                 ws[ts][m] = 1.0
             else:
                 _accumulate()(acc[ts], ws[ts], patch[rs], w)
-        self._grow(x0, y0, x0 + pw, y0 + ph)
+        if grow:
+            self._grow(x0, y0, x0 + pw, y0 + ph)
         self._pasted()
 
     def write(self, x0: int, y0: int, img: np.ndarray, wgt: np.ndarray, where: np.ndarray,

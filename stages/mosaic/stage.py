@@ -164,12 +164,17 @@ class MosaicStage(Stage):
         self.submaps: list[TiledCanvas] = []          # node -> its frames blended in its pixels (key_pre)
         self.key_pre: list[np.ndarray] = []           # node -> its submap's pixels -> frame pixels
         self.painted: list[np.ndarray] = []           # node -> the placement its submap is painted at
+        self.settled: list[np.ndarray] = []           # node -> its placement as last taken in from the graph
+        #   (``_moved``): what a repaint paints at, while the worker may be solving the graph's own
         self.members: dict[int, list[int]] = {}       # node -> seqs placed relative to it
         self.relative: dict[int, tuple[int, np.ndarray]] = {}  # seq -> (node, frame pixels -> node pixels)
         self.record_at: dict[int, int] = {}           # seq -> index in records
         self.last_seq, self.last_stamp = -1, 0
         self.decoded: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()  # see _submap_pixels
         self.stale: set[tuple[int, int]] = set()      # canvas tiles to paint again before it is read (_repaint)
+        self.painter: ThreadPoolExecutor | None = None  # pastes of an additive blend, beside the next frame
+        self.pasting: list[Future] = []               # this frame's pastes (``_later``) ...
+        self.pasted: list[Future] = []                # ... and the previous frame's, not yet waited for
         self.last_view: tuple[tuple, tuple[np.ndarray, np.ndarray], dict[RegisterConfig, Prepared]] | None = None
         warm_up(self.refine_cfg)
         canvas.warm_up()
@@ -182,6 +187,7 @@ class MosaicStage(Stage):
     def snapshot(self) -> dict:
         """The state without the decoded submaps (a cache: the frozen submaps hold the same pixels) and the
         last canvas view's preparation (a cache too)."""
+        self._drain()
         if self.work is not None and self.work.future is not None:  # the keyframe work's result, not applied
             self.work.result, self.work.future = self.work.future.result(), None
         for k in list(self.key_future):  # the worker is idle now: nothing else reads them
@@ -189,16 +195,26 @@ class MosaicStage(Stage):
         state = super().snapshot()
         state["decoded"] = OrderedDict()
         state["last_view"] = None
-        state["pool"] = state["describer"] = None
+        state["pool"] = state["describer"] = state["painter"] = None
         return state
 
     def close(self) -> None:
-        for pool in (self.pool, self.describer):
+        self._drain()
+        for pool in (self.pool, self.describer, self.painter):
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
 
     def save(self, ended: str) -> None:
-        """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop)."""
+        """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop: then
+        with the last keyframe's solve taken in and the tiles waiting for a repaint painted)."""
+        try:
+            self._drain()
+            if ended == "interrupted" and self.graph is not None:
+                if self.work is not None:
+                    self._settle()
+                self._flush()
+        except Exception as e:  # a stop after a failure: the files still show what was painted
+            self.ctx.log(f"the map is saved as it stands: {type(e).__name__}: {e}")
         if self.params.output_dir:
             self.write_outputs(Path(self.params.output_dir), compare_too=False)
 
@@ -213,6 +229,8 @@ class MosaicStage(Stage):
         return self._failed(seq, getattr(f, "stamp_ns", 0), getattr(f, "source", ""), reason)
 
     def process(self, seq: int, inputs: dict[str, Message]) -> Iterable[Output]:
+        self.pasted += self.pasting  # the last frame's pastes run on beside this one (``_later``)
+        self.pasting = []
         f = inputs["frame"]
         reg = f.registration
         img = image_of(f)
@@ -384,6 +402,7 @@ class MosaicStage(Stage):
         if self.canvas is None or self.canvas.box is None:
             return None
         assert self.S is not None
+        self._drain()
         self._flush()
         h, w = shape
         Hc = self.S @ H
@@ -492,8 +511,38 @@ class MosaicStage(Stage):
             img = grey(img)
         elif img.ndim == 2 and self.canvas.channels == 3:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        self._blend(img, self.S @ H @ pre)
+        if p.blend not in ADDITIVE:  # the blend reads the canvas under the frame
+            self._drain()
+            self._blend(img, self.S @ H @ pre)
+            return img, pre
+        part, w, T = self._ground(img)
+        Hc = self.S @ H @ pre @ T
+        box = self.canvas.check(Hc, part.shape[:2])
+        assert box is not None
+        self.canvas.grow(box)  # the canvas box is this thread's: the update gives it now
+        self._later(self.canvas, part, w, Hc, grow=False)
         return img, pre
+
+    def _later(self, target: TiledCanvas, img: np.ndarray, weight: np.ndarray, H: np.ndarray, grow: bool) -> None:
+        """Paste ``img`` into ``target`` (``_accumulate``; known to succeed: ``TiledCanvas.check``) on the
+        painter thread while the next frame is registered (10-12 CPU ms of a 640x480 frame's 40 in the stage's
+        main thread, test3.mp4). The previous frame's pastes are waited for first, so at most two frames' are in
+        flight; they run in call order on one thread, and everything that reads the canvas or a submap waits
+        for them (``_drain``): the pixels are those of pasting in line."""
+        if self.painter is None:
+            self.painter = ThreadPoolExecutor(1, thread_name_prefix="mosaic-paint")
+        for job in self.pasted:
+            job.result()
+        self.pasted = []
+        self.pasting.append(self.painter.submit(_accumulate, target, img, weight, H,
+                                                self.params.blend == "overwrite", grow))
+
+    def _drain(self) -> None:
+        """Wait for every paste in flight (``_later``), then re-raise the first that failed."""
+        jobs, self.pasted, self.pasting = self.pasted + self.pasting, [], []
+        errors = [e for e in (job.exception() for job in jobs) if e is not None]
+        if errors:
+            raise errors[0]
 
     def _weight(self, shape: tuple[int, int]) -> np.ndarray:
         """The blend's weight map for the frame being pasted (canvas-ready ``shape``): zero above its ground
@@ -523,12 +572,15 @@ class MosaicStage(Stage):
         sub = self.submaps[node]
         img, w, T = self._ground(ready)
         try:
-            x0, y0, patch, wpatch = sub.warp(img, w, M @ T)
+            sub.check(M @ T, img.shape[:2])
         except canvas.OversizePatch as e:  # on the canvas, not in its keyframe's submap: a repaint loses it
             self.count("submap_unpainted")
             self.ctx.log(f"a frame of keyframe {node} is not in its submap: {e}")
             return
-        sub.add(x0, y0, patch, wpatch, overwrite=self.params.blend == "overwrite")
+        if self.params.blend in ADDITIVE:
+            self._later(sub, img, w, M @ T, grow=True)
+        else:
+            _accumulate(sub, img, w, M @ T, False, True)
 
     def _blend(self, img: np.ndarray, Hc: np.ndarray, only: set[tuple[int, int]] | None = None,
                weight: np.ndarray | None = None) -> None:
@@ -573,6 +625,7 @@ class MosaicStage(Stage):
 
     def _preview(self, seq: int, stamp: int) -> MosaicPreview:
         assert self.canvas is not None and self.S is not None
+        self._drain()
         self._flush()
         self._gauges()
         img, r = self.canvas.thumbnail(self.params.preview_width)
@@ -587,11 +640,13 @@ class MosaicStage(Stage):
     def _gauges(self) -> None:
         """Canvas size in the counters: tiles, frozen tiles and KiB held."""
         assert self.canvas is not None
+        self._drain()
         self.counters["canvas_tiles"] = self.canvas.tiles()
         self.counters["canvas_frozen_tiles"] = len(self.canvas.frozen)
         self.counters["canvas_kib"] = self.canvas.memory_bytes() // 1024
 
     def finish(self) -> Iterable[Output]:
+        self._drain()
         out: list[Output] = []
         if self.work is not None:
             revision = self._settle()
@@ -634,6 +689,7 @@ class MosaicStage(Stage):
         g = self.graph
         prev = self.key_node
         node = g.add_node(H)
+        self.settled.append(g.H[node].copy())
         self.key_node = node
         self.key_seq.append(seq)
         # the blocks' working size: the refinement's working frame is that already
@@ -646,6 +702,7 @@ class MosaicStage(Stage):
         elif self.key_grey[-1].shape[1] < shape[1]:
             self.key_full[node] = pixels
         if self.submaps:  # the previous keyframe's submap is complete
+            self._drain()
             self.submaps[-1].freeze()
         sub = TiledCanvas(channels=self.canvas.channels if self.canvas else 3, tile=p.tile)
         self.submaps.append(sub)
@@ -723,6 +780,7 @@ class MosaicStage(Stage):
         with it, as every frame does with its keyframe; the revision is dated by the last placed frame."""
         work, self.work = self.work, None
         assert work is not None and self.graph is not None
+        self._drain()  # what moves reads the submaps' boxes
         report, counts = work.result if work.future is None else work.future.result()
         for name, n in counts.items():
             self.count(name, n)
@@ -757,6 +815,8 @@ class MosaicStage(Stage):
         more than ``revise_px`` again, and say so in a revision (None if nothing moved)."""
         g, S, shape = self.graph, self.S, self.shape
         assert g is not None and S is not None and shape is not None and self.canvas is not None
+        for k in report.moved:
+            self.settled[k] = g.H[k].copy()
         self.count("graph_solves")
         self.count("loop_rejected", report.rejected)
         moved: list[tuple[int, np.ndarray, float]] = []
@@ -800,7 +860,7 @@ class MosaicStage(Stage):
         px from its placement (where it was and where it goes): the tiles painted."""
         assert self.canvas is not None and self.graph is not None
         stale, boxes = [], []
-        for k, H in enumerate(self.graph.H):
+        for k, H in enumerate(self.settled):
             (A, size), (B, _) = self._submap_on_canvas(k, self.painted[k]), self._submap_on_canvas(k, H)
             if corner_shift(A, B, size) > tolerance:
                 stale.append(k)
@@ -816,15 +876,17 @@ class MosaicStage(Stage):
         """Paint ``tiles`` again from the keyframes' submaps at their current placements (in node order); a
         keyframe painted whole is then painted where it is placed.
 
-        In a survey (``adjust``; an additive blend) the painting waits until the canvas is next read
-        (``_flush``: a refinement on the canvas, a preview, the end): each new photo's solve moves the window's
-        keyframes again and the end solves the whole graph, so most repaints would be painted over unseen
-        (the Brighton survey: 12 repaints of 553 tiles, then all 56 again at the end). What a repaint decides,
+        With an additive blend the painting waits until the canvas is next read (``_flush``: a refinement on the
+        canvas, a preview, the end): each new keyframe's solve moves the window's keyframes again (and in a
+        survey the end solves the whole graph), so many repaints would be painted over unseen (the Brighton
+        survey: 12 repaints of 553 tiles, then all 56 again at the end; test3.mp4, a street walked up and down
+        on a canvas of 45 tiles: 29 repaints of 48 tiles each, 17 when they wait, 12.4 -> 9.0 CPU ms a
+        frame). What a repaint decides,
         which keyframes count as painted where and the canvas box, is settled now, as if it painted; a photo
         pasted meanwhile onto a waiting tile is painted again with it, from its keyframe's submap. A map saved
         at a checkpoint shows the waiting tiles as they were."""
         assert self.canvas is not None and self.graph is not None
-        if not (self.params.adjust and self.params.blend in ADDITIVE):
+        if self.params.blend not in ADDITIVE:
             self._paint(tiles)
             return
         self.stale |= tiles
@@ -833,7 +895,7 @@ class MosaicStage(Stage):
             if box is not None:
                 self.canvas.grow(box)
             if whole:
-                self.painted[k] = self.graph.H[k]
+                self.painted[k] = self.settled[k]
 
     def _flush(self) -> None:
         """Paint the tiles whose repaint waits (``_repaint``), at the keyframes' current placements."""
@@ -844,6 +906,7 @@ class MosaicStage(Stage):
     def _paint(self, tiles: set[tuple[int, int]]) -> None:
         """``_repaint``'s painting: ``tiles`` cleared and painted again from the submaps."""
         assert self.canvas is not None and self.graph is not None
+        self._drain()
         self.canvas.clear(tiles)
         for k, Hc, _, whole in self._under(tiles):
             img, wgt = self._submap_pixels(k)
@@ -853,14 +916,14 @@ class MosaicStage(Stage):
                 self.count("repaint_skipped")
                 self.ctx.log(f"keyframe {k}'s submap is not painted again: {e}")
             if whole:
-                self.painted[k] = self.graph.H[k]
+                self.painted[k] = self.settled[k]
 
     def _under(self, tiles: set[tuple[int, int]]) -> Iterator[tuple[int, np.ndarray, tuple[int, int], bool]]:
         """The keyframes (in node order) whose submap, where placed now, lies on ``tiles``: (node, its pixels ->
         canvas pixels, its size, whether ``tiles`` hold all of it, where it is placed and where it is painted)."""
         assert self.canvas is not None and self.graph is not None
         for k in range(len(self.submaps)):
-            Hc, size = self._submap_on_canvas(k, self.graph.H[k])
+            Hc, size = self._submap_on_canvas(k, self.settled[k])
             under = self.canvas.tile_keys(self.canvas.footprint(Hc, size))
             if under & tiles:
                 old, _ = self._submap_on_canvas(k, self.painted[k])
@@ -896,6 +959,7 @@ class MosaicStage(Stage):
     def write_outputs(self, out: Path, compare_too: bool = True) -> None:
         """mosaic.png and transforms.jsonl (H: frame pixel -> mosaic.png pixel, row-major), each replaced
         atomically (a reader never sees half a file), and compare.png with ``compare_with``."""
+        self._drain()
         out.mkdir(parents=True, exist_ok=True)
         box = self.canvas.box if self.canvas and self.canvas.box else (0, 0, 1, 1)
         S = self.S if self.S is not None else np.eye(3)
@@ -934,6 +998,14 @@ class MosaicStage(Stage):
                    + (f", the {len(worst)} worst outlined (up to {shifts[worst[0]]:.1f} px)" if worst else ""))
         pic = compare.side_by_side(a_img, img, earlier, placed, self.shape, worst, (f"A: {other}", label_b))
         _write_png(out / "compare.png", pic)
+
+
+def _accumulate(target: TiledCanvas, img: np.ndarray, weight: np.ndarray, H: np.ndarray, overwrite: bool,
+                grow: bool) -> None:
+    """A frame's paste (pixels ``img``, blend weights ``weight``, through ``H``) into the canvas or a submap."""
+    warped = target.warp(img, weight, H)
+    if warped is not None:
+        target.add(*warped, overwrite=overwrite, grow=grow)
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
