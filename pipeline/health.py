@@ -183,11 +183,15 @@ class Drain:
                 return
             self._handle(sample)
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Undeclare, then wait for the thread: one left in Zenoh's ``recv`` as the interpreter exits aborts
+        the process ("FATAL: exception not rethrown") when it wakes to take the GIL."""
         try:
             self.sub.undeclare()
         except (zenoh.ZError, RuntimeError):
             pass
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
 
 
 class HealthMonitor:
