@@ -124,13 +124,31 @@ def test_a_stitch_with_view_shows_the_map_growing_and_every_stage_in_chromium(tm
 
 
 async def _foxglove_topics(url: str, wanted: set[str], timeout: float,
-                           done: Callable[[dict[str, list[bytes]]], bool]) -> tuple[dict[str, list[bytes]], dict[str, dict]]:
+                           done: Callable[[dict[str, list[bytes]]], bool]
+                           ) -> tuple[dict[str, list[bytes]], dict[str, dict], dict[str, list[str]]]:
     """Connect as a Foxglove client, subscribe to the ``wanted`` channels once advertised, and collect their
-    messages until ``done(messages)`` holds (or ``timeout``); return them and every advertised channel."""
+    messages until ``done(messages)`` holds (or ``timeout``); return them, every advertised channel, and notes.
+    A subscription that stays silent while another wanted channel has had three messages is made again, once
+    (seen under load: one of two subscriptions, made as the channels were created, got nothing in 90 s). The
+    notes (the server's status messages, the subscriptions made again) are for an assertion's text."""
     import aiohttp
     got: dict[str, list[bytes]] = {}
-    topics: dict[int, str] = {}
+    by_sub: dict[int, str] = {}  # subscription id -> topic
+    subscribed: dict[str, int] = {}  # topic -> its subscription id
     channels: dict[str, dict] = {}
+    ids: dict[str, int] = {}
+    statuses: list[str] = []
+    renewed: set[str] = set()
+
+    async def subscribe(ws, topics: list[str]) -> None:
+        subs = []
+        for topic in topics:
+            sub_id = len(by_sub) + 1
+            by_sub[sub_id] = topic
+            subscribed[topic] = sub_id
+            subs.append({"id": sub_id, "channelId": ids[topic]})
+        await ws.send_json({"op": "subscribe", "subscriptions": subs})
+
     async with aiohttp.ClientSession() as http:
         async with http.ws_connect(url, protocols=("foxglove.sdk.v1", "foxglove.websocket.v1"),
                                    timeout=aiohttp.ClientWSTimeout(ws_close=5)) as ws:
@@ -143,18 +161,25 @@ async def _foxglove_topics(url: str, wanted: set[str], timeout: float,
                 if msg.type == aiohttp.WSMsgType.TEXT:
                     m = json.loads(msg.data)
                     if m.get("op") == "advertise":  # a channel made as the client connects may come twice
-                        subs = [{"id": c["id"], "channelId": c["id"]} for c in m["channels"]
-                                if c["topic"] in wanted and c["id"] not in topics]
-                        topics.update({c["id"]: c["topic"] for c in m["channels"]})
+                        fresh = [c["topic"] for c in m["channels"] if c["topic"] in wanted
+                                 and c["topic"] not in subscribed]
                         channels.update({c["topic"]: c for c in m["channels"]})
-                        if subs:
-                            await ws.send_json({"op": "subscribe", "subscriptions": subs})
+                        ids.update({c["topic"]: c["id"] for c in m["channels"]})
+                        if fresh:
+                            await subscribe(ws, fresh)
+                    elif m.get("op") == "status":
+                        statuses.append(str(m.get("message")))
                 elif msg.type == aiohttp.WSMsgType.BINARY and msg.data[0] == 1:  # message data
                     sub_id = struct.unpack_from("<I", msg.data, 1)[0]
-                    got.setdefault(topics[sub_id], []).append(bytes(msg.data[13:]))
+                    got.setdefault(by_sub[sub_id], []).append(bytes(msg.data[13:]))
+                    silent = [t for t in subscribed if t not in got and t not in renewed]
+                    if silent and max(len(v) for v in got.values()) >= 3:
+                        await ws.send_json({"op": "unsubscribe", "subscriptionIds": [subscribed[t] for t in silent]})
+                        renewed.update(silent)
+                        await subscribe(ws, silent)
                 elif msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
                     break
-    return got, channels
+    return got, channels, {"status": statuses, "renewed": sorted(renewed)}
 
 
 def _same_preview_pair(got: dict[str, list[bytes]], preview: str) -> tuple[MosaicPreview, CompressedImage] | None:
@@ -182,9 +207,9 @@ def test_view_serves_the_mosaic_channels_to_a_foxglove_client(router, tmp_path):
         wait_http(f"http://127.0.0.1:{port}/api/status", view)
         launched = Launched(synthetic_launch(tmp_path, router, run, 300))
         preview = f"fs/{run}/main/mosaic/preview"
-        got, channels = asyncio.run(_foxglove_topics(f"ws://127.0.0.1:{fox}", {preview, preview + "/foxglove"},
+        got, channels, notes = asyncio.run(_foxglove_topics(f"ws://127.0.0.1:{fox}", {preview, preview + "/foxglove"},
                                                      90.0, lambda got: _same_preview_pair(got, preview) is not None))
-        assert set(got) == {preview, preview + "/foxglove"}, (got.keys(), launched.lines)
+        assert set(got) == {preview, preview + "/foxglove"}, (got.keys(), notes, launched.lines)
         # as the recorder names and types them (pipeline/recorder.py)
         assert (channels[preview]["encoding"], channels[preview]["schemaName"], channels[preview]["schemaEncoding"]) \
             == ("msgpack", "flapstitch.MosaicPreview/1", "jsonschema")
