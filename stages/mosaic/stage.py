@@ -199,10 +199,12 @@ class MosaicStage(Stage):
         return state
 
     def close(self) -> None:
-        self._drain()
-        for pool in (self.pool, self.describer, self.painter):
-            if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
+        try:
+            self._drain()
+        finally:  # a failed paste re-raised here must not leave the pools' threads behind
+            for pool in (self.pool, self.describer, self.painter):
+                if pool is not None:
+                    pool.shutdown(wait=True, cancel_futures=True)
 
     def save(self, ended: str) -> None:
         """mosaic.png and transforms.jsonl of what is placed so far (progressive outputs, or at a stop: then
@@ -593,7 +595,7 @@ class MosaicStage(Stage):
         additive = p.blend in ADDITIVE  # each pixel on its own: warp only ``only``
         if weight is None:
             img, w, T = self._ground(img)
-            warped = self.canvas.warp(img, w, Hc @ T, only if additive else None)
+            warped = self.canvas.warp(img, w, Hc @ T)  # a new frame: the whole of it (no ``only``)
         else:
             warped = self.canvas.warp(img, weight, Hc, only if additive else None)
         if warped is None:
