@@ -145,15 +145,6 @@ def test_attitude_layouts_and_interpolation(tmp_path):
         attitude.read_csv(tmp_path / "nan.csv")
 
 
-@pytest.mark.parametrize("method", denoise.METHODS)
-def test_each_denoise_method_runs_in_stitch(tmp_path, method):
-    out = tmp_path / method
-    r = run_cli("stitch", str(SAMPLE), "-o", str(out), "--set", f"denoise.method={method}",
-                "--set", "capture.max_frames=8", "--record", "off")
-    assert r.returncode == 0, r.stderr
-    assert json.loads((out / "summary.json").read_text())["frames_placed"] == 8
-
-
 @pytest.mark.parametrize("method", [m for m in denoise.METHODS if m != "none"])
 @pytest.mark.parametrize("colour", [False, True])
 def test_denoise_methods_remove_noise_from_a_real_frame(sample_frames, method, colour):

@@ -11,6 +11,7 @@ import pywt
 
 from conftest import DATA, SAMPLE, need, run_cli
 from stages.capture.simulate import Flight, FlightConfig
+from stages.denoise import core as denoise
 from stages.fuse import core as fusion
 from stages.mosaic import blend
 from stages.mosaic.canvas import TiledCanvas
@@ -198,20 +199,25 @@ def test_frozen_tiles_render_the_same_hold_less_and_thaw_on_a_revisit(colour_fra
     assert diff.max() <= 1  # thawed tiles carry their 8-bit pixels: at most one grey level off
 
 
-@pytest.mark.parametrize("sets", [["fuse.method=average"], ["fuse.method=wavelet", "fuse.window=2"],
-                                  ["fuse.method=region", "fuse.sharper=0", "fuse.window=2"],
-                                  ["mosaic.blend=overwrite"], ["mosaic.blend=average"], ["mosaic.blend=hat"],
-                                  ["mosaic.blend=contrast"], ["mosaic.blend=multiband"]])
-def test_every_fusion_and_blend_runs_in_stitch(tmp_path, sets):
+FUSIONS = [["fuse.method=average"], ["fuse.method=wavelet", "fuse.window=2"],
+           ["fuse.method=region", "fuse.sharper=0", "fuse.window=2"], [], []]
+BLENDS = ["overwrite", "average", "hat", "contrast", "multiband"]
+
+
+@pytest.mark.parametrize("denoise_method,fusion,blend_name", list(zip(denoise.METHODS, FUSIONS, BLENDS)),
+                         ids=list(denoise.METHODS))
+def test_every_denoise_fusion_and_blend_runs_in_stitch(tmp_path, denoise_method, fusion, blend_name):
+    """Each denoise method, fusion and blend once, three to a run (a run is mostly its processes starting)."""
     out = tmp_path / "run"
-    args = ["stitch", str(SAMPLE), "-o", str(out), "--record", "off", "--set", "capture.max_frames=12"]
-    for s in sets:
+    args = ["stitch", str(SAMPLE), "-o", str(out), "--record", "off", "--set", "capture.max_frames=12",
+            "--set", f"denoise.method={denoise_method}", "--set", f"mosaic.blend={blend_name}"]
+    for s in fusion:
         args += ["--set", s]
     r = run_cli(*args)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_placed"] == 12
-    if sets[0].startswith("fuse"):
+    if fusion:
         assert summary["stages"]["fuse/0"]["counters"].get("fused", 0) >= 10
 
 
