@@ -11,6 +11,7 @@ import struct
 import time
 import urllib.error
 import urllib.request
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -210,6 +211,8 @@ def test_view_serves_the_mosaic_channels_to_a_foxglove_client(router, tmp_path):
         got, channels, notes = asyncio.run(_foxglove_topics(f"ws://127.0.0.1:{fox}", {preview, preview + "/foxglove"},
                                                      90.0, lambda got: _same_preview_pair(got, preview) is not None))
         assert set(got) == {preview, preview + "/foxglove"}, (got.keys(), notes, launched.lines)
+        if notes["renewed"]:  # passed, but say so: a silent subscription is worth a look when it recurs
+            warnings.warn(f"Foxglove subscriptions made again after silence: {notes}")
         # as the recorder names and types them (pipeline/recorder.py)
         assert (channels[preview]["encoding"], channels[preview]["schemaName"], channels[preview]["schemaEncoding"]) \
             == ("msgpack", "flapstitch.MosaicPreview/1", "jsonschema")
