@@ -199,25 +199,40 @@ def test_frozen_tiles_render_the_same_hold_less_and_thaw_on_a_revisit(colour_fra
     assert diff.max() <= 1  # thawed tiles carry their 8-bit pixels: at most one grey level off
 
 
-FUSIONS = [["fuse.method=average"], ["fuse.method=wavelet", "fuse.window=2"],
-           ["fuse.method=region", "fuse.sharper=0", "fuse.window=2"], [], []]
-BLENDS = ["overwrite", "average", "hat", "contrast", "multiband"]
+FUSIONS = {"average": ["fuse.method=average"], "wavelet": ["fuse.method=wavelet", "fuse.window=2"],
+           "region": ["fuse.method=region", "fuse.sharper=0", "fuse.window=2"]}
+BLENDS = [m for m in blend.METHODS if m != "feather"]  # the default: every other stitch runs it
 
 
-@pytest.mark.parametrize("denoise_method,fusion,blend_name", list(zip(denoise.METHODS, FUSIONS, BLENDS)),
-                         ids=list(denoise.METHODS))
-def test_every_denoise_fusion_and_blend_runs_in_stitch(tmp_path, denoise_method, fusion, blend_name):
+def _combos() -> list:
+    """Every denoise method, fusion and blend at least once, one of each to a run."""
+    fusions = list(FUSIONS.items())
+    n = max(len(denoise.METHODS), len(fusions), len(BLENDS))
+    out = []
+    for i in range(n):
+        d, b = denoise.METHODS[i % len(denoise.METHODS)], BLENDS[i % len(BLENDS)]
+        name, sets = fusions[i] if i < len(fusions) else ("nofuse", [])
+        out.append(pytest.param(d, sets, b, id=f"{d}-{name}-{b}"))
+    return out
+
+
+def test_the_combinations_cover_every_fusion():
+    assert set(FUSIONS) == set(fusion.METHODS) - {"none"}
+
+
+@pytest.mark.parametrize("denoise_method,fusion_sets,blend_name", _combos())
+def test_every_denoise_fusion_and_blend_runs_in_stitch(tmp_path, denoise_method, fusion_sets, blend_name):
     """Each denoise method, fusion and blend once, three to a run (a run is mostly its processes starting)."""
     out = tmp_path / "run"
     args = ["stitch", str(SAMPLE), "-o", str(out), "--record", "off", "--set", "capture.max_frames=12",
             "--set", f"denoise.method={denoise_method}", "--set", f"mosaic.blend={blend_name}"]
-    for s in fusion:
+    for s in fusion_sets:
         args += ["--set", s]
     r = run_cli(*args)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_placed"] == 12
-    if fusion:
+    if fusion_sets:
         assert summary["stages"]["fuse/0"]["counters"].get("fused", 0) >= 10
 
 
