@@ -122,11 +122,16 @@ def missing_inputs(rec: Recording, ns: Namespace, graph: Graph, upstream: list[s
 
 def promised(rec: Recording, ns: Namespace, graph: Graph, upstream: list[str]) -> int | None:
     """How many frames the recording says its ``upstream`` stages sent: the largest of their ends of stream,
-    of the file summary's message counts of their stream outputs and of their last heartbeats' ``processed``
-    counters (summed over instances); None if it says nothing."""
+    of the file summary's message counts of their stream outputs (less the repeats among the readable
+    messages: a restarted instance publishes again what others may lack) and of their last heartbeats'
+    ``processed`` counters (summed over instances); None if it says nothing."""
     counts = []
     for stage in upstream:
-        counts.append(rec.counts.get(ns.key(stage, graph[stage].cls.stream_output)))
+        stream = ns.key(stage, graph[stage].cls.stream_output)
+        total = rec.counts.get(stream)
+        if total is not None:
+            seqs = [m.sequence for m in rec.messages if m.topic == stream]
+            counts.append(total - (len(seqs) - len(set(seqs))))
         processed: dict[str, int] = {}
         for m in rec.messages:
             if m.topic == ns.key(stage, "eos"):

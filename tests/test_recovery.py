@@ -83,9 +83,12 @@ KILLS = [("capture", "0", 1), ("register", "1", 2), ("mosaic", "0", 1)]
 @pytest.mark.parametrize("stage,instance,instances", KILLS, ids=[f"{s}{i}of{n}" for s, i, n in KILLS])
 def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(clean, tmp_path, stage, instance,
                                                                              instances):
+    """And (capture: the source) its recording, which holds what the restarted capture read again, verifies."""
+    from conftest import run_cli
     run = f"kill-{stage}-{instance}"
     out = tmp_path / "run"
-    proc = flapstitch("stitch", str(AIRPLANE), "-o", str(out), "--record", "off", "--run", run,
+    proc = flapstitch("stitch", str(AIRPLANE), "-o", str(out), "--record", "lean" if stage == "capture" else "off",
+                      "--run", run,
                       "--instances", f"register={instances}")
     lines = Lines(proc)
     try:
@@ -105,6 +108,9 @@ def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(c
     assert summary["restarts"] == {f"{stage}/{instance}": 3}
     assert summary["lost"] == {}
     assert_same_outputs(clean, out)
+    if stage == "capture":
+        r = run_cli("replay", str(out / "recording.mcap"), "-o", str(tmp_path / "replay"), "--verify")
+        assert r.returncode == 0 and "all identical" in r.stdout, r.stdout + r.stderr[-2000:]
 
 
 def launch_file(tmp_path: Path, port: int, run: str, out: Path, instances: int = 1, restarts: int = 5) -> Path:
