@@ -52,6 +52,7 @@ from pipeline.session import open_when_up
 from pipeline.tap import Tap
 from pipeline.view import check_listen, start_view, stop_view
 from pipeline.graph import Graph, Node, lean_skip, load as load_graph, parse as parse_graph
+from schemas import StageStatus
 
 SECTIONS = {"pipeline", "router", "stages", "graph"}
 PIPELINE_KEYS = {"run", "variant", "input_variant", "connect", "zenoh_config", "max_restarts", "log_dir", "out",
@@ -273,6 +274,20 @@ def _wait_port(endpoint: str, proc: subprocess.Popen, timeout: float = 20.0) -> 
     raise UserError(f"the router did not open {endpoint} within {timeout:.0f} s")
 
 
+def stuck(statuses: dict[str, StageStatus]) -> str:
+    """The instance furthest behind and what it waits for (from the heartbeats, by "stage/instance")."""
+    running = {k: v for k, v in statuses.items() if v.state in ("starting", "running")}
+    if not running:
+        return "no stage is running"
+    resuming = sorted(k for k, v in running.items() if "position" not in v.counters)
+    if resuming:  # a restarted instance tells its position once it has resumed (pipeline.stage)
+        return f"{', '.join(resuming)} {'is' if len(resuming) == 1 else 'are'} resuming after a restart"
+    name, behind = min(running.items(), key=lambda kv: kv[1].counters["position"])
+    ahead = max(v.counters["position"] for v in running.values())
+    return (f"{name} waits at seq {behind.counters['position']} while the furthest stage is at {ahead}"
+            if ahead > behind.counters["position"] else f"every stage waits at seq {ahead} for input")
+
+
 class Flight:
     """One run's stages, supervised; with ``out``, also its recording, progress and summary.json."""
 
@@ -333,15 +348,7 @@ class Flight:
             c.finished or (c.name in st and st[c.name].state == "finished") for c in self.sup.children)
 
     def _stuck(self) -> str:
-        """The instance furthest behind and what it waits for (from the heartbeats)."""
-        st = self.watch.statuses
-        running = {k: v for k, v in st.items() if v.state in ("starting", "running")}
-        if not running:
-            return "no stage is running"
-        name, behind = min(running.items(), key=lambda kv: kv[1].counters.get("position", 0))
-        ahead = max(v.counters.get("position", 0) for v in running.values())
-        return (f"{name} waits at seq {behind.counters.get('position', 0)} while the furthest stage is at {ahead}"
-                if ahead > behind.counters.get("position", 0) else f"every stage waits at seq {ahead} for input")
+        return stuck(self.watch.statuses)
 
     def write_summary(self, ended: str) -> dict[str, Any]:
         """The run's summary as it stands (in ``summary.json`` too, with an output folder)."""

@@ -132,3 +132,15 @@ def test_the_health_model_derives_rates_losses_restarts_and_states_from_heartbea
     h.on_message(key, _beat("register", "0", 12, 20), 4.0)
     row = h.snapshot(4.0)["runs"]["f1/main"]["instances"][0]
     assert (row["state"], row["pid"], row["fps"]) == ("running", 12, 20.0)
+
+
+def test_launch_says_which_stage_is_behind_and_which_are_still_resuming():
+    from pipeline.launch import stuck
+    from schemas import decode
+    beats = {"register/0": _beat("register", "0", 11, 40, position=41), "fuse/0": _beat("fuse", "0", 12, 30,
+                                                                                       position=31)}
+    statuses = {k: decode(v, StageStatus) for k, v in beats.items()}
+    assert stuck(statuses) == "fuse/0 waits at seq 31 while the furthest stage is at 41"
+    # a restarted instance tells no position until it has resumed: not "waits at seq 0"
+    statuses["mosaic/0"] = decode(_beat("mosaic", "0", 13, 0), StageStatus)
+    assert stuck(statuses) == "mosaic/0 is resuming after a restart"
