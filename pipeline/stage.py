@@ -280,6 +280,7 @@ class StageRunner:
         self.heartbeat_s = heartbeat_s
         self.max_pending = max_pending
         self.resume = resume
+        self._resuming = resume  # a restarted instance tells no position until it has chosen where it resumes
         self.window = window
         self.memory = adapter_cls.memory(params)
         self.checkpoint_every = checkpoint_every
@@ -304,6 +305,7 @@ class StageRunner:
         self._sink_seq = -1
         self._sink_ended = False  # the last stage has ended its stream (a source then knows it may go)
         self._sink: StreamSubscriber | None = None
+        self._sink_stage = ""  # a source: the last stage, whose stream and position give the credit
         self._sink_cv = threading.Condition()
         self._missed = 0  # samples the transport reported missed, all told
         self._missed_used = 0  # and up to which count a stall has taken them as its hint (see _hole)
@@ -327,6 +329,21 @@ class StageRunner:
         self._lock = threading.Lock()
         self._tokens: set[str] = set()  # the pipeline's instances holding a liveliness token ("stage/i")
         self._tokens_lock = threading.Lock()  # not _lock: that one is held across (blocking) publications
+        # demand: what each live consumer instance ("stage/i") lacks of this stage's stream (their heartbeats'
+        # ``needs``), and the positions of the others; a consumer that lacks what this instance's cache no
+        # longer holds (several instances restarted one after another) gets it computed again (``_rewind``)
+        self._demand: dict[str, int] = {}
+        self._positions: dict[str, int] = {}
+        self._demand_changed = False
+        self._cached: deque[int] = deque(maxlen=self.depth)  # the stream output's seqs in the publication cache
+        self._from = 0  # the first seq published since this instance started, restarted or rewound
+        self._high = 0  # one past the highest seq this instance has done: below it, a seq is done again
+        self._unservable = -1  # the lowest demand already said to be beyond recomputing (said once)
+        self._checkpointed = 0  # the seq the last checkpoint (written or restored) goes on from
+        self._pending: dict[int, dict[str, Message]] = {}  # a transform's reorder buffer: seq -> inputs so far
+        self._totals: dict[str, int] = {}  # upstream stage -> the frame count its end of stream said
+        self._observe_until = 0  # seqs below it only rebuild the adapter's memory (a restart), none is published
+        self._pace: tuple[float, int] | None = None  # a paced source: (monotonic time, stamp) of its first frame
 
     # ---- bus helpers -------------------------------------------------------------------------------
     def _publisher(self, key: str):
@@ -342,6 +359,8 @@ class StageRunner:
     def publish(self, output: str, msg: Message) -> None:
         self._publisher(self.ctx.ns.key(self.name, output)).put(encode(msg))
         self.counters["published"] += 1
+        if output == self.cls.stream_output:
+            self._cached.append(msg.seq)  # type: ignore[attr-defined]
 
     def report_error(self, key: str, error: str, seq: int | None = None) -> None:
         self.counters["rejected"] += 1
@@ -360,14 +379,18 @@ class StageRunner:
 
     def status(self) -> StageStatus:
         p50, p95 = self.timing.percentiles()
-        counters = dict(self.counters, position=self.next_seq)
+        counters = dict(self.counters) if self._resuming else dict(self.counters, position=self.next_seq)
+        lacks = -1 if self._resuming else self.next_seq if self.memory is not None or not self.state_file else \
+            min(self.next_seq, self._checkpointed)  # what a restart from its checkpoint would lack
+        needs = {i.stage: lacks for i in self.inputs} or msgspec.UNSET
         if self.adapter is not None:
             counters.update(self.adapter.counters)
         reports = dict(self.adapter.reports) if self.adapter is not None and self.adapter.reports \
             else msgspec.UNSET
         return StageStatus(stage=self.name, instance=self.ctx.instance, pid=os.getpid(), state=self.state,
                            config_hash=self.hash, counters=counters, ms_p50=p50, ms_p95=p95,
-                           version=__version__, config=to_json(self.params), impl=self.impl, report=reports)
+                           version=__version__, config=to_json(self.params), impl=self.impl, report=reports,
+                           needs=needs)
 
     def _publish_status(self) -> None:
         with self._lock:
@@ -392,6 +415,7 @@ class StageRunner:
         if self.state_file and not self.resume:
             self.state_file.unlink(missing_ok=True)  # a fresh start: an earlier run's checkpoint is not ours
         self._subs = self._subscribe()
+        demand = self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), self._on_status)
         token = self.session.liveliness().declare_token(self.ctx.ns.liveliness_key(self.name,
                                                                                   self.ctx.instance))
         tokens = self._watch_tokens()
@@ -419,7 +443,9 @@ class StageRunner:
             self.state = "finished" if finished else "stopped"
             if finished and self.linger:  # the caches stay up for a consumer that may still restart
                 self._publish_status()
-                self.stop.wait()
+                while not self.stop.wait(0.2):
+                    if (due := self._due()) is not None:  # and what they no longer hold is computed again
+                        self._again(due)
         finally:
             self.stop.set()
             if beat.is_alive():
@@ -436,11 +462,24 @@ class StageRunner:
             for sub in siblings or ():
                 sub.undeclare()
             token.undeclare()
+            demand.undeclare()
             for sub in [*self._subs.values()] + ([self._sink] if self._sink is not None else []):
                 sub.undeclare()
             for pub in self._pubs.values():
                 pub.undeclare()
         return 0
+
+    def _again(self, n: int) -> None:
+        """After the end of stream: a consumer lacks seq ``n``, which no cache holds any more (it restarted
+        from a checkpoint after the instances that held it did): compute or read the stream again from it."""
+        self.state = "running"  # its own demand upstream counts while it runs again
+        if self.inputs:
+            self._rewind(n, {inp.name for inp in self.inputs})
+            self._run_transform()
+        elif not self.live:
+            self._produce(self._read_again(n), 0, self.next_seq)
+        self.state = "finished"
+        self._publish_status()
 
     def _watch_siblings(self) -> list[Any]:
         """Keep ``ctx.alive`` (the live instances of this stage, by index) from their liveliness tokens, and
@@ -502,10 +541,68 @@ class StageRunner:
             with self._tokens_lock:
                 if sample.kind == zenoh.SampleKind.DELETE:
                     self._tokens.discard(name)
+                    self._demand.pop(name, None)
+                    self._positions.pop(name, None)
                 else:
                     self._tokens.add(name)
         return self.session.liveliness().declare_subscriber(self.ctx.ns.liveliness_key("*", "*"), on_token,
                                                             history=True)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        """Take another instance's heartbeat: its position, and what it lacks of this stage's stream."""
+        try:
+            st = decode(sample.payload.to_bytes(), StageStatus)
+        except DecodeError:
+            return
+        who = f"{st.stage}/{st.instance}"
+        if st.stage == self.name:
+            return
+        running = st.state in ("starting", "running")
+        if running and "position" in st.counters:
+            self._positions[who] = st.counters["position"]
+            if st.stage == self._sink_stage:  # what it holds: a sink restored from its checkpoint says so here
+                with self._sink_cv:
+                    self._sink_seq = max(self._sink_seq, st.counters["position"] - 1)
+                    self._sink_cv.notify_all()
+        else:
+            self._positions.pop(who, None)
+        lacks = st.needs.get(self.name) if isinstance(st.needs, dict) else None
+        if running and lacks is not None:
+            self._demand[who] = lacks
+            self._demand_changed = True
+        else:
+            self._demand.pop(who, None)
+
+    def _consumers(self) -> list[int]:
+        """What each live consumer instance lacks of this stage's stream (-1: restarting, not decided)."""
+        with self._tokens_lock:
+            alive = set(self._tokens)
+        return [n for who, n in list(self._demand.items()) if who in alive]
+
+    def _demanded(self) -> int | None:
+        """The first seq any live consumer instance lacks, once every one has said; None if none has."""
+        wants = self._consumers()
+        return min(wants) if wants and min(wants) >= 0 else None
+
+    def _await_decisions(self, since: float, bound_s: float = 10.0) -> int | None:
+        """After a restart: wait (bounded) until every live consumer instance has said what it lacks (one
+        restarting too says so once it has chosen where it resumes), then ``_demanded``."""
+        while time.monotonic() - since < bound_s and -1 in self._consumers() and not self.stop.is_set():
+            time.sleep(0.1)
+        return self._demanded()
+
+    def _floor(self) -> int:
+        """The lowest seq of the stream output this instance's publication cache still holds."""
+        return min(self._cached) if len(self._cached) == self._cached.maxlen else self._from
+
+    def _due(self) -> int | None:
+        """A seq a live consumer lacks (all of them have said) that this instance's cache no longer holds
+        and it will not publish: the instances that held it died, or a consumer went back to a checkpoint."""
+        if not self._demand_changed or self._resuming:
+            return None
+        self._demand_changed = False
+        n = self._demanded()
+        return n if n is not None and n < self._floor() else None
 
     def _alive(self, stage: str = "*") -> set[str]:
         """The instances ("stage/i") holding a liveliness token in this pipeline: those followed, and those
@@ -545,37 +642,68 @@ class StageRunner:
                 self._sink_seq = max(self._sink_seq, head.seq)
             self._sink_cv.notify_all()
 
-    def _await_credit(self, seq: int) -> None:
+    def _await_credit(self, seq: int) -> int | None:
         """Offline sources stay at most ``window`` frames ahead of the last stage they wait for, so no
-        consumer's reorder buffer overflows on a long flight (lossless back-pressure end to end)."""
+        consumer's reorder buffer overflows on a long flight (lossless back-pressure end to end). Returns
+        early with a seq a consumer lacks and no cache holds (``_due``): the last stage may wait for it."""
         with self._sink_cv:
             while seq - self._sink_seq > self.window and not self.stop.is_set():
+                if (due := self._due()) is not None:
+                    return due
                 self._sink_cv.wait(0.1)
+        return None
 
     # ---- sources -----------------------------------------------------------------------------------
     def _run_source(self) -> bool:
         if self.wait_for and self.window > 0:  # watched until the end of stream has gone through (run)
-            self._sink = StreamSubscriber(self.session, self.ctx.ns.key(self.wait_for[-1].split("/")[0], "*"),
-                                          self._on_sink)
-        done = self._produce_all(self._sink is not None)
-        if self._sink is not None and done and not self.live:
-            self._await_delivery()
+            self._sink_stage = self.wait_for[-1].split("/")[0]
+            self._sink = StreamSubscriber(self.session, self.ctx.ns.key(self._sink_stage, "*"), self._on_sink)
+        self._wait_for_peers()
+        assert self.adapter is not None
+        self.live = self.live or self.adapter.live
+        skip, offset = self._resume_point() if self.resume else (0, 0)
+        self._from, self._resuming = skip, False
+        if skip:
+            self.ctx.log(f"resuming: seqs below {skip} are downstream already")
+        # after a restart, what the last stage has is published again for the caches at once: the pace
+        # (``rate``) goes on from the first frame it lacks
+        done = self._produce(skip, offset, self._sink_seq + 1 if self.resume and not self.live else 0)
+        while done and self._sink is not None and not self.live:
+            due = self._await_delivery()
+            if due is None:
+                break
+            done = self._produce(self._read_again(due), 0, self.next_seq)
         return done
 
-    def _await_delivery(self, stall_s: float = 30.0) -> None:
+    def _read_again(self, n: int) -> int:
+        """A consumer lacks seq ``n``, which no cache holds any more: a fresh adapter reads the source again
+        and publishes from ``n`` (a replayable source; a live one's restart declares what it lost)."""
+        self.ctx.log(f"a consumer lacks seq {n}, which no cache holds any more: reading again from seq {n}")
+        self.counters["rewinds"] = self.counters.get("rewinds", 0) + 1
+        assert self.adapter is not None
+        self.adapter.close()
+        self.adapter = self.cls(self.params, self.ctx)
+        self._cached.clear()
+        self._from = n
+        return n
+
+    def _await_delivery(self, stall_s: float = 30.0) -> int | None:
         """An offline source ends (and may be stopped) only once the last stage has its last frame: across a
         thin link its publication caches are the only copy of what is still in flight. Bounded: after
-        ``stall_s`` without progress it ends and says so."""
+        ``stall_s`` without progress it ends and says so. Returns early with a seq to read again (``_due``)."""
         last = self.next_seq - 1
         with self._sink_cv:
             seen, since = self._sink_seq, time.monotonic()
             while self._sink_seq < last and time.monotonic() - since < stall_s and not self.stop.is_set():
+                if (due := self._due()) is not None:
+                    return due
                 self._sink_cv.wait(0.2)
                 if self._sink_seq != seen:
                     seen, since = self._sink_seq, time.monotonic()
         if self._sink_seq < last:
             self.ctx.log(f"the last stage is at seq {self._sink_seq} of {last} after {stall_s:.0f} s without "
                          "progress; ending without waiting for it")
+        return None
 
     def _await_sink_end(self, bound_s: float = 30.0) -> None:
         """An offline source reports itself finished (and a launcher may stop it) only once the last stage
@@ -589,11 +717,14 @@ class StageRunner:
             self.ctx.log(f"the last stage has not ended its stream {bound_s:.0f} s after this one; going anyway")
 
     def _resume_point(self) -> tuple[int, int]:
-        """After a restart: (seqs a replayable source skips, the seq offset of a live one). The skipped
-        ones every stage has already; a live source's frames go on after the highest seq any stage holds."""
+        """After a restart: (seqs a replayable source skips, the seq offset of a live one). A replayable one
+        goes on from what its consumers lack (or, if none says, what the last stage lacks); a live source's
+        frames go on after the highest seq any stage holds."""
+        since = time.monotonic()
         time.sleep(0.5)  # the sink's cache arrives as history
         if not self.live:
-            return self._sink_seq + 1, 0
+            lacks = self._await_decisions(since)
+            return self._sink_seq + 1 if lacks is None else lacks, 0
         seen = [self._sink_seq]
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -612,15 +743,13 @@ class StageRunner:
                           offset)
         return 0, offset
 
-    def _produce_all(self, paced: bool) -> bool:
-        self._wait_for_peers()
+    def _produce(self, skip: int, offset: int, caught: int) -> bool:
+        """Publish the adapter's frames from seq ``skip`` on (paced by ``rate`` from ``caught``, by credit when
+        there is a last stage) until the source ends (True) or a stop; a seq a consumer lacks that no cache
+        holds (``_due``) makes it read again from there."""
         assert self.adapter is not None
-        self.live = self.live or self.adapter.live
-        skip, offset = self._resume_point() if self.resume else (0, 0)
-        if skip:
-            self.ctx.log(f"resuming: seqs below {skip} are downstream already")
+        paced = self._sink is not None
         produced = self.adapter.produce(self.stop)
-        t_start, stamp0 = time.monotonic(), None
         while True:
             t0 = time.perf_counter()
             try:
@@ -635,25 +764,34 @@ class StageRunner:
             if seq < skip:
                 self.next_seq = max(self.next_seq, seq + 1)
                 continue
-            if main and self.rate:
+            if main and self.rate and seq >= caught:
                 stamp = getattr(out[1], "stamp_ns", 0)
-                stamp0 = stamp if stamp0 is None else stamp0
-                delay = (stamp - stamp0) / 1e9 / self.rate - (time.monotonic() - t_start)
+                if self._pace is None:
+                    self._pace = (time.monotonic(), stamp)
+                delay = (stamp - self._pace[1]) / 1e9 / self.rate - (time.monotonic() - self._pace[0])
                 if delay > 0 and self.stop.wait(delay):
                     return False
                 t0 = time.perf_counter()
+            due = self._due() if main and not self.live else None
             if paced and main:
                 if self.live:  # a live source never waits: it drops, once
                     if seq - self._sink_seq > LIVE_WINDOW:
                         out = (out[0], self.adapter.dropped(out[1]))
-                else:
+                elif due is None:
                     waited = time.perf_counter()
-                    self._await_credit(seq)
+                    due = self._await_credit(seq)
                     t0 += time.perf_counter() - waited  # time spent waiting for credit is not work
+            if due is not None:
+                produced.close()
+                skip, caught = self._read_again(due), self.next_seq
+                produced = self.adapter.produce(self.stop)
+                continue
             with self._lock:
                 self.publish(*out)
-                if main:
-                    self.next_seq = max(self.next_seq, seq + 1)
+                if main and seq < self.next_seq:  # read again for a consumer
+                    self.counters["republished"] = self.counters.get("republished", 0) + 1
+                elif main:
+                    self.next_seq = seq + 1
                     self.counters["processed"] += 1
                     self._timed(seq, getattr(out[1], "stamp_ns", 0), time.perf_counter() - t0)
             if self.stop.is_set():
@@ -661,15 +799,17 @@ class StageRunner:
 
     # ---- transforms --------------------------------------------------------------------------------
     def _run_transform(self) -> bool:
+        """Deliver the stream in seq order until every input's end of stream (True) or a stop; again after
+        a rewind (``_rewind``), from where it goes back to."""
         assert self.adapter is not None
         names = {inp.name for inp in self.inputs}
         by_stage = {inp.stage for inp in self.inputs}
-        totals: dict[str, int] = {}
-        pending: dict[int, dict[str, Message]] = {}
-        observe_until = 0  # seqs below it only rebuild the adapter's memory (a restart), nothing is published
-        if self.resume:
-            observe_until = self._resume(pending, totals, names)
-        next_seq = self._deliver_ready(self.next_seq, pending, names, observe_until)
+        totals, pending = self._totals, self._pending
+        if self.resume and self._resuming:
+            self._observe_until = self._resume(pending, totals, names)
+            self._from = self._observe_until
+            self._resuming = False
+        next_seq = self._deliver_ready(self.next_seq, pending, names)
         # where and since when the stream stands at a hole, when its caches were last fetched, and how often
         stalled_at, stalled_since, refetched, tries = -1, 0.0, 0.0, 0
         while not self.stop.is_set():
@@ -677,6 +817,8 @@ class StageRunner:
                 return True
             while self._down and time.monotonic() - self._down[0][1] > 0.5:  # its end of stream had time
                 self._take_over(self._down.popleft()[0])
+            if (due := self._due()) is not None and (rewound := self._rewind(due, names)) is not None:
+                next_seq, stalled_at = rewound, -1
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.2)
             except queue.Empty:
@@ -689,7 +831,7 @@ class StageRunner:
                 why = self._verdict(hole, now - stalled_since, tries, ended=len(totals) == len(by_stage))
                 if why:
                     self._deliver_incomplete(next_seq, pending.pop(next_seq, {}), names, why)
-                    next_seq = self._deliver_ready(next_seq + 1, pending, names, observe_until)
+                    next_seq = self._deliver_ready(next_seq + 1, pending, names)
                     tries, self._missed_used = 0, self._missed
                 elif not self._fetching and now - refetched > min(3.0 * 2 ** tries, 24.0) and \
                         (hole == "lost" or now - stalled_since > 3.0):
@@ -711,11 +853,39 @@ class StageRunner:
                 self.counters["duplicates"] += 1
                 continue
             pending.setdefault(seq, {})[inp.name] = msg
-            next_seq = self._deliver_ready(next_seq, pending, names, observe_until)
+            next_seq = self._deliver_ready(next_seq, pending, names)
             if tries and next_seq > stalled_at:  # the seq it stood at came after its caches were fetched again
                 self.counters["recovered"] = self.counters.get("recovered", 0) + 1
                 tries, self._missed_used = 0, self._missed
         return False
+
+    def _rewind(self, n: int, names: set[str]) -> int | None:
+        """A consumer lacks seq ``n``, which no cache holds any more: compute the stream again from there (a
+        fresh adapter re-observes the ``memory`` seqs before it; what the upstream caches no longer hold,
+        this instance's own demand asks of them in turn). Returns the next seq to deliver, or None if this
+        stage cannot (said once)."""
+        if self.memory is None:  # its state is the whole stream: only its checkpoint brings it back
+            if n != self._unservable:
+                self._unservable = n
+                self.report_error(self.ctx.ns.key(self.name, self.cls.stream_output),
+                                  f"a consumer lacks seq {n}, which no cache holds any more, and this stage "
+                                  f"cannot compute it again (it keeps state since seq 0)", n)
+            return None
+        lo = max(0, n - self.memory)
+        self.ctx.log(f"a consumer lacks seq {n}, which no cache holds any more: computing again from seq {lo}")
+        self.counters["rewinds"] = self.counters.get("rewinds", 0) + 1
+        assert self.adapter is not None
+        self.adapter.close()
+        self.adapter = self.cls(self.params, self.ctx)
+        for seq in [s for s in self._pending if s < lo]:
+            del self._pending[seq]
+        self._recent.clear()
+        self._cached.clear()
+        self._from = self._observe_until = n
+        self.next_seq = lo
+        self._publish_status()  # what it lacks now goes upstream at once
+        self._refetch(lo)
+        return self._deliver_ready(lo, self._pending, names)
 
     def _take_eos(self, key: str, payload: bytes, totals: dict[str, int]) -> None:
         try:
@@ -793,67 +963,50 @@ class StageRunner:
                              timeout=self.refetch_timeout_s)
 
     def _resume(self, pending: dict[int, dict[str, Message]], totals: dict[str, int], names: set[str]) -> int:
-        """A restart: restore the checkpoint (a stage with whole-stream memory) or collect the upstream
-        caches and re-observe ``memory`` seqs before publishing again; returns the first seq to publish."""
+        """A restart: restore the checkpoint (a stage with whole-stream memory), or collect the upstream
+        caches and start where the consumers' demand says, re-observing ``memory`` seqs before it; returns
+        the first seq to publish. What the upstream caches no longer hold (they restarted too), this
+        instance's demand asks of them (``_due``), down to a source that reads it again."""
         if self.memory is None:
             state = self._load_checkpoint()
             if state is not None:
-                self.next_seq = state["next_seq"]
+                self.next_seq = self._checkpointed = state["next_seq"]
                 assert self.adapter is not None
                 self.adapter.restore(state["adapter"])
                 self.ctx.log(f"resuming from the checkpoint at seq {self.next_seq}")
-            return 0
+            return self.next_seq
         seen: dict[str, set[int]] = {name: set() for name in names}
-        positions: dict[str, int] = {}
-
-        def on_status(sample: zenoh.Sample) -> None:
+        t_start = time.monotonic()
+        quiet_since = None
+        while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
             try:
-                st = decode(sample.payload.to_bytes(), StageStatus)
-            except DecodeError:
-                return
-            if st.stage != self.name and "position" in st.counters:
-                positions[f"{st.stage}/{st.instance}"] = st.counters["position"]
-        with self.session.declare_subscriber(self.ctx.ns.instance_key("*", "*", "status"), on_status):
-            t_start = refetched = time.monotonic()
+                kind, inp, key, payload = self.queue.get(timeout=0.1)
+            except queue.Empty:
+                now = time.monotonic()
+                quiet_since = quiet_since or now
+                # every heartbeat has come by too, and every consumer restarting with this one has decided
+                if now - t_start > 1.5 and now - quiet_since > 0.3 and \
+                        (-1 not in self._consumers() or now - t_start > 10):
+                    break
+                continue
             quiet_since = None
-            base = None
-            while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
-                try:
-                    kind, inp, key, payload = self.queue.get(timeout=0.1)
-                except queue.Empty:
-                    now = time.monotonic()
-                    quiet_since = quiet_since or now
-                    base = _common_start(seen)
-                    done = min(positions.values()) if positions else None
-                    settled = now - t_start > 1.5 and now - quiet_since > 0.3  # every heartbeat has come by too
-                    if settled and (base is None and now - quiet_since > 3 or
-                                    base is not None and (done is None or base <= done)) or now - t_start > 45:
-                        break
-                    if settled and base is not None and done is not None and now - refetched > 3 and \
-                            not self._fetching:  # over a thin link a query can outlast 3 s: never two at once
-                        self._refetch(base)  # the history came back short of what a consumer lacks: ask again
-                        refetched = now
-                    continue
-                quiet_since = None
-                if kind == "eos":
-                    self._take_eos(key, payload, totals)
-                    continue
-                msg = self._decode(inp, key, payload)
-                if msg is not None:
-                    seq = msg.seq  # type: ignore[attr-defined]
-                    assert inp is not None
-                    seen[inp.name].add(seq)
-                    pending.setdefault(seq, {})[inp.name] = msg
-        base = _common_start(seen) or 0
-        for seq in [s for s in pending if s < base]:
+            if kind == "eos":
+                self._take_eos(key, payload, totals)
+                continue
+            msg = self._decode(inp, key, payload)
+            if msg is not None:
+                assert inp is not None
+                seen[inp.name].add(msg.seq)  # type: ignore[attr-defined]
+                pending.setdefault(msg.seq, {})[inp.name] = msg  # type: ignore[attr-defined]
+        base = _common_start(seen)
+        start = self._demanded()
+        if start is None:  # no consumer has said (none is up): below every other position, all have it
+            start = min(self._positions.values(), default=base + self.memory if base else 0)
+        self.next_seq = max(0, start - self.memory)
+        for seq in [s for s in pending if s < self.next_seq]:
             del pending[seq]
-        self.next_seq = base
-        # below every other stage's position, every consumer has its input already: only observe those (if
-        # every live instance has told its position; a consumer that has not could still lack any of them)
-        others = {a for a in self._alive() if not a.startswith(f"{self.name}/")}
-        done = min(positions.values()) if positions and others <= set(positions) else 0
-        start = max(base + (self.memory if base else 0), done)
-        self.ctx.log(f"resuming at seq {base}" + (f", publishing from seq {start}" if start > base else ""))
+        self.ctx.log(f"resuming at seq {self.next_seq}" + (f", publishing from seq {start}" if start > self.next_seq
+                                                           else ""))
         return start
 
     def _load_checkpoint(self) -> dict[str, Any] | None:
@@ -878,6 +1031,7 @@ class StageRunner:
         tmp = self.state_file.with_suffix(".tmp")
         tmp.write_bytes(data)
         os.replace(tmp, self.state_file)
+        self._checkpointed = self.next_seq
         self.adapter.save("running")
 
     def _take_over(self, index: int) -> None:
@@ -903,8 +1057,7 @@ class StageRunner:
         self.counters["taken_over"] = self.counters.get("taken_over", 0) + 1
         shadow.close()
 
-    def _deliver_ready(self, next_seq: int, pending: dict[int, dict[str, Message]], names: set[str],
-                       observe_until: int = 0) -> int:
+    def _deliver_ready(self, next_seq: int, pending: dict[int, dict[str, Message]], names: set[str]) -> int:
         """Deliver seqs from ``next_seq`` on while they are complete, or while the buffer is over full (then
         the oldest seq goes as it is, even if nothing of it came); returns the next seq to deliver."""
         while (next_seq in pending and len(pending[next_seq]) == len(names)) or len(pending) > self.max_pending:
@@ -912,7 +1065,7 @@ class StageRunner:
             if len(got) < len(names):
                 self._deliver_incomplete(next_seq, got, names, f"{self.max_pending} later seqs arrived first")
             else:
-                self._deliver(next_seq, got, next_seq < observe_until)
+                self._deliver(next_seq, got, next_seq < self._observe_until)
             next_seq += 1
         return next_seq
 
@@ -935,10 +1088,13 @@ class StageRunner:
             if not observe:
                 for out in outs:
                     self.publish(*out)
-            if owned:
+            if owned and seq < self._high:
+                self.counters["republished"] = self.counters.get("republished", 0) + 1
+            elif owned:
                 self._timed(seq, next((getattr(o[1], "stamp_ns", 0) for o in outs), 0), time.perf_counter() - t0)
                 self.counters["processed"] += 1
             self.next_seq = seq + 1
+            self._high = max(self._high, self.next_seq)
         if self.ctx.count > 1:
             self._recent.append((seq, inputs))
         if self.memory is None and self.state_file and self.next_seq % self.checkpoint_every == 0:

@@ -201,6 +201,9 @@ class StageStatus(Message, tag="flapstitch.StageStatus/1"):
     impl: str = ""
     config: str = "{}"
     report: dict[str, dict[str, str | float | int]] | msgspec.UnsetType = msgspec.UNSET  # estimates, by topic
+    # demand: per upstream stage, the first seq of its stream this instance lacks (-1: a restarted instance
+    # that has not decided yet); an upstream instance whose cache no longer holds it computes it again
+    needs: dict[str, int] | msgspec.UnsetType = msgspec.UNSET
 
 
 class ErrorReport(Message, tag="flapstitch.ErrorReport/1"):

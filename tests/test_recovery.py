@@ -76,27 +76,25 @@ def assert_same_outputs(a: Path, b: Path) -> None:
     assert ma.shape == mb.shape and np.array_equal(ma, mb)
 
 
-# stitch's own supervision (a source, a sharded stage, the sink); every stage's recovery is killed under launch
-KILLS = [("capture", "0", 1), ("register", "1", 2), ("mosaic", "0", 1)]
+# stitch's own supervision: a source, a sharded stage and the sink, each killed twice in one run, at frames
+# placed (of 300); capture runs up to 128 frames ahead, so its kills come early
+STITCH_KILLS = [(10, "capture", "0"), (40, "register", "1"), (80, "mosaic", "0"), (110, "capture", "0"),
+                (150, "register", "1"), (200, "mosaic", "0")]
 
 
-@pytest.mark.parametrize("stage,instance,instances", KILLS, ids=[f"{s}{i}of{n}" for s, i, n in KILLS])
-def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(clean, tmp_path, stage, instance,
-                                                                             instances):
-    """And (capture: the source) its recording, which holds what the restarted capture read again, verifies."""
+def test_stitch_survives_sigkills_of_its_stages_and_gives_the_clean_outputs(clean, tmp_path):
+    """And its recording, which holds what the restarted instances published again, verifies."""
     from conftest import run_cli
-    run = f"kill-{stage}-{instance}"
+    run = "kill-stitch"
     out = tmp_path / "run"
-    proc = flapstitch("stitch", str(AIRPLANE), "-o", str(out), "--record", "lean" if stage == "capture" else "off",
-                      "--run", run,
-                      "--instances", f"register={instances}")
+    proc = flapstitch("stitch", str(AIRPLANE), "-o", str(out), "--record", "lean", "--run", run,
+                      "--instances", "register=2")
     lines = Lines(proc)
     try:
-        # frames placed (of 300) when the stage is killed; capture runs up to 128 frames ahead, so earlier
-        for point in (10, 60, 110) if stage == "capture" else (30, 120, 210):
+        for point, stage, instance in STITCH_KILLS:
             lines.wait_placed(point)
             os.kill(stage_pid(run, stage, instance), signal.SIGKILL)
-            time.sleep(0.3)  # the next kill hits the restarted process, not the dying one
+            time.sleep(0.3)  # a later kill hits the restarted process, not the dying one
         proc.wait(240)
         lines.thread.join(5)
         assert proc.returncode == 0, lines.lines[-5:]
@@ -105,12 +103,11 @@ def test_stitch_survives_three_sigkills_of_a_stage_and_gives_the_clean_outputs(c
             proc.kill()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ended"] == "eos" and summary["frames_placed"] == 300
-    assert summary["restarts"] == {f"{stage}/{instance}": 3}
+    assert summary["restarts"] == {"capture/0": 2, "register/1": 2, "mosaic/0": 2}
     assert summary["lost"] == {}
     assert_same_outputs(clean, out)
-    if stage == "capture":
-        r = run_cli("replay", str(out / "recording.mcap"), "-o", str(tmp_path / "replay"), "--verify")
-        assert r.returncode == 0 and "all identical" in r.stdout, r.stdout + r.stderr[-2000:]
+    r = run_cli("replay", str(out / "recording.mcap"), "-o", str(tmp_path / "replay"), "--verify")
+    assert r.returncode == 0 and "all identical" in r.stdout, r.stdout + r.stderr[-2000:]
 
 
 def launch_file(tmp_path: Path, port: int, run: str, out: Path, instances: int = 1, restarts: int = 5) -> Path:
@@ -189,23 +186,34 @@ def router_pid(launcher: int) -> int:
     raise AssertionError("the launcher runs no router")
 
 
-LAUNCH_KILLS = [("capture", "0", 1), ("denoise", "0", 1), ("register", "0", 1), ("register", "1", 2),
-                ("fuse", "0", 1), ("mosaic", "0", 1), ("router", "", 1)]
+# every stage under launch: each killed twice in one run (at frames placed, of 300; capture's early, as it runs
+# up to 128 frames ahead), all five at once (a relay or a laptop that reboots: each comes back to find the
+# caches of the others gone), one register instance of two three times, and the router once (see the README)
+STAGES = ["capture", "denoise", "register", "fuse", "mosaic"]
+LAUNCH_KILLS = {
+    "stages": (1, [(10, "capture", "0"), (35, "denoise", "0"), (60, "register", "0"), (85, "fuse", "0"),
+                   (110, "mosaic", "0"), (140, "capture", "0"), (170, "denoise", "0"), (200, "register", "0"),
+                   (225, "fuse", "0"), (250, "mosaic", "0")]),
+    "all-at-once": (1, [(150, stage, "0") for stage in STAGES]),
+    "register1of2": (2, [(30, "register", "1"), (120, "register", "1"), (210, "register", "1")]),
+    "router": (1, [(120, "router", "")]),
+}
 
 
-@pytest.mark.parametrize("victim,instance,instances", LAUNCH_KILLS, ids=[f"{s}{i}of{n}" for s, i, n in LAUNCH_KILLS])
-def test_launch_survives_sigkills_and_gives_the_clean_outputs(clean, tmp_path, victim, instance, instances):
-    port, run, out = free_tcp_port(), f"launch-{victim}-{instance}", tmp_path / "out"
+@pytest.mark.parametrize("case", list(LAUNCH_KILLS))
+def test_launch_survives_sigkills_and_gives_the_clean_outputs(clean, tmp_path, case):
+    instances, kills = LAUNCH_KILLS[case]
+    port, run, out = free_tcp_port(), f"launch-{case}", tmp_path / "out"
     proc, lines = start_launch(launch_file(tmp_path, port, run, out, instances=instances))
     placed = None
     try:
         placed = Placed(f"tcp/127.0.0.1:{port}", run)
-        points = (120,) if victim == "router" else (10, 60, 110) if victim == "capture" else (30, 120, 210)
-        for point in points:  # a router crash: once (see the README)
+        for point in sorted({p for p, _, _ in kills}):  # the victims of one point die together
             placed.wait(point)
-            pid = router_pid(proc.pid) if victim == "router" else stage_pid(run, victim, instance)
-            os.kill(pid, signal.SIGKILL)
-            time.sleep(1.0 if victim == "router" else 0.3)
+            pids = [router_pid(proc.pid) if v == "router" else stage_pid(run, v, i) for p, v, i in kills if p == point]
+            for pid in pids:
+                os.kill(pid, signal.SIGKILL)
+            time.sleep(1.0 if case == "router" else 0.3)  # the next kill hits a restarted process
         assert proc.wait(240) == 0, lines.lines[-8:]
         lines.thread.join(5)
     finally:
@@ -214,8 +222,12 @@ def test_launch_survives_sigkills_and_gives_the_clean_outputs(clean, tmp_path, v
         if proc.poll() is None:
             proc.kill()
     text = "".join(lines.lines)
-    assert ("router restarts: 1" in text) if victim == "router" else (f"'{victim}/{instance}': 3" in text), \
-        text[-2000:]
+    if case == "router":
+        assert "router restarts: 1" in text, text[-2000:]
+    else:
+        for victim, instance in {(v, i) for _, v, i in kills}:
+            times = sum(1 for _, v, i in kills if (v, i) == (victim, instance))
+            assert f"'{victim}/{instance}': {times}" in text, text[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ended"] == "eos"
     assert summary["lost"] == {}, summary["lost"]
