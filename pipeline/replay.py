@@ -127,14 +127,13 @@ def promised(rec: Recording, ns: Namespace, graph: Graph, upstream: list[str]) -
     ``processed`` counters (summed over instances); None if it says nothing."""
     counts = []
     for stage in upstream:
-        stream = ns.key(stage, graph[stage].cls.stream_output)
-        total = rec.counts.get(stream)
-        if total is not None:
-            seqs = [m.sequence for m in rec.messages if m.topic == stream]
-            counts.append(total - (len(seqs) - len(set(seqs))))
+        stream, eos = ns.key(stage, graph[stage].cls.stream_output), ns.key(stage, "eos")
+        seqs: list[int] = []
         processed: dict[str, int] = {}
         for m in rec.messages:
-            if m.topic == ns.key(stage, "eos"):
+            if m.topic == stream:
+                seqs.append(m.sequence)
+            elif m.topic == eos:
                 try:
                     counts.append(decode(m.data, EndOfStream).count)
                 except DecodeError:
@@ -145,6 +144,9 @@ def promised(rec: Recording, ns: Namespace, graph: Graph, upstream: list[str]) -
                 except DecodeError:
                     continue
                 processed[st.instance] = st.counters.get("processed", 0)
+        total = rec.counts.get(stream)
+        if total is not None:
+            counts.append(total - (len(seqs) - len(set(seqs))))
         counts.append(sum(processed.values()) if processed else None)
     known = [c for c in counts if c is not None]
     return max(known) if known else None

@@ -332,7 +332,7 @@ class StageRunner:
         # demand: what each live consumer instance ("stage/i") lacks of this stage's stream (their heartbeats'
         # ``needs``), and the positions of the others; a consumer that lacks what this instance's cache no
         # longer holds (several instances restarted one after another) gets it computed again (``_rewind``)
-        self._demand: dict[str, int] = {}
+        self._demand: dict[str, tuple[int, bool]] = {}  # and whether it said the same the heartbeat before
         self._positions: dict[str, int] = {}
         self._demand_changed = False
         self._cached: deque[int] = deque(maxlen=self.depth)  # the stream output's seqs in the publication cache
@@ -444,6 +444,7 @@ class StageRunner:
             if finished and self.linger:  # the caches stay up for a consumer that may still restart
                 self._publish_status()
                 while not self.stop.wait(0.2):
+                    self._discard_queue()
                     if (due := self._due()) is not None:  # and what they no longer hold is computed again
                         self._again(due)
         finally:
@@ -474,12 +475,22 @@ class StageRunner:
         from a checkpoint after the instances that held it did): compute or read the stream again from it."""
         self.state = "running"  # its own demand upstream counts while it runs again
         if self.inputs:
-            self._rewind(n, {inp.name for inp in self.inputs})
-            self._run_transform()
+            if self._rewind(n, {inp.name for inp in self.inputs}) is not None and self._run_transform():
+                for out in self.adapter.finish():
+                    self.publish(*out)
         elif not self.live:
             self._produce(self._read_again(n), 0, self.next_seq)
         self.state = "finished"
         self._publish_status()
+
+    def _discard_queue(self) -> None:
+        """After the end of stream, what still comes (an upstream's repeats for a restarted consumer) is not
+        needed, and a full queue would hold the subscriber's thread: take it out."""
+        try:
+            while True:
+                self.queue.get_nowait()
+        except queue.Empty:
+            pass
 
     def _watch_siblings(self) -> list[Any]:
         """Keep ``ctx.alive`` (the live instances of this stage, by index) from their liveliness tokens, and
@@ -568,7 +579,7 @@ class StageRunner:
             self._positions.pop(who, None)
         lacks = st.needs.get(self.name) if isinstance(st.needs, dict) else None
         if running and lacks is not None:
-            self._demand[who] = lacks
+            self._demand[who] = (lacks, self._demand.get(who, (None,))[0] == lacks)
             self._demand_changed = True
         else:
             self._demand.pop(who, None)
@@ -577,7 +588,7 @@ class StageRunner:
         """What each live consumer instance lacks of this stage's stream (-1: restarting, not decided)."""
         with self._tokens_lock:
             alive = set(self._tokens)
-        return [n for who, n in list(self._demand.items()) if who in alive]
+        return [n for who, (n, _) in list(self._demand.items()) if who in alive]
 
     def _demanded(self) -> int | None:
         """The first seq any live consumer instance lacks, once every one has said; None if none has."""
@@ -602,7 +613,10 @@ class StageRunner:
             return None
         self._demand_changed = False
         n = self._demanded()
-        return n if n is not None and n < self._floor() else None
+        if n is None or n >= self._floor():
+            return None
+        # only a consumer that stands at it (said twice): one that lags but receives is not served twice
+        return n if all(steady for m, steady in list(self._demand.values()) if m == n) else None
 
     def _alive(self, stage: str = "*") -> set[str]:
         """The instances ("stage/i") holding a liveliness token in this pipeline: those followed, and those
