@@ -9,7 +9,10 @@ Recovery: stream outputs go through publication caches (``pipeline.transport``) 
 window, so a restarted instance (``resume``) gets what it needs again as history. A stage whose output for
 seq k depends on the ``memory`` seqs before it re-observes that many before it publishes again; a stage that
 depends on everything before (the mosaic) is checkpointed every ``checkpoint_every`` seqs and restored.
-Downstream drops what it already has, so a run with a crash gives the outputs of a clean run.
+Downstream drops what it already has, so a run with a crash gives the outputs of a clean run. When several
+instances die, the caches that held what a restarted one needs may be gone too: every heartbeat says what
+its instance lacks of each upstream stage (``needs``), and an instance whose cache no longer holds that
+computes it again (``_rewind``; a source reads it again), its own demand going upstream in turn.
 """
 from __future__ import annotations
 
