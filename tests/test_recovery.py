@@ -320,3 +320,30 @@ def test_a_file_paced_as_a_live_camera_drops_what_the_pipeline_cannot_take_and_r
     assert all(rec["status"] == "failed" and rec["H"] is None for rec in dropped)
     r = run_cli("replay", str(out / "recording.mcap"), "-o", str(tmp_path / "replay"), "--verify")
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_live_capture_that_crashes_numbers_on_after_what_every_stage_holds_and_says_what_it_lost(tmp_path):
+    """A camera's frames during its outage are gone: the restarted capture says so at once and goes on after
+    the highest seq any stage holds, so nothing waits for seqs that cannot come and the flight goes on."""
+    out = tmp_path / "live"
+    proc = flapstitch("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "1", "--live", "--record", "off",
+                      "--set", "capture.max_frames=150", "--run", "live-kill")
+    lines = Lines(proc)
+    try:
+        lines.wait_placed(60)
+        os.kill(stage_pid("live-kill", "capture"), signal.SIGKILL)
+        assert proc.wait(120) == 0, lines.lines[-5:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    said = re.search(r"restarted during a live capture: the frames of the outage are lost; seqs go on at (\d+)",
+                     (out / "logs" / "capture-0.log").read_text())
+    assert said, "the restarted capture did not say what it lost"
+    offset = int(said.group(1))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"] == "eos" and summary["restarts"] == {"capture/0": 1}
+    assert summary["errors_reported"] >= 1 and summary["lost"] == {}
+    assert summary["frames_in"] == offset + 150  # the restarted camera's frames number on after the outage
+    records = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
+    assert [r["seq"] for r in records] == list(range(offset + 150))
+    assert sum(r["status"] == "ok" for r in records[:60]) >= 40  # a loaded machine may drop a few, once
