@@ -998,23 +998,21 @@ class StageRunner:
         while not self.stop.is_set():  # the caches arrive as history, in any order; collect them first
             try:
                 kind, inp, key, payload = self.queue.get(timeout=0.1)
+                quiet_since = None
+                if kind == "eos":
+                    self._take_eos(key, payload, totals)
+                elif (msg := self._decode(inp, key, payload)) is not None:
+                    assert inp is not None
+                    seen[inp.name].add(msg.seq)  # type: ignore[attr-defined]
+                    pending.setdefault(msg.seq, {})[inp.name] = msg  # type: ignore[attr-defined]
             except queue.Empty:
-                now = time.monotonic()
-                quiet_since = quiet_since or now
-                # every heartbeat has come by too, and every consumer restarting with this one has decided
-                if now - t_start > 1.5 and now - quiet_since > 0.3 and \
-                        (-1 not in self._consumers() or now - t_start > 10):
-                    break
-                continue
-            quiet_since = None
-            if kind == "eos":
-                self._take_eos(key, payload, totals)
-                continue
-            msg = self._decode(inp, key, payload)
-            if msg is not None:
-                assert inp is not None
-                seen[inp.name].add(msg.seq)  # type: ignore[attr-defined]
-                pending.setdefault(msg.seq, {})[inp.name] = msg  # type: ignore[attr-defined]
+                quiet_since = quiet_since or time.monotonic()
+            waited = time.monotonic() - t_start
+            # the history has come (it went quiet; a live stream never does: 3 s), every heartbeat by too, and
+            # every consumer restarting with this one has decided (10 s at most)
+            if waited > 1.5 and (quiet_since is not None and time.monotonic() - quiet_since > 0.3 or waited > 3) \
+                    and (-1 not in self._consumers() or waited > 10):
+                break
         base = _common_start(seen)
         start = self._demanded()
         if start is None:  # no consumer has said (none is up): below every other position, all have it

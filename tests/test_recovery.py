@@ -347,3 +347,25 @@ def test_a_live_capture_that_crashes_numbers_on_after_what_every_stage_holds_and
     records = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
     assert [r["seq"] for r in records] == list(range(offset + 150))
     assert sum(r["status"] == "ok" for r in records[:60]) >= 40  # a loaded machine may drop a few, once
+
+
+def test_a_live_flight_whose_denoise_crashes_takes_frames_again_once_it_is_back(tmp_path):
+    """While a transform restarts, the live source drops what has no room (once, recorded); once it is back
+    (its history collected although the live stream never goes quiet) frames flow again."""
+    out = tmp_path / "live"
+    proc = flapstitch("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "1", "--live", "--record", "off",
+                      "--run", "live-denoise")
+    lines = Lines(proc)
+    try:
+        lines.wait_placed(60)
+        os.kill(stage_pid("live-denoise", "denoise"), signal.SIGKILL)
+        assert proc.wait(120) == 0, lines.lines[-5:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"] == "eos" and summary["restarts"] == {"denoise/0": 1} and summary["lost"] == {}
+    records = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
+    assert [r["seq"] for r in records] == list(range(300))
+    busy = [r["seq"] for r in records if "pipeline busy" in r["reason"]]
+    assert busy and max(busy) < 250, f"the source still drops at the end: {len(busy)} dropped, the last {max(busy)}"
