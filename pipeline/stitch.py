@@ -317,9 +317,10 @@ def summarise(watch: Watch, wall: float, sup: Supervisor, recorder: Recorder | N
         **({"reports": reports} if reports else {}),
         "lost": {k: v.counters["missing"] for k, v in st.items() if v.counters.get("missing")},
         # what the transport reported missed, how often a stage fetched its producers' caches again, and the
-        # seqs that then came (a seq neither recovered nor lost came without a stall)
+        # seqs that then came (a seq neither recovered nor lost came without a stall); how often an instance
+        # computed or read its stream again for a consumer whose seqs no cache held, and the frames it did again
         "recovery": {c: sum(v.counters.get(c, 0) for v in st.values())
-                     for c in ("transport_misses", "refetches", "recovered")},
+                     for c in ("transport_misses", "refetches", "recovered", "rewinds", "republished")},
         "restarts": sup.restarts(),
         "errors_reported": watch.errors,
         "wall_s": round(wall, 3),

@@ -16,6 +16,7 @@ SMOKE = {  # bench -> its arguments for a run of a few frames
     "register.py": ["--pairs", "2"],
     "capture_denoise.py": ["--frames", "4"],
     "canvas_memory.py": ["--frames", "30"],
+    "chaos.py": ["--smoke"],
     "mosaic.py": ["--smoke"],
     "drift.py": ["--smoke"],
     "accuracy.py": ["--smoke"],
