@@ -725,10 +725,14 @@ class StageRunner:
     def _await_sink_end(self, bound_s: float = 30.0) -> None:
         """An offline source reports itself finished (and a launcher may stop it) only once the last stage
         has ended its stream too: until then, its end of stream may still be in flight (a thin link, a
-        restarting router) and its cache is the only copy. Bounded by ``bound_s``, said if reached."""
+        restarting router) and its cache is the only copy. Bounded by ``bound_s`` without a consumer's demand
+        to serve, said if reached; what a consumer lacks and no cache holds is read again meanwhile."""
         deadline = time.monotonic() + bound_s
-        with self._sink_cv:
-            while not self._sink_ended and time.monotonic() < deadline and not self.stop.is_set():
+        while not self._sink_ended and time.monotonic() < deadline and not self.stop.is_set():
+            if (due := self._due()) is not None:
+                self._produce(self._read_again(due), 0, self.next_seq)
+                deadline = time.monotonic() + bound_s
+            with self._sink_cv:
                 self._sink_cv.wait(0.2)
         if not self._sink_ended and not self.stop.is_set():
             self.ctx.log(f"the last stage has not ended its stream {bound_s:.0f} s after this one; going anyway")
