@@ -13,7 +13,6 @@ import json
 import os
 import platform
 import random
-import re
 import signal
 import subprocess
 import sys
@@ -29,50 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from pipeline.keys import Namespace  # noqa: E402
 from pipeline.session import free_tcp_port, open_session  # noqa: E402
+from pipeline.testing import flight_toml, stage_process  # noqa: E402
 from schemas import MosaicUpdate, decode  # noqa: E402
 
 DATA = Path(os.environ.get("FLAPSTITCH_DATA", ROOT.parent / "shared" / "data"))
 STAGES = ["capture", "denoise", "register", "fuse", "mosaic"]
-
-
-def flight_file(folder: Path, clip: Path, limit: int, port: int, run: str, instances: int) -> Path:
-    """A launch file: a router on ``port`` and the five stages (capture: ``limit`` frames at most, 0: all),
-    restarted up to 50 times each."""
-    f = folder / "flight.toml"
-    f.write_text(f"""[pipeline]
-run = "{run}"
-connect = "tcp/127.0.0.1:{port}"
-max_restarts = 50
-out = "{folder / 'out'}"
-record = "off"
-
-[router]
-listen = ["tcp/127.0.0.1:{port}"]
-
-[stages.capture]
-set = {{ source = "{clip}", max_frames = {limit} }}
-[stages.denoise]
-[stages.register]
-instances = {instances}
-[stages.fuse]
-[stages.mosaic]
-set = {{ output_dir = "{{out}}" }}
-""")
-    return f
-
-
-def pid_of(run: str, stage: str, instance: str) -> int | None:
-    """The process of one stage instance of ``run``, found in /proc as an operator would."""
-    pattern = re.compile(rf"pipeline\.cli stage {stage} .*--run {run} .*--instance {instance} ")
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if pattern.search(cmd + " "):
-                return int(entry)
-    return None
 
 
 def same(a: Path, b: Path) -> bool:
@@ -89,9 +49,11 @@ def chaos_run(clip: Path, limit: int, frames: int, clean: Path, folder: Path, se
     port, run = free_tcp_port(), f"chaos{seed}"
     pool = [(s, "0") for s in STAGES] + [("register", str(i)) for i in range(1, instances)]
     points = sorted(rng.sample(range(3, frames - 5), kills))
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "launch", str(flight_file(folder, clip, limit,
-                            port, run, instances))], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    flight = folder / "flight.toml"
+    flight.write_text(flight_toml(clip, port, run, folder / "out", instances=instances, max_restarts=50,
+                                  max_frames=limit))
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "launch", str(flight)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     err: list[str] = []
     threading.Thread(target=lambda: err.extend(iter(proc.stderr.readline, "")), daemon=True).start()
     deadline = time.monotonic() + 60
@@ -110,7 +72,7 @@ def chaos_run(clip: Path, limit: int, frames: int, clean: Path, folder: Path, se
                 stalled = proc.poll() is None
                 break
             for stage, instance in rng.sample(pool, rng.choice([1, 1, 1, 2, 3])):
-                pid = pid_of(run, stage, instance)
+                pid = stage_process(run, stage, instance)
                 if pid is not None:
                     os.kill(pid, signal.SIGKILL)
                     killed += 1

@@ -1,4 +1,5 @@
-"""An in-process harness for stage adapters: no router, no processes (like dora's ``MockNode``).
+"""An in-process harness for stage adapters: no router, no processes (like dora's ``MockNode``), and the
+helpers fault tests share (a launch file for one clip, a stage instance's process).
 
 ``run_stage(MyStage, {"amount": 0.5}, [("frame", frame0), ("frame", frame1)])`` feeds the messages to the
 adapter through the same contract the runner applies (``pipeline.stage.call``: seq order, ownership,
@@ -7,8 +8,11 @@ message goes through encode/decode on the way in and out, as on the bus.
 """
 from __future__ import annotations
 
+import os
+import re
 import threading
 import time
+from pathlib import Path
 from typing import Any, Iterable
 
 import msgspec
@@ -91,3 +95,42 @@ def run_stage(cls: type[Stage], params: Any = None, messages: Iterable[tuple[str
     outputs.counters = dict(adapter.counters)
     outputs.reports = dict(adapter.reports)
     return outputs
+
+
+def flight_toml(source: Path, port: int, run: str, out: Path, *, instances: int = 1, max_restarts: int = 5,
+                max_frames: int = 0) -> str:
+    """A launch file: a router on loopback ``port`` and the five stages on ``source`` (``instances`` of
+    register; capture stops after ``max_frames``, 0: every frame), without a recording."""
+    return f"""[pipeline]
+run = "{run}"
+connect = "tcp/127.0.0.1:{port}"
+max_restarts = {max_restarts}
+out = "{out}"
+record = "off"
+
+[router]
+listen = ["tcp/127.0.0.1:{port}"]
+
+[stages.capture]
+set = {{ source = "{source}", max_frames = {max_frames} }}
+[stages.denoise]
+[stages.register]
+instances = {instances}
+[stages.fuse]
+[stages.mosaic]
+set = {{ output_dir = "{{out}}" }}
+"""
+
+
+def stage_process(run: str, stage: str, instance: str = "0") -> int | None:
+    """The pid of stage instance ``stage/instance`` of run ``run``, found in /proc as an operator would."""
+    pattern = re.compile(rf"pipeline\.cli stage {stage} .*--run {run} .*--instance {instance} ")
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if pattern.search(cmd + " "):
+                return int(entry)
+    return None

@@ -18,6 +18,7 @@ import pytest
 from conftest import AIRPLANE, flapstitch, need
 from pipeline.keys import Namespace
 from pipeline.session import free_tcp_port, open_session
+from pipeline.testing import flight_toml, stage_process
 
 
 @pytest.fixture(scope="module")
@@ -31,21 +32,12 @@ def clean(tmp_path_factory) -> Path:
 
 
 def stage_pid(run: str, name: str, instance: str = "0", timeout: float = 30.0) -> int:
-    """The pid of stage instance ``name/instance`` of run ``run`` (found in /proc, as an operator would)."""
+    """The pid of stage instance ``name/instance`` of run ``run``, once it runs."""
     deadline = time.monotonic() + timeout
-    pattern = re.compile(rf"pipeline\.cli stage {name} .*--run {run} .*--instance {instance} ")
-    while time.monotonic() < deadline:
-        for pid in os.listdir("/proc"):
-            if not pid.isdigit():
-                continue
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if pattern.search(cmd + " "):
-                return int(pid)
+    while (pid := stage_process(run, name, instance)) is None:
+        assert time.monotonic() < deadline, f"no process for {name}/{instance} of run {run}"
         time.sleep(0.05)
-    raise AssertionError(f"no process for {name}/{instance} of run {run}")
+    return pid
 
 
 class Lines:
@@ -112,26 +104,7 @@ def test_stitch_survives_sigkills_of_its_stages_and_gives_the_clean_outputs(clea
 
 def launch_file(tmp_path: Path, port: int, run: str, out: Path, instances: int = 1, restarts: int = 5) -> Path:
     f = tmp_path / "flight.toml"
-    f.write_text(f"""
-[pipeline]
-run = "{run}"
-connect = "tcp/127.0.0.1:{port}"
-max_restarts = {restarts}
-out = "{out}"
-record = "off"
-
-[router]
-listen = ["tcp/127.0.0.1:{port}"]
-
-[stages.capture]
-set = {{ source = "{AIRPLANE}" }}
-[stages.denoise]
-[stages.register]
-instances = {instances}
-[stages.fuse]
-[stages.mosaic]
-set = {{ output_dir = "{{out}}" }}
-""")
+    f.write_text(flight_toml(AIRPLANE, port, run, out, instances=instances, max_restarts=restarts))
     return f
 
 
@@ -322,20 +295,27 @@ def test_a_file_paced_as_a_live_camera_drops_what_the_pipeline_cannot_take_and_r
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-def test_a_live_capture_that_crashes_numbers_on_after_what_every_stage_holds_and_says_what_it_lost(tmp_path):
-    """A camera's frames during its outage are gone: the restarted capture says so at once and goes on after
-    the highest seq any stage holds, so nothing waits for seqs that cannot come and the flight goes on."""
-    out = tmp_path / "live"
+def live_stitch_killing(tmp_path: Path, victim: str, *args: str) -> Path:
+    """A stitch of airplane01 paced as a live camera whose ``victim`` stage is SIGKILLed at 60 frames placed;
+    returns its output folder once it has ended (by itself, exit code 0)."""
+    out, run = tmp_path / "live", f"live-{victim}"
     proc = flapstitch("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "1", "--live", "--record", "off",
-                      "--set", "capture.max_frames=150", "--run", "live-kill")
+                      "--run", run, *args)
     lines = Lines(proc)
     try:
         lines.wait_placed(60)
-        os.kill(stage_pid("live-kill", "capture"), signal.SIGKILL)
+        os.kill(stage_pid(run, victim), signal.SIGKILL)
         assert proc.wait(120) == 0, lines.lines[-5:]
     finally:
         if proc.poll() is None:
             proc.kill()
+    return out
+
+
+def test_a_live_capture_that_crashes_numbers_on_after_what_every_stage_holds_and_says_what_it_lost(tmp_path):
+    """A camera's frames during its outage are gone: the restarted capture says so at once and goes on after
+    the highest seq any stage holds, so nothing waits for seqs that cannot come and the flight goes on."""
+    out = live_stitch_killing(tmp_path, "capture", "--set", "capture.max_frames=150")
     said = re.search(r"restarted during a live capture: the frames of the outage are lost; seqs go on at (\d+)",
                      (out / "logs" / "capture-0.log").read_text())
     assert said, "the restarted capture did not say what it lost"
@@ -352,17 +332,7 @@ def test_a_live_capture_that_crashes_numbers_on_after_what_every_stage_holds_and
 def test_a_live_flight_whose_denoise_crashes_takes_frames_again_once_it_is_back(tmp_path):
     """While a transform restarts, the live source drops what has no room (once, recorded); once it is back
     (its history collected although the live stream never goes quiet) frames flow again."""
-    out = tmp_path / "live"
-    proc = flapstitch("stitch", str(need(AIRPLANE)), "-o", str(out), "--rate", "1", "--live", "--record", "off",
-                      "--run", "live-denoise")
-    lines = Lines(proc)
-    try:
-        lines.wait_placed(60)
-        os.kill(stage_pid("live-denoise", "denoise"), signal.SIGKILL)
-        assert proc.wait(120) == 0, lines.lines[-5:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    out = live_stitch_killing(tmp_path, "denoise")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ended"] == "eos" and summary["restarts"] == {"denoise/0": 1} and summary["lost"] == {}
     records = [json.loads(line) for line in (out / "transforms.jsonl").read_text().splitlines()]
