@@ -285,6 +285,26 @@ def test_drift_correction_keeps_a_300_frame_flight_within_the_target(tmp_path):
     assert refined[-1] < chained[-1] and np.median(refined) < np.median(chained)
 
 
+def test_photometric_refinement_holds_a_blurred_flapping_flight_the_blocks_lose(tmp_path):
+    """Without the gyro, a flapping flight blurred along a new direction each frame (3 deg roll, 8 ms
+    exposures): the frames refined photometrically against their keyframe (mosaic.refine_fit=ecc, the default)
+    stay within the issue's 3 px median and 10 px at the end, where block refinement drifts off."""
+    spec = "synthetic:frames=120,seed=1,altitude=672,speed=288,legs=672/90/672/90,roll_deg=3,exposure_s=0.008"
+    flight = Flight(FlightConfig(frames=120, seed=1, altitude=672, speed=288, legs="672/90/672/90", roll_deg=3,
+                                 exposure_s=0.008))
+    runs = {}
+    for fit in ("ecc", "blocks"):
+        out = tmp_path / fit
+        r = run_cli("stitch", spec, "-o", str(out), "--record", "off", "--set", f"mosaic.refine_fit={fit}")
+        assert r.returncode == 0, r.stderr
+        runs[fit] = global_errors(out, flight)
+        assert len(runs[fit]) == 120
+    ecc, blocks = runs["ecc"], runs["blocks"]
+    # measured here: ecc 2.2 px median, 7.2 at the end; blocks 8.6 and 11.5
+    assert np.median(ecc) < 3.0 and ecc[-1] < 10.0, (np.median(ecc), ecc[-1])
+    assert np.median(ecc) < 0.5 * np.median(blocks), (np.median(ecc), np.median(blocks))
+
+
 def residual_to_similarity(A: list[np.ndarray], B: list[np.ndarray]) -> float:
     """Median corner distance between ``A`` and ``B`` after the best scale + translation applied to ``B``."""
     c = np.array([[0, 0, 1], [320, 0, 1], [320, 240, 1], [0, 240, 1]], float).T

@@ -55,7 +55,7 @@ from stages.mosaic.blend import multiband
 from stages.mosaic.compare import corner_shift
 from stages.mosaic.canvas import TiledCanvas
 from stages.mosaic.graph import Edge, PoseGraph, SolveReport
-from stages.register import horizon
+from stages.register import horizon, photometric
 from stages.register.globalmotion import fit_least_squares
 from stages.register.core import (Prepared, RegisterConfig, held_top, motion_problem, overlap_fraction,
                                   placement_problem, prepare, register_pair, source_seed, warm_up)
@@ -63,6 +63,7 @@ from stages.register.core import (Prepared, RegisterConfig, held_top, motion_pro
 
 SIGMA_BLOCKS = 0.1      # px at 480 wide (block registration's working width): its points' error (simulator)
 SIGMA_KEYPOINTS = 0.5   # px at 1024 wide (where keypoints are detected): keypoint matches' error
+MIN_ECC_RHO = 0.5  # a photometric refinement whose overlap correlates less is not trusted (the blocks decide)
 SUBMAP_CACHE_BYTES = 384 << 20  # complete submaps kept decoded for repaints (the most recently used first)
 ADDITIVE = ("overwrite", "average", "hat", "feather")  # blends that paint each pixel on its own
 
@@ -95,6 +96,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
     key_turn: float = 20.0          # deg; so does a frame turned further than this from it (0: never)
     max_correction: float = 25.0    # px; a larger correction is not trusted
+    refine_fit: Literal["ecc", "blocks"] = "ecc"  # refinement without the gyro: photometric (ECC), blocks if it fails
     adjust: bool = False            # a survey: every frame a keyframe, the whole graph solved again at the end
     loop_overlap: float = 0.15      # keyframes whose footprints overlap this much are matched (graph edges)
     loop_limit: int = 6             # at most this many earlier keyframes matched per new keyframe
@@ -272,6 +274,7 @@ class MosaicStage(Stage):
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
         g = grey(img)
         cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
+        band = photometric.filtered(g) if p.refine_fit == "ecc" and not constrained else None
         # a survey's every photo becomes a keyframe its loops will need described: that starts now, beside the
         # rest (``describe`` is a pure function of the pixels: when it runs changes nothing)
         described = None
@@ -281,7 +284,7 @@ class MosaicStage(Stage):
             described = self.describer.submit(loops.describe, g)
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
-            refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
+            refined = self._refine(cur, band, H, seed, anchored, P if constrained else None, on)
             if refined is not None:
                 correction = corner_shift(self.S @ before, self.S @ refined, img.shape[:2])
                 H = refined
@@ -437,12 +440,14 @@ class MosaicStage(Stage):
                                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         return view, valid
 
-    def _refine(self, cur: Prepared, H: np.ndarray, seed: int, anchored: bool, P: np.ndarray | None,
-                on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
+    def _refine(self, cur: Prepared, band: photometric.Filtered | None, H: np.ndarray, seed: int, anchored: bool,
+                P: np.ndarray | None, on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
         """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
-        if that fails or asks for an implausible correction. With the frame's gyro rectifier ``P`` the
-        rotation stays the gyro's: the blocks fit scale and translation between the rectified frame and the
-        rectified reference (the view's pixels are the keyframe's through M, or frame 0's through H)."""
+        if that fails or asks for an implausible correction. With the frame band-passed (``band``: refine_fit
+        ecc) and neither a re-anchor nor the gyro, photometrically (``photometric.align``), by the blocks if that
+        fails. With the frame's gyro rectifier ``P`` the rotation stays the gyro's: the blocks fit scale and
+        translation between the rectified frame and the rectified reference (the view's pixels are the
+        keyframe's through M, or frame 0's through H)."""
         h, w = cur.grey.shape
         seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
         if seen is None or seen[1].mean() < 0.2:
@@ -456,12 +461,21 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        ref = self._prepared(cfg) if on == "canvas" else seen[0]
-        base = np.linalg.inv(self.key[1]) @ H if on == "keyframe" and self.key is not None else None
-        res = register_pair(ref, cur, cfg, seed=seed, ref_valid=seen[1], rectify=fixed, base=base)
-        if res.status != "ok":
-            return None
-        refined = H @ res.H
+        correction = None
+        if band is not None and fixed is None and not anchored:
+            found = photometric.align(photometric.filtered(*seen), band, np.eye(3))
+            if found is not None and found[1] >= MIN_ECC_RHO:
+                correction = found[0]
+            else:
+                self.count("refine_ecc_failed")
+        if correction is None:
+            ref = self._prepared(cfg) if on == "canvas" else seen[0]
+            base = np.linalg.inv(self.key[1]) @ H if on == "keyframe" and self.key is not None else None
+            res = register_pair(ref, cur, cfg, seed=seed, ref_valid=seen[1], rectify=fixed, base=base)
+            if res.status != "ok":
+                return None
+            correction = res.H
+        refined = H @ correction
         refined /= refined[2, 2]
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
             return None
