@@ -72,12 +72,14 @@ def test_a_log_that_starts_mid_flight_changes_nothing_before_it_and_ends_no_wors
     truth = [np.linalg.inv(f.frame_to_map(0)) @ f.frame_to_map(k) for k in range(f.cfg.frames)]
     shape = (f.cfg.height, f.cfg.width)
     e_alone, e_late = _corner_errors(alone, truth, shape), _corner_errors(late, truth, shape)
-    # the flight ends no further off than without the gyro (5.4 px against 7.4; when the gyro's parameters
-    # salted the RANSAC draws of the frames before its onset, those other draws ended it at 10.5)
+    # the flight ends no further off than without the gyro (1.1 px against 0.9 with photometric refinement; 5.4
+    # against 7.4 with the blocks'; when the gyro's parameters salted the RANSAC draws of the frames before its
+    # onset, those other draws ended it at 10.5)
     assert e_late[-1] <= e_alone[-1] + 1.0, (e_late[-1], e_alone[-1])
     for k in range(ONSET + 1):  # the frames the gyro does not reach: as without it, to the bit
         assert np.array_equal(late[k], alone[k]), k
-    # after its onset the gyro holds the frames to the onset frame better than the chain alone (1.7 px, 9.7)
+    # after its onset the gyro holds the frames to the onset frame better than the chain alone (1.1 px, 1.5;
+    # with the blocks' refinement 1.7 and 9.7)
     rel_truth = [np.linalg.inv(truth[ONSET]) @ t for t in truth[ONSET:]]
     rel_alone = _corner_errors(alone[ONSET:], rel_truth, shape)
     rel_late = _corner_errors(late[ONSET:], rel_truth, shape)

@@ -93,8 +93,10 @@ def test_replay_from_register_reuses_the_recorded_denoised_frames(sample_run, tm
 
 
 def test_a_changed_parameter_changes_only_what_depends_on_it(sample_run, tmp_path):
+    # the blocks' refinement: the photometric one (the default) lands the frames within a pixel of where the
+    # recorded run put them whatever the search, so compare.png would outline nothing
     code, out, summary = replay(sample_run / "recording.mcap", tmp_path / "full", "--verify",
-                                "--set", "register.search=full")
+                                "--set", "register.search=full", "--set", "mosaic.refine_fit=blocks")
     assert code == 1
     differing = summary["verify"]["differing_topics"]
     assert any(t.endswith("register/registration") for t in differing)

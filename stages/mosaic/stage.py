@@ -96,7 +96,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
     key_turn: float = 20.0          # deg; so does a frame turned further than this from it (0: never)
     max_correction: float = 25.0    # px; a larger correction is not trusted
-    refine_fit: Literal["ecc", "blocks"] = "ecc"  # refinement without the gyro: photometric (ECC), blocks if it fails
+    refine_fit: Literal["ecc", "blocks"] = "ecc"  # refinement: photometric (ECC), the blocks where it fails
     adjust: bool = False            # a survey: every frame a keyframe, the whole graph solved again at the end
     loop_overlap: float = 0.15      # keyframes whose footprints overlap this much are matched (graph edges)
     loop_limit: int = 6             # at most this many earlier keyframes matched per new keyframe
@@ -274,7 +274,7 @@ class MosaicStage(Stage):
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
         g = grey(img)
         cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
-        band = photometric.filtered(g) if p.refine_fit == "ecc" and not constrained else None
+        band = photometric.filtered(g) if p.refine_fit == "ecc" else None
         # a survey's every photo becomes a keyframe its loops will need described: that starts now, beside the
         # rest (``describe`` is a pure function of the pixels: when it runs changes nothing)
         described = None
@@ -444,10 +444,10 @@ class MosaicStage(Stage):
                 P: np.ndarray | None, on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
         """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
         if that fails or asks for an implausible correction. With the frame band-passed (``band``: refine_fit
-        ecc) and neither a re-anchor nor the gyro, photometrically (``photometric.align``), by the blocks if that
-        fails. With the frame's gyro rectifier ``P`` the rotation stays the gyro's: the blocks fit scale and
-        translation between the rectified frame and the rectified reference (the view's pixels are the
-        keyframe's through M, or frame 0's through H)."""
+        ecc) and no re-anchor, photometrically (``photometric.align``), by the blocks if that fails. With the
+        frame's gyro rectifier ``P`` the rotation stays the gyro's: only the scale and translation between the
+        rectified frame and the rectified reference are fitted (the view's pixels are the keyframe's through M,
+        or frame 0's through H), to the photometric fit's points (``_constrained``) or by the blocks."""
         h, w = cur.grey.shape
         seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
         if seen is None or seen[1].mean() < 0.2:
@@ -462,11 +462,11 @@ class MosaicStage(Stage):
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
         correction = None
-        if band is not None and fixed is None and not anchored:
+        if band is not None and not anchored:
             found = photometric.align(photometric.filtered(*seen), band, np.eye(3))
             if found is not None and found[1] >= MIN_ECC_RHO:
-                correction = found[0]
-            else:
+                correction = found[0] if fixed is None else self._constrained(found[0], fixed, seen[1])
+            if correction is None:
                 self.count("refine_ecc_failed")
         if correction is None:
             ref = self._prepared(cfg) if on == "canvas" else seen[0]
@@ -480,6 +480,30 @@ class MosaicStage(Stage):
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
             return None
         return refined
+
+    @staticmethod
+    def _constrained(C: np.ndarray, fixed: tuple[np.ndarray, np.ndarray], valid: np.ndarray) -> np.ndarray | None:
+        """Photometric correction ``C`` (frame pixels -> view pixels) held to the gyro's rotation: the scale and
+        translation (least squares over a grid of the frame's points that land where the view holds image)
+        between the rectified frame (``fixed[1]``) and the rectified view (``fixed[0]``), as the blocks fit it;
+        None if too few points land there."""
+        h, w = valid.shape
+        grid = np.stack(np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9)), -1).reshape(1, -1, 2)
+        seen = cv2.perspectiveTransform(grid, C)[0]
+        x, y = np.rint(seen[:, 0]).astype(int), np.rint(seen[:, 1]).astype(int)
+        inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+        inside[inside] = valid[y[inside], x[inside]]
+        if inside.sum() < 8:
+            return None
+        pts = grid[0, inside]
+        src = cv2.perspectiveTransform(pts[None], fixed[1])[0]
+        dst = cv2.perspectiveTransform(seen[None, inside], fixed[0])[0]
+        # each point weighed by the inverse of the rectifier's area stretch there: the fit weighs image pixels,
+        # not the far ground that a tilted view's level map magnifies
+        stretch = abs(np.linalg.det(fixed[1])) / np.abs(fixed[1][2, :2] @ pts.T + fixed[1][2, 2]) ** 3
+        A = fit_least_squares("scale_translation", src, dst, 1.0 / stretch)
+        out = np.linalg.inv(fixed[0]) @ A @ fixed[1]
+        return out / out[2, 2]
 
     def _levelled(self, H: np.ndarray, P: np.ndarray, P0: np.ndarray, shape: tuple[int, int]
                   ) -> tuple[np.ndarray, float]:
