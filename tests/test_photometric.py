@@ -106,3 +106,25 @@ def test_a_large_frame_is_aligned_at_the_working_width_and_answers_in_its_own_pi
     c = np.array([[0, 0, 1], [2 * W, 0, 1], [2 * W, 2 * H_, 1], [0, 2 * H_, 1]], float).T
     pa, pb = (P @ found[0]) @ c, Mt @ c
     assert np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).max() < 1.0
+
+
+def test_the_correlation_that_chooses_between_fits_peaks_at_the_true_one():
+    """``correlation`` (how the mosaic chooses between the photometric and the block fit with the gyro) is
+    highest at the true correction, lower a pixel off in any direction, and is the correlation ECC reports for
+    its own answer."""
+    grey, truth = frames_of(roll_deg=3.0, exposure_s=0.004)
+    rng = np.random.default_rng(11)
+    for k, i in ((5, 11), (20, 28), (40, 44)):
+        Mt = np.linalg.inv(truth[k]) @ truth[i]
+        P = off_by(Mt, rng)
+        view, valid = view_of(grey[k], P)
+        ref, cur = photometric.filtered(view, valid), photometric.filtered(grey[i])
+        true = np.linalg.inv(P) @ Mt  # frame i pixels -> view pixels
+        at_truth = photometric.correlation(ref, cur, true)
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            assert photometric.correlation(ref, cur, np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ true) \
+                < at_truth, (k, i, dx, dy)
+        found = photometric.align(ref, cur, np.eye(3))
+        assert found is not None and abs(photometric.correlation(ref, cur, found[0]) - found[1]) < 0.02, (k, i)
+    flat = photometric.filtered(np.full((H_, W), 128, np.uint8), np.zeros((H_, W), bool))
+    assert photometric.correlation(flat, cur, np.eye(3)) == -1.0  # nothing shared: never chosen

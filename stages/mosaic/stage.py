@@ -447,7 +447,8 @@ class MosaicStage(Stage):
         ecc) and no re-anchor, photometrically (``photometric.align``), by the blocks if that fails. With the
         frame's gyro rectifier ``P`` the rotation stays the gyro's: only the scale and translation between the
         rectified frame and the rectified reference are fitted (the view's pixels are the keyframe's through M,
-        or frame 0's through H), to the photometric fit's points (``_constrained``) or by the blocks."""
+        or frame 0's through H), to the photometric fit's points (``_constrained``) and by the blocks, and the
+        fit whose overlap correlates better (``photometric.correlation``) stands."""
         h, w = cur.grey.shape
         seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
         if seen is None or seen[1].mean() < 0.2:
@@ -461,20 +462,28 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        correction = None
+        correction, view = None, None
         if band is not None and not anchored:
-            found = photometric.align(photometric.filtered(*seen), band, np.eye(3))
+            view = photometric.filtered(*seen)
+            found = photometric.align(view, band, np.eye(3))
             if found is not None and found[1] >= MIN_ECC_RHO:
                 correction = found[0] if fixed is None else self._constrained(found[0], fixed, seen[1])
             if correction is None:
                 self.count("refine_ecc_failed")
-        if correction is None:
+        if correction is None or fixed is not None:
+            # with the gyro both fits have its rotation and four degrees of freedom: the one whose overlap
+            # correlates better stands (without it, ECC's homography is that correlation's optimum already)
             ref = self._prepared(cfg) if on == "canvas" else seen[0]
             base = np.linalg.inv(self.key[1]) @ H if on == "keyframe" and self.key is not None else None
             res = register_pair(ref, cur, cfg, seed=seed, ref_valid=seen[1], rectify=fixed, base=base)
-            if res.status != "ok":
-                return None
-            correction = res.H
+            if correction is None:
+                if res.status != "ok":
+                    return None
+                correction = res.H
+            elif res.status == "ok" and band is not None and view is not None and \
+                    photometric.correlation(view, band, res.H) > photometric.correlation(view, band, correction):
+                correction = res.H
+                self.count("refine_blocks_chosen")
         refined = H @ correction
         refined /= refined[2, 2]
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:

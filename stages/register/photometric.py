@@ -88,6 +88,19 @@ def align(ref: Filtered, cur: Filtered, H: np.ndarray, *, eps: float = 1e-4) -> 
     return R / R[2, 2], float(rho)
 
 
+def correlation(ref: Filtered, cur: Filtered, H: np.ndarray) -> float:
+    """The correlation coefficient of ``ref``'s finest band and ``cur``'s seen through ``H`` (``cur`` pixels ->
+    ``ref`` pixels, full size) over the pixels both hold; -1 where they share too few."""
+    (template, f), (moving, _) = ref.bands[-1], cur.bands[-1]
+    F = np.diag([f, f, 1.0])
+    seen = cv2.warpPerspective(moving, F @ H @ np.linalg.inv(F), template.shape[::-1], flags=cv2.INTER_LINEAR,
+                               borderValue=np.nan)
+    both = np.isfinite(template) & np.isfinite(seen)
+    if both.sum() < 64:
+        return -1.0
+    a, b = template[both] - template[both].mean(), seen[both] - seen[both].mean()
+    return float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-12))
+
 
 def _bands(ref: Filtered, cur: Filtered):
     """Per band: the template (NaN as 0), its mask (where it holds image, less the bilinear edge), the moving
