@@ -274,7 +274,6 @@ class MosaicStage(Stage):
         seed = source_seed(f.source or f"#{seq}")  # not the seq: a bad file before it must not change it
         g = grey(img)
         cur = prepare(g, self.refine_cfg)  # once: every registration of the frame and its ground top use it
-        band = photometric.filtered(g) if p.refine_fit == "ecc" else None
         # a survey's every photo becomes a keyframe its loops will need described: that starts now, beside the
         # rest (``describe`` is a pure function of the pixels: when it runs changes nothing)
         described = None
@@ -284,7 +283,7 @@ class MosaicStage(Stage):
             described = self.describer.submit(loops.describe, g)
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
-            refined = self._refine(cur, band, H, seed, anchored, P if constrained else None, on)
+            refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
             if refined is not None:
                 correction = corner_shift(self.S @ before, self.S @ refined, img.shape[:2])
                 H = refined
@@ -440,11 +439,11 @@ class MosaicStage(Stage):
                                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         return view, valid
 
-    def _refine(self, cur: Prepared, band: photometric.Filtered | None, H: np.ndarray, seed: int, anchored: bool,
-                P: np.ndarray | None, on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
+    def _refine(self, cur: Prepared, H: np.ndarray, seed: int, anchored: bool, P: np.ndarray | None,
+                on: Literal["canvas", "keyframe"]) -> np.ndarray | None:
         """``H`` corrected by registering the frame against the canvas or the keyframe seen through it; None
-        if that fails or asks for an implausible correction. With the frame band-passed (``band``: refine_fit
-        ecc) and no re-anchor, photometrically (``photometric.align``), by the blocks if that fails. With the
+        if that fails or asks for an implausible correction. With refine_fit ecc and no re-anchor, the frame
+        and the view band-passed, photometrically (``photometric.align``), by the blocks if that fails. With the
         frame's gyro rectifier ``P`` the rotation stays the gyro's: only the scale and translation between the
         rectified frame and the rectified reference are fitted (the view's pixels are the keyframe's through M,
         or frame 0's through H), to the photometric fit's points (``_constrained``) and by the blocks, and the
@@ -462,9 +461,9 @@ class MosaicStage(Stage):
                 fixed = (self.P0 @ H, P)
             else:  # no reference rectifier: a small residual is nearly a scale and translation in pixels
                 fixed = (np.eye(3), np.eye(3))
-        correction, view = None, None
-        if band is not None and not anchored:
-            view = photometric.filtered(*seen)
+        correction, view, band = None, None, None
+        if self.params.refine_fit == "ecc" and not anchored:
+            view, band = photometric.filtered(*seen), photometric.filtered(cur.grey)
             found = photometric.align(view, band, np.eye(3))
             if found is not None and found[1] >= MIN_ECC_RHO:
                 correction = found[0] if fixed is None else self._constrained(found[0], fixed, seen[1])
