@@ -9,8 +9,9 @@
 2. Every real clip in ../shared/data (airplane01, rotate, shake, zoom, test3, the Brighton survey): frames
    placed, agreement of neighbours 1 and 30 frames apart (zero-mean NCC of the band-passed overlap that the
    two placements claim, ``stages.register.core.overlap_ncc``; pairs whose placements claim less than 15 %
-   overlap are left out and counted), placements a flat map cannot hold, and ms per frame of the pipeline's
-   wall time.
+   overlap are left out and counted), the same 1 apart over only the pairs every method measures (a mean over
+   the pairs a chain gets right flatters it), placements a flat map cannot hold, and ms per frame of the
+   pipeline's wall time.
 
 Usage: .venv/bin/python bench/accuracy.py [--full] [--out FILE]  (default: a few minutes on 2 cores)
 """
@@ -83,10 +84,10 @@ def corner_errors(H: Placements, truth: list[np.ndarray], shape: tuple[int, int]
     return np.array(out)
 
 
-def agreement(H: Placements, grey: list[np.ndarray], gap: int) -> tuple[float, int, int]:
-    """Mean NCC of the band-passed overlaps of frames ``gap`` apart as their placements put them, the number
-    of pairs measured, and the pairs left out because the placements claim < 15 % overlap."""
-    vals, skipped = [], 0
+def agreement(H: Placements, grey: list[np.ndarray], gap: int) -> tuple[dict[int, float], int]:
+    """NCC of the band-passed overlap of each pair of frames ``gap`` apart as their placements put them (by
+    the first frame's index), and the number of pairs left out because the placements claim < 15 % overlap."""
+    vals, skipped = {}, 0
     for i in range(len(H) - gap):
         a, b = H[i], H[i + gap]
         if a is None or b is None:
@@ -97,8 +98,14 @@ def agreement(H: Placements, grey: list[np.ndarray], gap: int) -> tuple[float, i
             skipped += 1
             continue
         x, y = normalise_pair(grey[i], grey[i + gap])
-        vals.append(overlap_ncc(x, y, rel)[0])
-    return (float(np.mean(vals)) if vals else float("nan")), len(vals), skipped
+        vals[i] = overlap_ncc(x, y, rel)[0]
+    return vals, skipped
+
+
+def mean_of(vals: dict[int, float], pairs=None) -> float:
+    """The mean of ``vals`` (over ``pairs`` only, if given); NaN when there is none."""
+    picked = [v for i, v in vals.items() if pairs is None or i in pairs]
+    return float(np.mean(picked)) if picked else float("nan")
 
 
 def video(path: Path, n: int) -> list[np.ndarray]:
@@ -118,14 +125,14 @@ SMOKE = False  # --smoke
 def real_rows(full: bool) -> list[str]:
     clips = [(DATA / "video" / name, 0 if full or name == "test3.mp4" else 200)
              for name in ("airplane01.mjpeg", "rotate.mjpeg", "shake.mjpeg", "zoom.mjpeg", "test3.mp4")]
-    rows = ["| clip | method | placed | NCC 1 apart (pairs) | NCC 30 apart (pairs) | not on a flat map | "
-            "ms/frame |", "|---|---|---|---|---|---|---|"]
+    rows = ["| clip | method | placed | NCC 1 apart (pairs) | NCC 30 apart (pairs) | NCC 1 apart, pairs all "
+            "measure | not on a flat map | ms/frame |", "|---|---|---|---|---|---|---|---|"]
     survey = DATA / "uav_brighton_beach" / "images"
     if SMOKE:  # that it runs: a few frames of one clip
         clips, survey = [(clips[0][0], 12)], None
     for path, n in clips + ([(survey, 0)] if survey else []):
         if not path.exists():
-            rows.append(f"| {path.name} | (not present) | | | | | |")
+            rows.append(f"| {path.name} | (not present) | | | | | | |")
             continue
         if path.is_dir():
             files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
@@ -147,15 +154,20 @@ def real_rows(full: bool) -> list[str]:
             t = time.perf_counter()
             placed = chain(fn, grey)
             methods.append((label, placed, 1000 * (time.perf_counter() - t) / len(grey)))
-        for label, H, ms in methods:
+        gaps = [gap for gap in (1, 30) if gap < len(grey)]
+        scores = [{gap: agreement(H, grey, gap) for gap in gaps} for _, H, _ in methods]
+        # the pairs every method measures: a mean over only the pairs a chain gets right flatters it
+        common = {gap: set.intersection(*(set(s[gap][0]) for s in scores)) for gap in gaps}
+        for (label, H, ms), score in zip(methods, scores):
             n_ok = sum(h is not None for h in H)
             cells = []
             for gap in (1, 30):
-                m, pairs, skipped = agreement(H, grey, gap) if gap < len(grey) else (float("nan"), 0, 0)
-                cells.append(f"{m:.3f} ({pairs}" + (f", {skipped} left out" if skipped else "") + ")")
+                vals, skipped = score.get(gap, ({}, 0))
+                cells.append(f"{mean_of(vals):.3f} ({len(vals)}" + (f", {skipped} left out" if skipped else "") + ")")
+            cells.append(f"{mean_of(score[1][0], common[1]):.3f} ({len(common[1])})" if 1 in score else "nan (0)")
             flat = sum(1 for h in H if h is not None and placement_problem(h / h[2, 2], grey[0].shape))
             name = path.parent.name if path.is_dir() else path.name
-            rows.append(f"| {name} | {label} | {n_ok}/{len(H)} | {cells[0]} | {cells[1]} | {flat} | {ms:.0f} |")
+            rows.append(f"| {name} | {label} | {n_ok}/{len(H)} | {' | '.join(cells)} | {flat} | {ms:.0f} |")
             print(rows[-1], file=sys.stderr, flush=True)
     return rows
 

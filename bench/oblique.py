@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from accuracy import agreement, chain  # noqa: E402
+from accuracy import agreement, chain, mean_of  # noqa: E402
 from register import DATA, machine, orb, report  # noqa: E402
 from stages.capture.simulate import Flight  # noqa: E402
 from stages.capture.sources import synthetic  # noqa: E402
@@ -144,7 +144,8 @@ def rows(smoke: bool, tmp: Path) -> list[str]:
         t = time.perf_counter()
         results.append(("chained ORB + RANSAC", chain(orb, grey), time.perf_counter() - t, None))
         for method, H, secs, reasons in results:
-            m, pairs, skipped = agreement(H, grey, 1)
+            vals, skipped = agreement(H, grey, 1)
+            m, pairs = mean_of(vals), len(vals)
             n_ok = sum(h is not None for h in H)
             text = "; ".join(f"{n}x {r}" for r, n in reasons.most_common(3)) if reasons else ""
             e = ground_errors(H, flight) if flight is not None else np.full(1, np.nan)
