@@ -290,6 +290,29 @@ def test_an_oblique_turn_with_the_gyro_is_placed_on_a_level_map(tmp_path, name, 
     assert mosaic.shape[0] * mosaic.shape[1] < 16e6, mosaic.shape
 
 
+@pytest.mark.parametrize("name, side", [("odm_aukerman_orthophoto_preview_1053x810.png", 810),
+                                        ("vienna_schoenbrunn_ortho_30cm_1667px.tif", 1667)])
+def test_a_steep_take_off_without_the_gyro_takes_the_large_corrections_its_overlap_agrees_with(tmp_path, name, side):
+    """bench/oblique.py's straight take-off over a lake, 70 deg off nadir, no gyro: a few of its pairs the
+    register stage chains off by tens of pixels at the corners (glint, grazing ground), more than
+    mosaic.max_correction; the keyframe refinement finds the frame where the overlap correlates 0.95-0.99
+    against 0.63-0.79 as predicted. Taking those corrections, every frame is within 6 px of the truth at its
+    nearest ground, median 1.5: before, the frames stayed where the chain put them and ended 17-60 px off."""
+    from stages.capture.simulate import Flight
+    from stages.capture.sources import synthetic
+    ortho = need(DATA / "maps" / name)
+    spec = (f"synthetic:map={ortho},frames=30,fps=1,altitude={0.2 * side:.0f},speed={0.09 * side:.0f},fov_deg=70,"
+            f"roll_deg=2,pitch_deg=2,exposure_s=0.002,water=0.12,climb=2,tilt_deg=70,legs={20 * side:.0f},seed=70")
+    r = run_cli("stitch", spec, "-o", str(tmp_path), "--record", "off")
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [json.loads(line) for line in (tmp_path / "transforms.jsonl").read_text().splitlines()]
+    assert [x["reason"] for x in recs if x["status"] != "ok"] == []
+    errors = _ground_errors(recs, Flight(*synthetic(spec)))
+    assert np.median(errors) < 1.5 and max(errors) < 6.0, np.round(errors, 1)
+    counters = json.loads((tmp_path / "summary.json").read_text())["stages"]["mosaic/0"]["counters"]
+    assert counters.get("refined_beyond_limit", 0) >= 1, counters
+
+
 def _ground_errors(recs: list[dict], flight) -> list[float]:
     """Each frame's placement relative to frame 0 against the simulator's truth: the largest error of six points
     of its nearest ground (the bottom quarter), in frame pixels there."""

@@ -95,7 +95,7 @@ class MosaicParams(msgspec.Struct, forbid_unknown_fields=True):
     refine_every: int = 1
     key_overlap: float = 0.6        # a frame overlapping the keyframe less than this becomes the keyframe
     key_turn: float = 20.0          # deg; so does a frame turned further than this from it (0: never)
-    max_correction: float = 25.0    # px; a larger correction is not trusted
+    max_correction: float = 25.0    # px; a larger correction is not trusted, unless only it correlates
     refine_fit: Literal["ecc", "blocks"] = "ecc"  # refinement: photometric (ECC), the blocks where it fails
     adjust: bool = False            # a survey: every frame a keyframe, the whole graph solved again at the end
     loop_overlap: float = 0.15      # keyframes whose footprints overlap this much are matched (graph edges)
@@ -447,7 +447,9 @@ class MosaicStage(Stage):
         frame's gyro rectifier ``P`` the rotation stays the gyro's: only the scale and translation between the
         rectified frame and the rectified reference are fitted (the view's pixels are the keyframe's through M,
         or frame 0's through H), to the photometric fit's points (``_constrained``) and by the blocks, and the
-        fit whose overlap correlates better (``photometric.correlation``) stands."""
+        fit whose overlap correlates better (``photometric.correlation``) stands. A correction beyond
+        ``max_correction`` stands only where the overlap correlates above ``MIN_ECC_RHO`` as corrected, with at
+        most half the decorrelation (1 - correlation) it has as predicted."""
         h, w = cur.grey.shape
         seen = self._canvas_view((h, w), H) if on == "canvas" else self._key_view((h, w), H)
         if seen is None or seen[1].mean() < 0.2:
@@ -486,7 +488,15 @@ class MosaicStage(Stage):
         refined = H @ correction
         refined /= refined[2, 2]
         if not anchored and corner_shift(H, refined, (h, w)) > self.params.max_correction:
-            return None
+            # too large to trust, unless the overlap says the prediction was wrong and the correction right
+            # (the pair the register stage chained was off: glinting water, a feature fit on grazing ground)
+            if view is None or band is None:
+                return None
+            predicted = photometric.correlation(view, band, np.eye(3))
+            corrected = photometric.correlation(view, band, correction)
+            if corrected < MIN_ECC_RHO or 1 - corrected > (1 - predicted) / 2:
+                return None
+            self.count("refined_beyond_limit")
         return refined
 
     @staticmethod
