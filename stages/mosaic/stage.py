@@ -281,7 +281,13 @@ class MosaicStage(Stage):
             if self.describer is None:
                 self.describer = ThreadPoolExecutor(1, thread_name_prefix="mosaic-describe")
             described = self.describer.submit(loops.describe, g)
-        if anchored or (p.refine != "none" and self.since_refine >= p.refine_every):
+        # in a survey every photo is a keyframe, so a photo's keyframe is usually the photo the register stage
+        # matched it to: refining would match that pair again, no finer (320-480 px wide) and with worse seams
+        # (bench/results/seams.md, 2026-12-25); the loop edges and the final solve place the survey
+        again = p.adjust and self.key is not None and reg.reference_seq == self.key_seq[self.key_node]
+        if again and not anchored:
+            self.count("refine_same_pair_skipped")
+        if anchored or (p.refine != "none" and self.since_refine >= p.refine_every and not again):
             on = "canvas" if anchored or p.refine == "canvas" or self.key is None else "keyframe"
             refined = self._refine(cur, H, seed, anchored, P if constrained else None, on)
             if refined is not None:
