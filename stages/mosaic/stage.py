@@ -282,9 +282,11 @@ class MosaicStage(Stage):
                 self.describer = ThreadPoolExecutor(1, thread_name_prefix="mosaic-describe")
             described = self.describer.submit(loops.describe, g)
         # in a survey every photo is a keyframe, so a photo's keyframe is usually the photo the register stage
-        # matched it to: refining would match that pair again, no finer (320-480 px wide) and with worse seams
-        # (bench/results/seams.md, 2026-12-25); the loop edges and the final solve place the survey
-        again = p.adjust and self.key is not None and reg.reference_seq == self.key_seq[self.key_node]
+        # matched it to: without the gyro, refining would match that pair again, no finer (320-480 px wide) and
+        # with worse seams (bench/results/seams.md, 2026-12-25); the loop edges and the final solve place the
+        # survey. With the gyro the refinement is another fit (the better-correlated of two), and it stays.
+        again = p.adjust and not constrained and self.key is not None \
+            and reg.reference_seq == self.key_seq[self.key_node]
         if again and not anchored:
             self.count("refine_same_pair_skipped")
         if anchored or (p.refine != "none" and self.since_refine >= p.refine_every and not again):
