@@ -219,6 +219,33 @@ def _rate(text: str) -> float | None:
     return rate
 
 
+def _failure_reasons(transforms: Path, top: int = 3) -> list[str]:
+    """Lines saying why frames failed: the ``top`` most frequent reasons (numbers aside) in the order they first
+    occur, each with its count and first frame; none when every frame was placed or there is no
+    transforms.jsonl."""
+    import collections
+    import json
+    import re
+    try:
+        recs = [json.loads(line) for line in transforms.read_text().splitlines()]
+    except (OSError, ValueError):
+        return []
+    kinds: collections.Counter = collections.Counter()
+    first: dict[str, dict] = {}
+    for r in recs:
+        if r.get("status") != "ok":
+            kind = re.sub(r"[\d.]+", "N", r.get("reason") or "no reason given")
+            kinds[kind] += 1
+            first.setdefault(kind, r)
+    common = sorted(kinds.most_common(top), key=lambda kn: first[kn[0]]["seq"])  # a cascade's cause first
+    lines = [f"  {n} x {first[k].get('reason') or 'no reason given'} (first: frame {first[k]['seq']})"
+             for k, n in common]
+    if len(kinds) > top:
+        lines.append(f"  and {sum(kinds.values()) - sum(n for _, n in kinds.most_common(top))} more; "
+                     f"every reason is in {transforms}")
+    return ["why frames failed:"] + lines if lines else []
+
+
 def cmd_stitch(a: argparse.Namespace) -> int:
     from pipeline.stitch import stitch
     if a.fps is not None and not Path(a.source).is_dir():
@@ -232,6 +259,8 @@ def cmd_stitch(a: argparse.Namespace) -> int:
     print(f"placed {summary['frames_placed']}/{summary['frames_in']} frames "
           f"({summary['frames_failed']} failed, {summary['frames_dropped']} dropped) in {summary['wall_s']:.1f} s "
           f"({summary['fps']:.1f} frames in a second)")
+    for line in _failure_reasons(out / "transforms.jsonl"):
+        print(line)
     outside = sum(st.get("counters", {}).get("attitude_outside_log", 0) for st in summary.get("stages", {}).values())
     if outside:  # a log in another time unit, or on another clock, reaches no frame: said, not only counted
         print(f"note: {outside} of {summary['frames_in']} frames lie outside the attitude log's time span and carry "

@@ -341,6 +341,9 @@ def test_a_failed_pair_and_a_run_that_places_nothing_exit_1(tmp_path, sample_fra
     r = run_cli("stitch", str(narrow), "-o", str(tmp_path / "out"), "--record", "off")
     assert r.returncode == 1 and "placed 0/3 frames" in r.stdout, (r.stdout, r.stderr)
     assert "no frame of" in r.stderr and "Traceback" not in r.stderr
+    # and why, counted, from the first frame it happened to
+    why = r.stdout.splitlines()[r.stdout.splitlines().index("why frames failed:") + 1]
+    assert why.startswith("  3 x ") and why.endswith("(first: frame 0)") and "10x240" in why, r.stdout
 
 
 def test_settings_a_command_would_ignore_are_refused(tmp_path):

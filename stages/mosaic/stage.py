@@ -315,6 +315,9 @@ class MosaicStage(Stage):
         self.top = max(held, 0.0) / img.shape[0]
         if problem:  # each pair was right, but the chain has turned the frame beyond what a flat map holds
             self.count("rejected_placement")
+            if P is None:  # what to do about it
+                problem += "; without the gyro the map is frame 0's view, with it (register.model=attitude) " \
+                           "the level ground"
             yield "update", self._failed(seq, f.stamp_ns, f.source, problem)
             return
         # a re-anchored placement was matched against the canvas itself: the flight's motion does not judge it;
